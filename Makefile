@@ -1,0 +1,36 @@
+# The README's commands. Everything the project needs is installed here, into .venv.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# PoCL's kernel cache lives in the work tree so repeated runs skip the JIT.
+export POCL_CACHE_DIR := $(CURDIR)/.cache/pocl
+export PYOPENCL_CACHE_DIR := $(CURDIR)/.cache/pyopencl
+
+.PHONY: test demo bench lint install clean
+
+$(STAMP): setup.cfg pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip setuptools wheel
+	$(BIN)/pip install -e '.[pocl,dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(BIN)/ruff check radfoam_cl cli tests benchmarks examples
+
+test: $(STAMP) lint
+	mkdir -p $(POCL_CACHE_DIR)
+	$(BIN)/pytest -q tests
+
+demo: $(STAMP)
+	mkdir -p $(POCL_CACHE_DIR)
+	$(BIN)/radfoam demo --out demo_out
+
+bench: $(STAMP)
+	mkdir -p $(POCL_CACHE_DIR)
+	$(BIN)/python benchmarks/bench_render.py
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info .cache demo_out

@@ -1,0 +1,1 @@
+"""OpenCL C sources of radfoam_cl, installed as ``radfoam_cl.kernels``."""

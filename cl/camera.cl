@@ -1,0 +1,21 @@
+/* Ray generation, one work-item per pixel (DESIGN.md section 3: OpenCV frame,
+ * pixel centres at (i + 0.5, j + 0.5), unit directions). */
+
+__kernel void pinhole_rays(const int width, const int height,
+                           const float4 intrinsics,          // fx, fy, cx, cy
+                           __global const float *c2w,        // [4, 4] row-major camera-to-world
+                           __global float4 *ray_origins,     // [H*W]
+                           __global float4 *ray_dirs) {      // [H*W]
+    int gid = get_global_id(0);
+    if (gid >= width * height) return;
+    int col = gid % width;
+    int row = gid / width;
+    float x = ((float)col + 0.5f - intrinsics.z) / intrinsics.x;
+    float y = ((float)row + 0.5f - intrinsics.w) / intrinsics.y;
+    float dx = c2w[0] * x + c2w[1] * y + c2w[2];
+    float dy = c2w[4] * x + c2w[5] * y + c2w[6];
+    float dz = c2w[8] * x + c2w[9] * y + c2w[10];
+    float inv_norm = rsqrt(dx * dx + dy * dy + dz * dz);
+    ray_origins[gid] = (float4)(c2w[3], c2w[7], c2w[11], 0.0f);
+    ray_dirs[gid] = (float4)(dx * inv_norm, dy * inv_norm, dz * inv_norm, 0.0f);
+}

@@ -1,0 +1,176 @@
+/* Shared helpers for every radfoam_cl stage.
+ *
+ * Compile-time options (passed by radfoam_cl/device.py as -D):
+ *   SH_DEGREE   0..3, spherical-harmonic degree of the colour field
+ *
+ * PoCL (PyPI build, LLVM 14) turns fma/mad/fmin/fmax/dot/cross into slow library
+ * calls, so everything here is written with plain arithmetic and ternaries.
+ */
+#ifndef RADFOAM_COMMON_H
+#define RADFOAM_COMMON_H
+
+/* Contraction into FMA would make a*b - c*d differ between two tets that test the
+ * same edge; the traversal's watertightness relies on bit-identical edge tests. */
+#pragma OPENCL FP_CONTRACT OFF
+
+#ifndef SH_DEGREE
+#define SH_DEGREE 0
+#endif
+#define SH_K ((SH_DEGREE + 1) * (SH_DEGREE + 1))
+
+typedef struct {
+    float x, y;
+} vec2;
+
+inline float min_f(float a, float b) { return a < b ? a : b; }
+inline float max_f(float a, float b) { return a > b ? a : b; }
+inline float clamp0(float a) { return a > 0.0f ? a : 0.0f; }
+
+/* 2D cross product: signed doubled area of the triangle (origin, a, b). */
+inline float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
+
+/* The same, with the operands in a fixed order (lower vertex id first), so the edge
+ * (u, v) gets exactly the same value, up to sign, in every tet that tests it. */
+inline float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
+    return ida < idb ? cross2(qa, qb) : -cross2(qb, qa);
+}
+
+/* Orthonormal basis (e1, e2) with e1 x e2 = d for a unit d, without branches on the
+ * hot path (Duff et al. 2017, "Building an orthonormal basis, revisited"). */
+inline void ray_basis(float4 d, float4 *e1, float4 *e2) {
+    float sgn = d.z >= 0.0f ? 1.0f : -1.0f;
+    float a = -1.0f / (sgn + d.z);
+    float b = d.x * d.y * a;
+    *e1 = (float4)(1.0f + sgn * d.x * d.x * a, sgn * b, -sgn * d.x, 0.0f);
+    *e2 = (float4)(b, sgn + d.y * d.y * a, -d.y, 0.0f);
+}
+
+/* Real SH basis, 3DGS sign convention, evaluated at a unit direction. */
+inline void sh_basis(float4 d, float *basis) {
+    basis[0] = 0.28209479f;
+#if SH_DEGREE >= 1
+    float x = d.x, y = d.y, z = d.z;
+    basis[1] = -0.48860251f * y;
+    basis[2] = 0.48860251f * z;
+    basis[3] = -0.48860251f * x;
+#endif
+#if SH_DEGREE >= 2
+    float xx = x * x, yy = y * y, zz = z * z;
+    basis[4] = 1.09254843f * x * y;
+    basis[5] = -1.09254843f * y * z;
+    basis[6] = 0.31539157f * (2.0f * zz - xx - yy);
+    basis[7] = -1.09254843f * x * z;
+    basis[8] = 0.54627422f * (xx - yy);
+#endif
+#if SH_DEGREE >= 3
+    basis[9] = -0.59004359f * y * (3.0f * xx - yy);
+    basis[10] = 2.89061144f * x * y * z;
+    basis[11] = -0.45704580f * y * (4.0f * zz - xx - yy);
+    basis[12] = 0.37317633f * z * (2.0f * zz - 3.0f * xx - 3.0f * yy);
+    basis[13] = -0.45704580f * x * (4.0f * zz - xx - yy);
+    basis[14] = 1.44530572f * z * (xx - yy);
+    basis[15] = -0.59004359f * x * (xx - 3.0f * yy);
+#endif
+}
+
+/* Vertex colour seen along the ray: max(0, 0.5 + sum_k Y_k sh_k), per channel.
+ * Also returns the unclamped value so the backward pass can tell where the clamp bit. */
+inline float4 sh_colour(__global const float *sh,  // [N, SH_K, 3]
+                        int vertex, const float *basis) {
+    __global const float *coeffs = sh + (size_t)vertex * (SH_K * 3);
+    float r = 0.5f, g = 0.5f, b = 0.5f;
+    for (int k = 0; k < SH_K; ++k) {
+        r += basis[k] * coeffs[3 * k + 0];
+        g += basis[k] * coeffs[3 * k + 1];
+        b += basis[k] * coeffs[3 * k + 2];
+    }
+    return (float4)(r, g, b, 0.0f);
+}
+
+inline float4 clamp_colour(float4 c) {
+    return (float4)(clamp0(c.x), clamp0(c.y), clamp0(c.z), 0.0f);
+}
+
+/* ---- Closed-form segment integral (DESIGN.md section 4.2) ----------------------
+ * Along a segment, sigma is linear; a = sigma0*D, b = sigma1*D, delta = b - a and
+ * T(x) = exp(-(a x + delta x^2 / 2)) on x in [0, 1].  We need
+ *   psi   = int_0^1 T,  one_minus_psi = int_0^1 (1 - T)   (kept separately: when the
+ *           segment is nearly transparent 1 - psi must not come from a subtraction)
+ *   zeta  = T(1)
+ * and, for the backward pass, the moments m1 = int x T, m2 = int x^2 T.
+ *
+ * Optical thickness (a + b)/2 <= 4: 8-node Gauss-Legendre on [0, 1] (error < 1e-8).
+ * Thicker: T falls below e^-20 at x_m (root of a x + delta x^2/2 = 20), beyond which
+ * it is negligible; 16-node Gauss-Legendre on [0, min(1, x_m)] (error < 1e-12 for
+ * the worst case, a pure exponential of 20 e-foldings over the support).
+ * Nodes and weights are for [0, 1]. */
+__constant float GL8_X[8] = {
+    0.019855071751231856f, 0.10166676129318664f, 0.2372337950418355f,
+    0.4082826787521751f,   0.5917173212478249f,  0.7627662049581645f,
+    0.8983332387068134f,   0.9801449282487681f};
+__constant float GL8_W[8] = {
+    0.05061426814518813f, 0.11119051722668724f, 0.15685332293894363f,
+    0.18134189168918100f, 0.18134189168918100f, 0.15685332293894363f,
+    0.11119051722668724f, 0.05061426814518813f};
+__constant float GL16_X[16] = {
+    0.005299532504175031f, 0.0277124884633837f, 0.06718439880608412f,
+    0.1222977958224985f,   0.19106187779867811f, 0.2709916111713863f,
+    0.35919822461037054f,  0.4524937450811813f,  0.5475062549188188f,
+    0.6408017753896295f,   0.7290083888286136f,  0.8089381222013219f,
+    0.8777022041775016f,   0.9328156011939159f,  0.9722875115366163f,
+    0.994700467495825f};
+__constant float GL16_W[16] = {
+    0.013576229705877048f, 0.031126761969323948f, 0.04757925584124642f,
+    0.062314485627766946f, 0.07479799440828838f,  0.08457825969750124f,
+    0.09130170752246176f,  0.0947253052275342f,   0.0947253052275342f,
+    0.09130170752246176f,  0.08457825969750124f,  0.07479799440828838f,
+    0.062314485627766946f, 0.04757925584124642f,  0.031126761969323948f,
+    0.013576229705877048f};
+
+typedef struct {
+    float psi;            /* int_0^1 T */
+    float one_minus_psi;  /* int_0^1 (1 - T), accurate when T ~ 1 */
+    float zeta;           /* T(1) */
+    float one_minus_zeta; /* 1 - T(1), accurate when T ~ 1 */
+    float psi_minus_zeta; /* psi - zeta, from whichever pair does not cancel */
+} SegmentIntegral;
+
+inline SegmentIntegral segment_integral(float a, float b) {
+    SegmentIntegral s;
+    float half_delta = 0.5f * (b - a);
+    float thickness = 0.5f * (a + b);
+    s.one_minus_zeta = -expm1(-thickness);
+    s.zeta = exp(-thickness);
+    if (thickness <= 4.0f) {
+        float acc = 0.0f;
+        for (int i = 0; i < 8; ++i) {
+            float x = GL8_X[i];
+            float exponent = (a + half_delta * x) * x;
+            acc += GL8_W[i] * -expm1(-exponent);
+        }
+        s.one_minus_psi = acc;
+        s.psi = 1.0f - acc;
+        s.psi_minus_zeta = s.one_minus_zeta - acc;
+    } else {
+        float x_max = 1.0f;
+        if (thickness > 20.0f) {
+            float disc = clamp0(a * a + 80.0f * half_delta);
+            x_max = 40.0f / (a + sqrt(disc));
+            x_max = x_max < 1.0f ? x_max : 1.0f;
+        }
+        float acc = 0.0f;
+        for (int i = 0; i < 16; ++i) {
+            float x = GL16_X[i] * x_max;
+            acc += GL16_W[i] * exp(-(a + half_delta * x) * x);
+        }
+        s.psi = acc * x_max;
+        s.one_minus_psi = 1.0f - s.psi;
+        s.psi_minus_zeta = s.psi - s.zeta;
+    }
+    return s;
+}
+
+/* Softplus, the density activation: log(1 + e^x), linear past 20. */
+inline float softplus(float x) { return x > 20.0f ? x : log1p(exp(x)); }
+
+#endif

@@ -1,0 +1,1 @@
+"""The `radfoam` command line, one module per command (installed as radfoam_cl.cli)."""

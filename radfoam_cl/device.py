@@ -1,0 +1,243 @@
+"""Choosing the OpenCL device and building the kernels in ``cl/`` for it.
+
+Selection (``RADFOAM_CL_DEVICE`` first, else a GPU, else a CPU) is deterministic: all
+devices are ranked by a fixed key, never by the order the ICD loader happens to list
+platforms in (two PoCL builds, PyPI's and Debian's, may both be installed).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+from dataclasses import dataclass
+from importlib import resources
+
+import numpy as np
+
+ENV_VAR = "RADFOAM_CL_DEVICE"
+LOCAL_SIZE = 64
+
+NO_PLATFORM_HELP = (
+    "no OpenCL platform found: install the CPU OpenCL runtime with "
+    "`pip install 'radfoam_cl[pocl]'` (PoCL), or a GPU vendor's OpenCL driver"
+)
+
+
+class DeviceError(RuntimeError):
+    """No usable OpenCL device, or RADFOAM_CL_DEVICE names none."""
+
+
+class KernelBuildError(RuntimeError):
+    """An OpenCL C source failed to compile; the message carries the build log."""
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    platform_index: int
+    device_index: int
+    platform_name: str
+    platform_version: str
+    device_name: str
+    device_type: str  # "gpu", "cpu", "accelerator" or "other"
+
+    @property
+    def label(self) -> str:
+        return f"{self.platform_index}:{self.device_index}"
+
+    @property
+    def description(self) -> str:
+        return f"{self.device_name} [{self.device_type}] on {self.platform_name} ({self.platform_version})"
+
+
+@dataclass(frozen=True)
+class DeviceChoice:
+    info: DeviceInfo
+    reason: str
+
+
+def _cl():
+    import pyopencl as cl
+
+    return cl
+
+
+def _type_name(device_type: int) -> str:
+    cl = _cl()
+    if device_type & cl.device_type.GPU:
+        return "gpu"
+    if device_type & cl.device_type.CPU:
+        return "cpu"
+    if device_type & cl.device_type.ACCELERATOR:
+        return "accelerator"
+    return "other"
+
+
+def _platforms():
+    cl = _cl()
+    try:
+        return cl.get_platforms()
+    except cl.LogicError as exc:  # clGetPlatformIDs fails with PLATFORM_NOT_FOUND_KHR
+        raise DeviceError(NO_PLATFORM_HELP) from exc
+
+
+def list_devices() -> list[DeviceInfo]:
+    """Every OpenCL device of every platform, with stable indices."""
+    infos = []
+    for p_index, platform in enumerate(_platforms()):
+        try:
+            devices = platform.get_devices()
+        except Exception:  # a broken ICD must not hide the others
+            continue
+        for d_index, device in enumerate(devices):
+            infos.append(
+                DeviceInfo(
+                    platform_index=p_index,
+                    device_index=d_index,
+                    platform_name=platform.name.strip(),
+                    platform_version=platform.version.strip(),
+                    device_name=device.name.strip(),
+                    device_type=_type_name(device.type),
+                )
+            )
+    return infos
+
+
+_TYPE_RANK = {"gpu": 0, "accelerator": 1, "cpu": 2, "other": 3}
+
+
+def _rank(info: DeviceInfo):
+    # GPUs first; then a fixed, content-based order so the choice never depends on
+    # the ICD loader's platform order.
+    return (_TYPE_RANK[info.device_type], info.platform_name, info.platform_version,
+            info.device_name, info.platform_index, info.device_index)
+
+
+def choose_device(spec: str | None = None) -> DeviceChoice:
+    """The device radfoam_cl would use, and why.
+
+    ``spec`` (default: the ``RADFOAM_CL_DEVICE`` variable) is ``P:D`` (platform and
+    device index as `radfoam devices` lists them), a plain device index into that
+    list, or a case-insensitive substring of platform name, device name or type
+    (``pocl``, ``gpu``, ``nvidia`` ...)."""
+    infos = list_devices()
+    if not infos:
+        raise DeviceError(NO_PLATFORM_HELP)
+    if spec is None:
+        spec = os.environ.get(ENV_VAR) or None
+    if spec is None:
+        best = min(infos, key=_rank)
+        why = "first GPU" if best.device_type == "gpu" else "no GPU found; first CPU device"
+        return DeviceChoice(best, f"{why} (set {ENV_VAR} to choose another)")
+    spec = spec.strip()
+    match = re.fullmatch(r"(\d+):(\d+)", spec)
+    if match:
+        wanted = (int(match.group(1)), int(match.group(2)))
+        for info in infos:
+            if (info.platform_index, info.device_index) == wanted:
+                return DeviceChoice(info, f"{ENV_VAR}={spec}")
+        raise DeviceError(f"{ENV_VAR}={spec}: no such platform:device (see `radfoam devices`)")
+    ranked = sorted(infos, key=_rank)
+    if spec.isdigit():
+        index = int(spec)
+        if index < len(ranked):
+            return DeviceChoice(ranked[index], f"{ENV_VAR}={spec}")
+        raise DeviceError(f"{ENV_VAR}={spec}: only {len(ranked)} device(s) (see `radfoam devices`)")
+    needle = spec.lower()
+    for info in ranked:
+        haystack = f"{info.platform_name} {info.platform_version} {info.device_name} {info.device_type}"
+        if needle in haystack.lower():
+            return DeviceChoice(info, f"{ENV_VAR}={spec} matches")
+    raise DeviceError(f"{ENV_VAR}={spec}: matches no OpenCL device (see `radfoam devices`)")
+
+
+class Device:
+    """An OpenCL context and queue on one device, with its compiled programs."""
+
+    def __init__(self, choice: DeviceChoice):
+        cl = _cl()
+        self.choice = choice
+        platform = cl.get_platforms()[choice.info.platform_index]
+        self.cl_device = platform.get_devices()[choice.info.device_index]
+        self.context = cl.Context([self.cl_device])
+        self.queue = cl.CommandQueue(
+            self.context, properties=cl.command_queue_properties.PROFILING_ENABLE
+        )
+        self._programs: dict[tuple, object] = {}
+        self._kernels: dict[tuple, object] = {}
+
+    @property
+    def name(self) -> str:
+        return self.choice.info.description
+
+    def program(self, stage: str, **defines: int):
+        """The program for ``cl/<stage>.cl`` with ``-D`` defines, built once per context."""
+        key = (stage, tuple(sorted(defines.items())))
+        program = self._programs.get(key)
+        if program is None:
+            program = _build(self.context, stage, defines)
+            self._programs[key] = program
+        return program
+
+    def kernel(self, stage: str, name: str, **defines: int):
+        """Kernel ``name`` of ``cl/<stage>.cl``; retrieved once, since pyopencl creates a
+        new kernel object (with its own argument state) on every attribute access."""
+        key = (stage, name, tuple(sorted(defines.items())))
+        kernel = self._kernels.get(key)
+        if kernel is None:
+            kernel = getattr(self.program(stage, **defines), name)
+            self._kernels[key] = kernel
+        return kernel
+
+    def launch(self, kernel, n_items: int, *args, local_size: int = LOCAL_SIZE):
+        """Launch over ``n_items`` work-items (padded to the local size, as PoCL rejects
+        non-uniform work-groups); nothing is launched for zero items."""
+        if n_items <= 0:
+            return None
+        global_size = -(-n_items // local_size) * local_size
+        return kernel(self.queue, (global_size,), (local_size,), *args)
+
+
+def kernel_source(stage: str) -> str:
+    """``common.h`` followed by ``cl/<stage>.cl``, with ``#line`` markers so compiler
+    messages name the right file and line."""
+    files = resources.files("radfoam_cl.kernels")
+    common = (files / "common.h").read_text()
+    try:
+        body = (files / f"{stage}.cl").read_text()
+    except FileNotFoundError as exc:
+        raise KernelBuildError(f"no kernel source {stage}.cl in radfoam_cl.kernels") from exc
+    return f'#line 1 "common.h"\n{common}\n#line 1 "{stage}.cl"\n{body}'
+
+
+def _build(context, stage: str, defines: dict[str, int]):
+    cl = _cl()
+    options = [f"-D{name}={int(value)}" for name, value in sorted(defines.items())]
+    source = kernel_source(stage)
+    try:
+        return cl.Program(context, source).build(options=options)
+    except cl.RuntimeError as exc:
+        raise KernelBuildError(f"building {stage}.cl with {' '.join(options)} failed:\n{exc}") from exc
+
+
+@functools.lru_cache(maxsize=None)
+def _device_for(spec: str | None) -> Device:
+    return Device(choose_device(spec))
+
+
+def get_device(spec: str | None = None) -> Device:
+    """The shared Device for ``spec`` (default: RADFOAM_CL_DEVICE, else automatic)."""
+    if spec is None:
+        spec = os.environ.get(ENV_VAR) or None
+    return _device_for(spec)
+
+
+def round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
+def as_float4(xyz: np.ndarray) -> np.ndarray:
+    """(N, 3) -> contiguous float32 (N, 4) with a zero w, the layout kernels read."""
+    out = np.zeros((len(xyz), 4), dtype=np.float32)
+    out[:, :3] = xyz
+    return out

@@ -1,0 +1,127 @@
+"""Delaunay tetrahedralization and the tables the traversal walks (DESIGN.md section 3).
+
+``tets[T, 4]`` are positively oriented (det[v1-v0, v2-v0, v3-v0] > 0) and
+``neighbors[T, 4]`` holds the tet across the face opposite vertex k, -1 on the hull.
+Zero-volume tets that Qhull leaves on the hull (coplanar hull points, e.g. the corners
+of a box face) are dropped, exposing their neighbours' faces as hull faces; interior
+zero-volume tets are kept, since the walk only ever crosses them as zero-length
+segments and never inverts their matrices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import Delaunay, QhullError
+
+# Outward faces of a positively oriented tet, face k opposite vertex k; kernels use the
+# same table (FACE_VERTS in cl/tet_trace.cl).
+FACE_VERTS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int32)
+
+# |det| below this fraction of (longest edge)^3 counts as zero volume.
+FLAT_TOLERANCE = 1e-9
+
+
+@dataclass
+class TetMesh:
+    tets: np.ndarray  # [T, 4] int32, positively oriented (flat interior tets excepted)
+    neighbors: np.ndarray  # [T, 4] int32, -1 on the hull
+    hull_faces: np.ndarray  # [H, 4] int32: outward-ordered vertex ids, tet*4 + face
+    delaunay: Delaunay  # for point location on the host
+    scipy_to_tet: np.ndarray  # [S] int32, scipy simplex -> tet index, -1 if dropped
+
+    @property
+    def n_tets(self) -> int:
+        return len(self.tets)
+
+    def locate(self, positions: np.ndarray) -> np.ndarray:
+        """Index of the tet containing each position, -1 outside the mesh."""
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        if len(positions) == 0:
+            return np.zeros(0, dtype=np.int32)
+        unique, inverse = np.unique(positions, axis=0, return_inverse=True)
+        simplex = self.delaunay.find_simplex(unique)
+        found = np.where(simplex >= 0, self.scipy_to_tet[np.maximum(simplex, 0)], -1)
+        return found[inverse.reshape(-1)].astype(np.int32)
+
+
+def validate_points(points: np.ndarray) -> np.ndarray:
+    """Check points are usable for a Delaunay mesh; ValueError naming the problem."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if len(points) < 4:
+        raise ValueError(f"need at least 4 points for a tetrahedral mesh, got {len(points)}")
+    points = points.astype(np.float64)
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{int(bad.sum())} point(s) have non-finite coordinates (NaN or inf)")
+    n_unique = len(np.unique(points, axis=0))
+    if n_unique < len(points):
+        raise ValueError(
+            f"{len(points) - n_unique} duplicate point(s): every point must be distinct"
+        )
+    centred = points - points.mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    if singular[0] == 0 or singular[2] <= 1e-12 * singular[0]:
+        raise ValueError("all points are coplanar (or collinear): the mesh would have no volume")
+    return points
+
+
+def _signed_volumes(points: np.ndarray, simplices: np.ndarray) -> np.ndarray:
+    v = points[simplices]
+    return np.linalg.det(v[:, 1:] - v[:, :1])
+
+
+def _flat_mask(points: np.ndarray, simplices: np.ndarray, volumes: np.ndarray) -> np.ndarray:
+    v = points[simplices]
+    edges = v[:, [1, 2, 3, 2, 3, 3]] - v[:, [0, 0, 0, 1, 1, 2]]
+    longest = np.sqrt((edges**2).sum(axis=2).max(axis=1))
+    return np.abs(volumes) <= FLAT_TOLERANCE * longest**3
+
+
+def build_mesh(points: np.ndarray) -> TetMesh:
+    points = validate_points(points)
+    try:
+        delaunay = Delaunay(points)
+    except QhullError as exc:
+        raise ValueError(f"Delaunay tetrahedralization failed: {str(exc).splitlines()[0]}") from exc
+    simplices = delaunay.simplices.astype(np.int64).copy()
+    neighbors = delaunay.neighbors.astype(np.int64).copy()
+
+    volumes = _signed_volumes(points, simplices)
+    negative = volumes < 0
+    simplices[negative, 0], simplices[negative, 1] = (
+        simplices[negative, 1].copy(), simplices[negative, 0].copy())
+    neighbors[negative, 0], neighbors[negative, 1] = (
+        neighbors[negative, 1].copy(), neighbors[negative, 0].copy())
+
+    keep = _drop_flat_hull_tets(neighbors, _flat_mask(points, simplices, volumes))
+    scipy_to_tet = np.full(len(simplices), -1, dtype=np.int64)
+    scipy_to_tet[keep] = np.arange(int(keep.sum()))
+    tets = simplices[keep]
+    nb = neighbors[keep]
+    nb = np.where(nb >= 0, scipy_to_tet[np.maximum(nb, 0)], -1)
+
+    hull_tet, hull_face = np.nonzero(nb < 0)
+    hull_verts = np.take_along_axis(tets[hull_tet], FACE_VERTS[hull_face], axis=1)
+    hull_faces = np.column_stack([hull_verts, hull_tet * 4 + hull_face]).astype(np.int32)
+    return TetMesh(
+        tets=np.ascontiguousarray(tets, dtype=np.int32),
+        neighbors=np.ascontiguousarray(nb, dtype=np.int32),
+        hull_faces=np.ascontiguousarray(hull_faces),
+        delaunay=delaunay,
+        scipy_to_tet=scipy_to_tet.astype(np.int32),
+    )
+
+
+def _drop_flat_hull_tets(neighbors: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Keep-mask after repeatedly removing flat tets that touch the hull."""
+    keep = np.ones(len(neighbors), dtype=bool)
+    while True:
+        on_hull = (neighbors < 0) | ~keep[np.maximum(neighbors, 0)]
+        drop = keep & flat & on_hull.any(axis=1)
+        if not drop.any():
+            return keep
+        keep &= ~drop

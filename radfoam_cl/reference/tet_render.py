@@ -1,0 +1,178 @@
+"""Float64 reference renderer of the tet field, for tests only.
+
+Deliberately shares nothing with the kernel's traversal: each ray is clipped against
+every tet's four face planes in 3D, the interval end points are merged into one
+sorted list of break points, the field on each piece comes from any tet covering it,
+and each piece is integrated by adaptive quadrature of the emission integral
+(sigma T c and t sigma T, not the closed form the kernel uses).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import quad, quad_vec
+
+SH_C0 = 0.28209479
+SH_C1 = 0.48860251
+SH_C2 = (1.09254843, -1.09254843, 0.31539157, -1.09254843, 0.54627422)
+SH_C3 = (-0.59004359, 2.89061144, -0.45704580, 0.37317633, -0.45704580, 1.44530572,
+         -0.59004359)
+
+
+def softplus(x):
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x > 20.0, x, np.log1p(np.exp(np.minimum(x, 20.0))))
+
+
+def sh_basis(direction: np.ndarray, degree: int) -> np.ndarray:
+    """Real SH basis (3DGS convention) at a unit direction, (K,)."""
+    x, y, z = direction
+    basis = [SH_C0]
+    if degree >= 1:
+        basis += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        basis += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
+                  SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
+    if degree >= 3:
+        basis += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
+                  SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+                  SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
+                  SH_C3[6] * x * (xx - 3 * yy)]
+    return np.array(basis)
+
+
+def vertex_colours(sh: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Clamped colour of every vertex seen along ``direction``, (N, 3)."""
+    degree = int(round(np.sqrt(sh.shape[1]))) - 1
+    basis = sh_basis(direction, degree)
+    return np.maximum(0.0, 0.5 + np.einsum("k,nkc->nc", basis, sh))
+
+
+def segment_psi(a: float, b: float) -> tuple[float, float, float]:
+    """(psi, 1 - psi, zeta) of T(x) = exp(-(a x + (b - a) x^2 / 2)) by adaptive quadrature."""
+    delta = b - a
+
+    def exponent(x):
+        return a * x + 0.5 * delta * x * x
+
+    psi = quad(lambda x: np.exp(-exponent(x)), 0.0, 1.0, epsabs=1e-13, epsrel=1e-12,
+               limit=200)[0]
+    one_minus = quad(lambda x: -np.expm1(-exponent(x)), 0.0, 1.0, epsabs=1e-13,
+                     epsrel=1e-12, limit=200)[0]
+    return psi, one_minus, float(np.exp(-0.5 * (a + b)))
+
+
+def ray_tet_intervals(points: np.ndarray, tets: np.ndarray, origin: np.ndarray,
+                      direction: np.ndarray):
+    """Parameter interval [t_min, t_max] (t >= 0) of the ray inside each tet, by clipping
+    against the four face planes; empty intervals have t_min > t_max."""
+    v = points[tets]  # (T, 4, 3)
+    t_min = np.zeros(len(tets))
+    t_max = np.full(len(tets), np.inf)
+    for k in range(4):
+        others = [j for j in range(4) if j != k]
+        a, b, c = v[:, others[0]], v[:, others[1]], v[:, others[2]]
+        normal = np.cross(b - a, c - a)
+        # Orient each face normal toward the opposite vertex (inside).
+        side = np.einsum("ij,ij->i", normal, v[:, k] - a)
+        normal *= np.where(side < 0, -1.0, 1.0)[:, None]
+        distance = np.einsum("ij,ij->i", normal, origin - a)  # >= 0 inside
+        rate = normal @ direction
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_cross = -distance / rate
+        entering = rate > 0
+        leaving = rate < 0
+        parallel_out = (rate == 0) & (distance < 0)
+        t_min = np.where(entering, np.maximum(t_min, t_cross), t_min)
+        t_max = np.where(leaving, np.minimum(t_max, t_cross), t_max)
+        t_max = np.where(parallel_out, -np.inf, t_max)
+    return t_min, t_max
+
+
+def barycentric(tet_vertices: np.ndarray, x: np.ndarray) -> np.ndarray:
+    matrix = (tet_vertices[1:] - tet_vertices[0]).T
+    rest = np.linalg.solve(matrix, x - tet_vertices[0])
+    return np.concatenate([[1.0 - rest.sum()], rest])
+
+
+@dataclass
+class ReferenceSegment:
+    t_in: float
+    t_out: float
+    tet: int
+
+
+def ray_segments(points, tets, origin, direction, tolerance=1e-9) -> list[ReferenceSegment]:
+    """Pieces of the ray inside the mesh, in order, each with a tet that covers it."""
+    v = points[tets]
+    volume = np.abs(np.linalg.det(v[:, 1:] - v[:, :1]))
+    usable = volume > 1e-12 * volume.max()
+    t_min, t_max = ray_tet_intervals(points, tets, origin, direction)
+    hit = usable & (t_max >= t_min - tolerance) & np.isfinite(t_max)
+    if not hit.any():
+        return []
+    breaks = np.unique(np.concatenate([t_min[hit], t_max[hit]]))
+    segments = []
+    hit_index = np.nonzero(hit)[0]
+    for t0, t1 in zip(breaks[:-1], breaks[1:]):
+        if t1 - t0 <= tolerance:
+            continue
+        mid = 0.5 * (t0 + t1)
+        margin = np.minimum(mid - t_min[hit_index], t_max[hit_index] - mid)
+        best = int(np.argmax(margin))
+        if margin[best] < 0.5 * (t1 - t0) - tolerance:
+            continue  # a gap between tets (only outside a non-convex mesh)
+        segments.append(ReferenceSegment(float(t0), float(t1), int(hit_index[best])))
+    return segments
+
+
+def render_ray(points, density_raw, sh, tets, origin, direction, background=(0, 0, 0),
+               transmittance_threshold=1e-4):
+    """(rgb (3,), alpha, depth) of one ray; float64 throughout."""
+    points = np.asarray(points, np.float64)
+    origin = np.asarray(origin, np.float64)
+    direction = np.asarray(direction, np.float64)
+    direction = direction / np.linalg.norm(direction)
+    sigma = softplus(density_raw)
+    colours = vertex_colours(np.asarray(sh, np.float64), direction)
+    transmittance = 1.0
+    rgb = np.zeros(3)
+    depth = 0.0
+    for seg in ray_segments(points, tets, origin, direction):
+        if transmittance < transmittance_threshold:
+            break
+        ids = tets[seg.tet]
+        lam_in = barycentric(points[ids], origin + seg.t_in * direction)
+        lam_out = barycentric(points[ids], origin + seg.t_out * direction)
+        sigma0, sigma1 = lam_in @ sigma[ids], lam_out @ sigma[ids]
+        colour0, colour1 = lam_in @ colours[ids], lam_out @ colours[ids]
+        length = seg.t_out - seg.t_in
+        a, b = sigma0 * length, sigma1 * length
+
+        def emission(x, a=a, b=b, c0=colour0, c1=colour1, t_in=seg.t_in, length=length):
+            density = a + (b - a) * x  # sigma(x) * length
+            transmit = np.exp(-(a * x + 0.5 * (b - a) * x * x))
+            weight = density * transmit
+            colour = c0 + (c1 - c0) * x
+            return np.concatenate([weight * colour, [weight * (t_in + length * x)]])
+
+        integral = quad_vec(emission, 0.0, 1.0, epsabs=1e-12, epsrel=1e-10, limit=400)[0]
+        rgb += transmittance * integral[:3]
+        depth += transmittance * integral[3]
+        transmittance *= np.exp(-0.5 * (a + b))
+    rgb = rgb + transmittance * np.asarray(background, np.float64)
+    return rgb, 1.0 - transmittance, depth
+
+
+def render_rays(points, density_raw, sh, tets, origins, directions, background=(0, 0, 0),
+                transmittance_threshold=1e-4):
+    """Reference for ``radfoam_cl.render_rays``: (rgb (R, 3), alpha (R,), depth (R,))."""
+    results = [render_ray(points, density_raw, sh, tets, o, d, background,
+                          transmittance_threshold) for o, d in zip(origins, directions)]
+    rgb = np.array([r[0] for r in results]).reshape(-1, 3)
+    alpha = np.array([r[1] for r in results])
+    depth = np.array([r[2] for r in results])
+    return rgb, alpha, depth
