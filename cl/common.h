@@ -29,10 +29,32 @@ inline float clamp0(float a) { return a > 0.0f ? a : 0.0f; }
 /* 2D cross product: signed doubled area of the triangle (origin, a, b). */
 inline float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
 
+/* Value of a zero cross product after the tie-break below: tiny, so it weighs nothing
+ * as a barycentric coordinate, but normal (not flushed to zero). */
+#define TIE_VALUE 1e-30f
+
 /* The same, with the operands in a fixed order (lower vertex id first), so the edge
- * (u, v) gets exactly the same value, up to sign, in every tet that tests it. */
+ * (u, v) gets exactly the same value, up to sign, in every tet that tests it.
+ *
+ * An exact zero (the ray passes through the projected edge, e.g. through a vertex
+ * that projects to (0, 0)) is broken by simulation of simplicity: the ray is moved by
+ * (eps, eps^2) in the projection plane, so the zero takes the sign of the first
+ * non-vanishing term, eps (u.y - v.y) + eps^2 (v.x - u.x).  Unlike "zero counts as
+ * positive", this is a real perturbation of the ray, so the signs of all edges stay
+ * mutually consistent and the walk cannot cycle around a vertex.  Both terms vanish
+ * only when the edge projects to a point (the ray runs along it); that case falls
+ * back to a fixed sign and relies on the step cap. */
 inline float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
-    return ida < idb ? cross2(qa, qb) : -cross2(qb, qa);
+    bool flip = ida > idb;
+    vec2 u = flip ? qb : qa;
+    vec2 v = flip ? qa : qb;
+    float c = cross2(u, v);
+    if (c == 0.0f) {
+        float first = u.y - v.y, second = v.x - u.x;
+        float tie = first != 0.0f ? first : (second != 0.0f ? second : 1.0f);
+        c = tie > 0.0f ? TIE_VALUE : -TIE_VALUE;
+    }
+    return flip ? -c : c;
 }
 
 /* Orthonormal basis (e1, e2) with e1 x e2 = d for a unit d, without branches on the

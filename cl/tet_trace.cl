@@ -78,8 +78,18 @@ typedef struct {
     float depth;
 } Pixel;
 
+/* Integrate one segment into the pixel.  Parts behind the ray origin (t < 0, walked
+ * only by rays whose start had to be found from the hull, see hull_entry) are cut off;
+ * sigma and colour are linear in t along a segment, so the cut is exact. */
 inline void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in,
                               float sigma_out, float4 colour_in, float4 colour_out) {
+    if (t_out <= 0.0f) return;
+    if (t_in < 0.0f) {
+        float f = -t_in / (t_out - t_in);
+        sigma_in += (sigma_out - sigma_in) * f;
+        colour_in += (colour_out - colour_in) * f;
+        t_in = 0.0f;
+    }
     float length = clamp0(t_out - t_in);
     SegmentIntegral s = segment_integral(sigma_in * length, sigma_out * length);
     float weight_in = s.one_minus_psi;
@@ -191,7 +201,9 @@ inline int start_inside(WalkState *st, Pixel *px, const Ray *ray, int tet,
     st->face[0] = *a;
     st->face[1] = *b;
     st->face[2] = *c;
-    st->t_in = exit.t > 0.0f ? exit.t : 0.0f;
+    /* Not clamped: with the origin on the tet's boundary the exit can lie (a rounding
+     * error) behind it, and the walk must then go on from there. */
+    st->t_in = exit.t;
     st->sigma_in = exit.sigma;
     st->colour_in = exit.colour;
     int4 nb = neighbors[tet];
@@ -212,7 +224,7 @@ inline void start_outside(WalkState *st, const Ray *ray, int tet, int face,
     st->face[0] = a;
     st->face[1] = b;
     st->face[2] = c;
-    st->t_in = entry.t > 0.0f ? entry.t : 0.0f;
+    st->t_in = entry.t; /* negative only for a start found from the hull */
     st->sigma_in = entry.sigma;
     st->colour_in = entry.colour;
     st->tet = tet;
@@ -259,10 +271,38 @@ inline int walk_step(WalkState *st, Pixel *px, const Ray *ray,
     return tet_vertex(nb, slot_of(tv, id_drop));
 }
 
-/* For every ray from outside the hull: the hull face it enters through, or a miss.
+/* Does the ray leave `tet` through a face whose edge crosses are all positive?  False
+ * only when the origin sits on the tet's boundary in a way the tie-break resolves
+ * into a neighbouring tet (an origin on an edge, moving along it). */
+inline bool has_exit_face(int tet, float4 o, float4 e1, float4 e2,
+                          __global const float4 *points, __global const int4 *tets) {
+    int4 tv = tets[tet];
+    vec2 q[4];
+    int id[4];
+    for (int k = 0; k < 4; ++k) {
+        id[k] = tet_vertex(tv, k);
+        float4 p = points[id[k]] - o;
+        q[k].x = e1.x * p.x + e1.y * p.y + e1.z * p.z;
+        q[k].y = e2.x * p.x + e2.y * p.y + e2.z * p.z;
+    }
+    for (int f = 0; f < 4; ++f) {
+        int a = FACE_VERTS[f][0], b = FACE_VERTS[f][1], c = FACE_VERTS[f][2];
+        if (edge_cross(q[a], id[a], q[b], id[b]) >= 0.0f &&
+            edge_cross(q[b], id[b], q[c], id[c]) >= 0.0f &&
+            edge_cross(q[c], id[c], q[a], id[a]) >= 0.0f)
+            return true;
+    }
+    return false;
+}
+
+/* Where each ray starts walking.  A ray whose origin lies in a tet starts there.  A ray
+ * from outside enters through the nearest hull face in front of it, or misses.  A
+ * located ray whose tet has no exit face (degenerate start) walks the whole line from
+ * its hull entry instead, and integrates only from t = 0 on.
  * Brute force over hull faces; a camera outside the hull sees few of them. */
 __kernel void hull_entry(const int n_rays, const int n_hull_faces,
                          __global const float4 *points,       // [N]
+                         __global const int4 *tets,           // [T]
                          __global const int4 *hull_faces,     // [H] (v0, v1, v2, tet*4+face), outward
                          __global const float4 *ray_origins,  // [R]
                          __global const float4 *ray_dirs,     // [R]
@@ -271,18 +311,19 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
                          __global int *start_face) {          // [R] out: entry face, -1 = inside
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
-    int located = inside_tet[gid];
-    if (located >= 0) {
-        start_tet[gid] = located;
-        start_face[gid] = -1;
-        return;
-    }
     float4 o = ray_origins[gid];
     float4 d = ray_dirs[gid];
     o.w = 0.0f;
     d.w = 0.0f;
     float4 e1, e2;
     ray_basis(d, &e1, &e2);
+    int located = inside_tet[gid];
+    if (located >= 0 && has_exit_face(located, o, e1, e2, points, tets)) {
+        start_tet[gid] = located;
+        start_face[gid] = -1;
+        return;
+    }
+    bool whole_line = located >= 0;
     float best_t = INFINITY;
     int best = -1;
     for (int h = 0; h < n_hull_faces; ++h) {
@@ -297,12 +338,11 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
         float w_c = edge_cross(qb, f.y, qa, f.x);
         if (w_a < 0.0f || w_b < 0.0f || w_c < 0.0f) continue;
         float sum = w_a + w_b + w_c;
-        if (!(sum > 0.0f)) continue;
         float za = d.x * pa.x + d.y * pa.y + d.z * pa.z;
         float zb = d.x * pb.x + d.y * pb.y + d.z * pb.z;
         float zc = d.x * pc.x + d.y * pc.y + d.z * pc.z;
         float t = (w_a * za + w_b * zb + w_c * zc) / sum;
-        if (t >= 0.0f && t < best_t) {
+        if ((whole_line || t >= 0.0f) && t < best_t) {
             best_t = t;
             best = h;
         }
@@ -366,4 +406,15 @@ __kernel void tet_trace_forward(const int n_rays,
     out_rgba[gid] = rgba;
     out_depth[gid] = px.depth;
     out_steps[gid] = steps;
+}
+
+/* Segment integral alone, for tests against quadrature. */
+__kernel void eval_segment_integral(const int n,
+                                    __global const float *thickness_in,   // [n] a
+                                    __global const float *thickness_out,  // [n] b
+                                    __global float4 *out) {  // [n] psi, 1-psi, zeta, psi-zeta
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    SegmentIntegral s = segment_integral(thickness_in[gid], thickness_out[gid]);
+    out[gid] = (float4)(s.psi, s.one_minus_psi, s.zeta, s.psi_minus_zeta);
 }

@@ -73,7 +73,8 @@ def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.nda
     defines = {"SH_DEGREE": foam.sh_degree}
     n_hull = len(foam.mesh.hull_faces)
     ev = device.launch(device.kernel("tet_trace", "hull_entry", **defines), n_rays, np.int32(n_rays), np.int32(n_hull),
-                       buffers["points"], buffers["hull_faces"], origins_buf, dirs_buf,
+                       buffers["points"], buffers["tets"], buffers["hull_faces"], origins_buf,
+                       dirs_buf,
                        inside_buf, start_tet, start_face)
     timings["hull_entry"] = _event_seconds(ev)
 
@@ -170,3 +171,26 @@ def render(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
     out.kernel_seconds["rays"] = ray_seconds
     out.total_seconds = time.perf_counter() - start
     return out.reshape(camera.height, camera.width)
+
+
+def segment_integral(thickness_in, thickness_out, device: Device | None = None) -> np.ndarray:
+    """The kernel's closed-form segment integral for arrays of (a, b): (n, 4) columns
+    psi, 1 - psi, zeta, psi - zeta (DESIGN.md section 4.2). For tests and diagnostics."""
+    import pyopencl as cl
+
+    device = device or get_device()
+    a = np.ascontiguousarray(thickness_in, dtype=np.float32).reshape(-1)
+    b = np.ascontiguousarray(thickness_out, dtype=np.float32).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError("thickness_in and thickness_out must have the same shape")
+    out = np.empty((len(a), 4), dtype=np.float32)
+    if len(a) == 0:
+        return out
+    mf = cl.mem_flags
+    a_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
+    b_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=b)
+    out_buf = cl.Buffer(device.context, mf.WRITE_ONLY, size=out.nbytes)
+    device.launch(device.kernel("tet_trace", "eval_segment_integral", SH_DEGREE=0), len(a),
+                  np.int32(len(a)), a_buf, b_buf, out_buf)
+    cl.enqueue_copy(device.queue, out, out_buf)
+    return out

@@ -65,6 +65,9 @@ def segment_psi(a: float, b: float) -> tuple[float, float, float]:
     return psi, one_minus, float(np.exp(-0.5 * (a + b)))
 
 
+PARALLEL_TOLERANCE = 1e-10
+
+
 def ray_tet_intervals(points: np.ndarray, tets: np.ndarray, origin: np.ndarray,
                       direction: np.ndarray):
     """Parameter interval [t_min, t_max] (t >= 0) of the ray inside each tet, by clipping
@@ -76,16 +79,20 @@ def ray_tet_intervals(points: np.ndarray, tets: np.ndarray, origin: np.ndarray,
         others = [j for j in range(4) if j != k]
         a, b, c = v[:, others[0]], v[:, others[1]], v[:, others[2]]
         normal = np.cross(b - a, c - a)
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
         # Orient each face normal toward the opposite vertex (inside).
         side = np.einsum("ij,ij->i", normal, v[:, k] - a)
         normal *= np.where(side < 0, -1.0, 1.0)[:, None]
         distance = np.einsum("ij,ij->i", normal, origin - a)  # >= 0 inside
         rate = normal @ direction
+        # A ray (nearly) in the face's plane, e.g. along an edge: decide by the side it
+        # is on, never by dividing two rounding errors.
+        parallel = np.abs(rate) < PARALLEL_TOLERANCE
         with np.errstate(divide="ignore", invalid="ignore"):
             t_cross = -distance / rate
-        entering = rate > 0
-        leaving = rate < 0
-        parallel_out = (rate == 0) & (distance < 0)
+        entering = ~parallel & (rate > 0)
+        leaving = ~parallel & (rate < 0)
+        parallel_out = parallel & (distance < -PARALLEL_TOLERANCE)
         t_min = np.where(entering, np.maximum(t_min, t_cross), t_min)
         t_max = np.where(leaving, np.minimum(t_max, t_cross), t_max)
         t_max = np.where(parallel_out, -np.inf, t_max)

@@ -1,0 +1,46 @@
+"""Tests run on an explicitly chosen OpenCL device: PoCL on the CPU unless
+RADFOAM_TEST_DEVICE names another (same syntax as RADFOAM_CL_DEVICE)."""
+
+import os
+
+import numpy as np
+import pytest
+
+import radfoam_cl as rf
+
+TEST_DEVICE = os.environ.get("RADFOAM_TEST_DEVICE", "pocl")
+
+
+@pytest.fixture(scope="session")
+def device():
+    return rf.get_device(TEST_DEVICE)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20261213)
+
+
+def random_foam(rng, n_points=200, sh_degree=1, density_mean=0.0, density_std=1.5,
+                sh_std=0.3):
+    points = rng.uniform(-1.0, 1.0, (n_points, 3))
+    density_raw = rng.normal(density_mean, density_std, n_points)
+    sh = rng.normal(0.0, sh_std, (n_points, (sh_degree + 1) ** 2, 3))
+    return rf.Foam(points, density_raw, sh)
+
+
+def inside_rays(rng, n, extent=0.7):
+    return rng.uniform(-extent, extent, (n, 3)), rng.normal(size=(n, 3))
+
+
+def outside_rays(rng, n, distance=3.0):
+    """Rays from a sphere of radius ``distance`` aimed at points near the centre."""
+    origins = rng.normal(size=(n, 3))
+    origins *= distance / np.linalg.norm(origins, axis=1, keepdims=True)
+    targets = rng.uniform(-0.6, 0.6, (n, 3))
+    return origins, targets - origins
+
+
+def assert_finite(*arrays):
+    for array in arrays:
+        assert np.isfinite(array).all(), "non-finite values in a kernel output"

@@ -1,0 +1,140 @@
+"""Kernel forward render vs the float64 brute-force reference (DESIGN.md 4.1, 4.2)."""
+
+import numpy as np
+import pytest
+from conftest import assert_finite, inside_rays, outside_rays, random_foam
+
+import radfoam_cl as rf
+from radfoam_cl.reference import tet_render as ref
+
+ATOL, RTOL = 1e-4, 1e-3
+BACKGROUND = (0.2, 0.3, 0.4)
+
+
+def compare(foam, origins, directions, device, threshold=0.0):
+    out = rf.render_rays(foam, origins, directions, background=BACKGROUND,
+                         transmittance_threshold=threshold, device=device)
+    assert_finite(out.rgb, out.alpha, out.depth)
+    rgb, alpha, depth = ref.render_rays(foam.mesh.delaunay.points, foam.density_raw, foam.sh,
+                                        foam.mesh.tets, origins, directions, BACKGROUND,
+                                        transmittance_threshold=threshold)
+    np.testing.assert_allclose(out.rgb, rgb, atol=ATOL, rtol=RTOL)
+    np.testing.assert_allclose(out.alpha, alpha, atol=ATOL, rtol=RTOL)
+    np.testing.assert_allclose(out.depth, depth, atol=ATOL, rtol=RTOL)
+    return out
+
+
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("density_mean", [-6.0, 0.0, 3.0, 8.0],
+                         ids=["transparent", "medium", "dense", "opaque"])
+def test_random_foam_matches_reference(device, rng, sh_degree, density_mean):
+    foam = random_foam(rng, n_points=250, sh_degree=sh_degree, density_mean=density_mean)
+    o_in, d_in = inside_rays(rng, 12)
+    o_out, d_out = outside_rays(rng, 12)
+    out = compare(foam, np.concatenate([o_in, o_out]), np.concatenate([d_in, d_out]), device)
+    assert (out.steps > 0).all()
+    assert ((out.alpha >= 0) & (out.alpha <= 1)).all()
+
+
+def test_default_threshold_stops_early_and_stays_close(device, rng):
+    foam = random_foam(rng, n_points=250, density_mean=6.0)
+    origins, directions = inside_rays(rng, 32)
+    full = rf.render_rays(foam, origins, directions, transmittance_threshold=0.0, device=device)
+    early = rf.render_rays(foam, origins, directions, device=device)
+    assert early.steps.sum() < full.steps.sum()
+    np.testing.assert_allclose(early.rgb, full.rgb, atol=2e-4)
+    np.testing.assert_allclose(early.alpha, full.alpha, atol=2e-4)
+
+
+def test_missing_rays_return_background(device, rng):
+    foam = random_foam(rng, n_points=100)
+    origins = np.array([[0.0, 0.0, 5.0], [5.0, 5.0, 5.0], [0.0, 0.0, -5.0]])
+    directions = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    out = rf.render_rays(foam, origins, directions, background=BACKGROUND, device=device)
+    np.testing.assert_array_equal(out.steps, 0)
+    np.testing.assert_array_equal(out.alpha, 0.0)
+    np.testing.assert_array_equal(out.depth, 0.0)
+    np.testing.assert_allclose(out.rgb, np.tile(BACKGROUND, (3, 1)), rtol=1e-6)
+
+
+def test_directions_need_not_be_unit(device, rng):
+    foam = random_foam(rng, n_points=150)
+    origins, directions = inside_rays(rng, 16)
+    unit = rf.render_rays(foam, origins, directions / np.linalg.norm(directions, axis=1)[:, None],
+                          device=device)
+    scaled = rf.render_rays(foam, origins, directions * rng.uniform(0.1, 10.0, (16, 1)),
+                            device=device)
+    np.testing.assert_allclose(scaled.rgb, unit.rgb, atol=1e-6)
+    np.testing.assert_allclose(scaled.depth, unit.depth, atol=1e-6)
+
+
+def test_rays_through_vertices_and_edges(device, rng):
+    """Constructed hits on vertices, on edge points, and rays lying along edges.
+
+    Along-edge rays use interior edges only: a ray along a hull edge grazes the
+    boundary of the domain, where "miss" and "inside" are both valid limits."""
+    foam = random_foam(rng, n_points=200, sh_degree=2, density_mean=1.0)
+    points = foam.mesh.delaunay.points
+    tets = foam.mesh.tets
+    interior = np.nonzero(np.abs(points).max(axis=1) < 0.6)[0]
+    on_hull = np.zeros(len(points), dtype=bool)
+    on_hull[foam.mesh.hull_faces[:, :3].ravel()] = True
+    origins, directions = [], []
+    for vertex in interior[:8]:  # from inside and outside, exactly through a vertex
+        for origin in (rng.uniform(-0.7, 0.7, 3), np.array([0.3, -0.2, 3.0])):
+            origins.append(origin)
+            directions.append(points[vertex] - origin)
+    for tet in rng.choice(len(tets), 8, replace=False):  # through edge points
+        a, b = points[tets[tet, 0]], points[tets[tet, 1]]
+        target = a + rng.uniform(0.2, 0.8) * (b - a)
+        origin = np.array([-3.0, 0.1, 0.2])
+        origins.append(origin)
+        directions.append(target - origin)
+    interior_edges = [(u, v) for u, v in tets[:, 2:] if not (on_hull[u] or on_hull[v])]
+    for k in rng.choice(len(interior_edges), 6, replace=False):  # along an edge
+        a, b = points[interior_edges[k][0]], points[interior_edges[k][1]]
+        origins.append(a - 4.0 * (b - a))  # from outside, through both end points
+        directions.append(b - a)
+        origins.append(a + 0.25 * (a - b))  # from inside, on the edge's line
+        directions.append(b - a)
+        origins.append(0.5 * (a + b))  # from the middle of the edge, along it
+        directions.append(a - b)
+    out = compare(foam, np.array(origins), np.array(directions), device)
+    assert (out.steps < 10_000).all()
+
+
+def test_axis_aligned_rays_through_a_regular_grid(device):
+    """A cubic lattice: cospherical points and flat tets, rays exactly along lattice
+    edges (through every vertex on the line) and generic axis-aligned rays.
+
+    No ray lies inside a lattice plane: a lattice's Delaunay mesh is not unique, and
+    the two sides of a square face may split it by different diagonals, so the field
+    is genuinely two-valued there."""
+    axis = np.linspace(-1.0, 1.0, 5)
+    points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    rng = np.random.default_rng(3)
+    foam = rf.Foam(points, rng.normal(0.5, 1.0, len(points)),
+                   rng.normal(0, 0.3, (len(points), 4, 3)))
+    lattice = [(-0.5, -0.5), (0.0, 0.0), (0.5, 0.0), (0.0, -0.5)]
+    generic = [(0.25, 0.3), (-0.3, 0.1), (0.6, -0.7)]
+    origins, directions = [], []
+    for x, y in lattice + generic:
+        origins += [[x, y, -3.0], [-3.0, x, y], [x, 0.7, y]]
+        directions += [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+    out = compare(foam, np.array(origins, float), np.array(directions, float), device)
+    assert (out.steps > 0).all()
+
+
+def test_render_camera_matches_render_rays(device, rng):
+    foam = random_foam(rng, n_points=300, sh_degree=3)
+    for eye in ([0.1, -0.2, 0.05], [0.0, -3.0, 0.5]):  # inside, then outside the hull
+        camera = rf.Camera.pinhole(24, 16, 20.0, 20.0, 12.0, 8.0, rf.look_at(eye, [0, 0, 0]))
+        image = rf.render(foam, camera, background=BACKGROUND, device=device)
+        assert image.rgb.shape == (16, 24, 3) and image.alpha.shape == (16, 24)
+        origins, directions = camera.rays()
+        rays = rf.render_rays(foam, origins, directions, background=BACKGROUND, device=device)
+        np.testing.assert_allclose(image.rgb.reshape(-1, 3), rays.rgb, atol=2e-5)
+        np.testing.assert_allclose(image.depth.reshape(-1), rays.depth, atol=2e-5, rtol=1e-5)
+        assert_finite(image.rgb, image.depth)
+        if eye[1] < -1:
+            assert (image.alpha > 0).any() and (image.alpha == 0).any()
