@@ -113,6 +113,33 @@ inline float4 clamp_colour(float4 c) {
     return (float4)(clamp0(c.x), clamp0(c.y), clamp0(c.z), 0.0f);
 }
 
+/* ---- Fast exponentials ----------------------------------------------------------
+ * PoCL's exp/expm1 are SLEEF library calls; the segment integral needs several per
+ * step, which dominated the trace.  These inline versions are accurate to ~2e-7
+ * relative on the range they are used on (x <= 0). */
+
+/* e^x for x <= 0 (clamped below at -87, where e^x ~ 1.6e-38 is treated as zero-ish). */
+inline float exp_neg(float x) {
+    x = x > -87.0f ? x : -87.0f;
+    float t = x * 1.44269504f;
+    int n = (int)(t - 0.5f); /* round to nearest for t <= 0 */
+    float nf = (float)n;
+    /* Cody-Waite reduction: r = x - n ln2, |r| <= ln2 / 2. */
+    float r = (x - nf * 0.693145752f) - nf * 1.42860677e-06f;
+    float p = 1.0f + r * (1.0f + r * (0.5f + r * (0.166666667f + r * (0.0416666667f +
+              r * (0.00833333333f + r * 0.00138888889f)))));
+    return p * as_float((n + 127) << 23);
+}
+
+/* 1 - e^-f for f >= 0, without cancellation for small f. */
+inline float one_minus_exp_neg(float f) {
+    if (f < 0.35f) {
+        return f * (1.0f - f * 0.5f * (1.0f - f * 0.333333333f * (1.0f - f * 0.25f *
+               (1.0f - f * 0.2f * (1.0f - f * 0.166666667f * (1.0f - f * 0.142857143f))))));
+    }
+    return 1.0f - exp_neg(-f);
+}
+
 /* ---- Closed-form segment integral (DESIGN.md section 4.2) ----------------------
  * Along a segment, sigma is linear; a = sigma0*D, b = sigma1*D, delta = b - a and
  * T(x) = exp(-(a x + delta x^2 / 2)) on x in [0, 1].  We need
@@ -121,11 +148,16 @@ inline float4 clamp_colour(float4 c) {
  *   zeta  = T(1)
  * and, for the backward pass, the moments m1 = int x T, m2 = int x^2 T.
  *
- * Optical thickness (a + b)/2 <= 4: 8-node Gauss-Legendre on [0, 1] (error < 1e-8).
- * Thicker: T falls below e^-20 at x_m (root of a x + delta x^2/2 = 20), beyond which
- * it is negligible; 16-node Gauss-Legendre on [0, min(1, x_m)] (error < 1e-12 for
- * the worst case, a pure exponential of 20 e-foldings over the support).
+ * Gauss-Legendre on [0, 1], node count by optical thickness (errors measured against
+ * adaptive quadrature in float64):
+ *   max(a, b) <= 1:        4 nodes  (abs error < 1e-7)   -- the common, thin case
+ *   (a + b) / 2 <= 4:      8 nodes  (< 1e-8)
+ *   thicker: T falls below e^-20 at x_m (root of a x + delta x^2/2 = 20), beyond which
+ *   it is negligible; 16 nodes on [0, min(1, x_m)] (< 1e-12 for the worst case, a
+ *   pure exponential of 20 e-foldings over the support).
  * Nodes and weights are for [0, 1]. */
+__constant float GL4_X[4] = {0.0694318442f, 0.330009478f, 0.669990522f, 0.930568156f};
+__constant float GL4_W[4] = {0.173927423f, 0.326072577f, 0.326072577f, 0.173927423f};
 __constant float GL8_X[8] = {
     0.019855071751231856f, 0.10166676129318664f, 0.2372337950418355f,
     0.4082826787521751f,   0.5917173212478249f,  0.7627662049581645f,
@@ -157,19 +189,27 @@ typedef struct {
     float psi_minus_zeta; /* psi - zeta, from whichever pair does not cancel */
 } SegmentIntegral;
 
+/* sum_i w_i (1 - T(x_i)) over a node table: int_0^1 (1 - T) without cancellation. */
+inline float gauss_one_minus_t(__constant const float *nodes, __constant const float *weights,
+                               int n, float a, float half_delta) {
+    float acc = 0.0f;
+    for (int i = 0; i < n; ++i) {
+        float x = nodes[i];
+        acc += weights[i] * one_minus_exp_neg((a + half_delta * x) * x);
+    }
+    return acc;
+}
+
 inline SegmentIntegral segment_integral(float a, float b) {
     SegmentIntegral s;
     float half_delta = 0.5f * (b - a);
     float thickness = 0.5f * (a + b);
-    s.one_minus_zeta = -expm1(-thickness);
-    s.zeta = exp(-thickness);
+    s.one_minus_zeta = one_minus_exp_neg(thickness);
+    s.zeta = exp_neg(-thickness);
     if (thickness <= 4.0f) {
-        float acc = 0.0f;
-        for (int i = 0; i < 8; ++i) {
-            float x = GL8_X[i];
-            float exponent = (a + half_delta * x) * x;
-            acc += GL8_W[i] * -expm1(-exponent);
-        }
+        float acc = (a <= 1.0f && b <= 1.0f)
+                        ? gauss_one_minus_t(GL4_X, GL4_W, 4, a, half_delta)
+                        : gauss_one_minus_t(GL8_X, GL8_W, 8, a, half_delta);
         s.one_minus_psi = acc;
         s.psi = 1.0f - acc;
         s.psi_minus_zeta = s.one_minus_zeta - acc;
@@ -183,7 +223,7 @@ inline SegmentIntegral segment_integral(float a, float b) {
         float acc = 0.0f;
         for (int i = 0; i < 16; ++i) {
             float x = GL16_X[i] * x_max;
-            acc += GL16_W[i] * exp(-(a + half_delta * x) * x);
+            acc += GL16_W[i] * exp_neg(-(a + half_delta * x) * x);
         }
         s.psi = acc * x_max;
         s.one_minus_psi = 1.0f - s.psi;

@@ -53,7 +53,9 @@ def _event_seconds(event) -> float:
 
 
 def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.ndarray,
-           config: RenderConfig) -> RenderOutput:
+           config: RenderConfig, hull_faces: np.ndarray | None = None) -> RenderOutput:
+    """Trace prepared rays. ``hull_faces`` restricts the hull-entry search (default: all
+    hull faces, which every ray may need)."""
     import pyopencl as cl
 
     ctx, queue = device.context, device.queue
@@ -71,9 +73,15 @@ def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.nda
     start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     defines = {"SH_DEGREE": foam.sh_degree}
-    n_hull = len(foam.mesh.hull_faces)
+    if hull_faces is None:
+        hull_buf, n_hull = buffers["hull_faces"], len(foam.mesh.hull_faces)
+    else:
+        n_hull = len(hull_faces)
+        hull_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                             hostbuf=np.ascontiguousarray(hull_faces if n_hull else
+                                                          np.zeros((1, 4), np.int32)))
     ev = device.launch(device.kernel("tet_trace", "hull_entry", **defines), n_rays, np.int32(n_rays), np.int32(n_hull),
-                       buffers["points"], buffers["tets"], buffers["hull_faces"], origins_buf,
+                       buffers["points"], buffers["tets"], hull_buf, origins_buf,
                        dirs_buf,
                        inside_buf, start_tet, start_face)
     timings["hull_entry"] = _event_seconds(ev)
@@ -156,6 +164,18 @@ def camera_rays_on_device(camera: Camera, device: Device):
     return origins_buf, dirs_buf, _event_seconds(ev)
 
 
+def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:
+    """Hull faces a ray from ``eye`` (outside the hull) could enter: those whose outer
+    side faces it. A margin keeps faces whose plane passes (nearly) through the eye."""
+    faces = foam.mesh.hull_faces
+    points = foam.mesh.delaunay.points
+    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
+    normal = np.cross(b - a, c - a)  # outward
+    side = np.einsum("ij,ij->i", normal, eye - a)
+    scale = np.linalg.norm(normal, axis=1) * (np.linalg.norm(eye - a, axis=1) + 1.0)
+    return faces[side > -1e-6 * scale]
+
+
 def render(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
            transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
            device: Device | None = None) -> RenderOutput:
@@ -167,7 +187,8 @@ def render(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
     # Every pixel shares the camera centre: one point location for the whole image.
     start_tet = int(foam.mesh.locate(camera.centre[None])[0])
     inside_tet = np.full(camera.n_pixels, start_tet, dtype=np.int32)
-    out = _trace(foam, device, origins_buf, dirs_buf, inside_tet, config)
+    hull_faces = front_facing_hull_faces(foam, camera.centre) if start_tet < 0 else None
+    out = _trace(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
     out.kernel_seconds["rays"] = ray_seconds
     out.total_seconds = time.perf_counter() - start
     return out.reshape(camera.height, camera.width)

@@ -1,0 +1,24 @@
+"""`radfoam`: the command group. Each command lives in its own module."""
+
+from __future__ import annotations
+
+import click
+
+from radfoam_cl import __version__
+
+from .demo import demo
+from .devices import devices
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="radfoam")
+def cli():
+    """radfoam_cl: differentiable volumetric ray tracing of Delaunay foams in OpenCL.
+
+    The OpenCL device is chosen automatically (a GPU if there is one, else the CPU);
+    set RADFOAM_CL_DEVICE to a platform:device index or a name substring (`pocl`,
+    `gpu`, `nvidia` ...) to pick one. `radfoam devices` lists them."""
+
+
+cli.add_command(devices)
+cli.add_command(demo)

@@ -1,0 +1,56 @@
+"""Image files through OpenImageIO; writes are atomic (temporary file, then rename)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def write_image(path, pixels: np.ndarray) -> None:
+    """Write float pixels in [0, 1] (H, W, C) as PNG (8-bit) or EXR (float), atomically."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    pixels = np.ascontiguousarray(pixels, dtype=np.float32)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    height, width, channels = pixels.shape
+    is_exr = path.suffix.lower() == ".exr"
+    fmt = oiio.FLOAT if is_exr else oiio.UINT8
+    data = pixels if is_exr else np.clip(pixels, 0.0, 1.0)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise OSError(f"cannot write {path}: {oiio.geterror()}")
+        spec = oiio.ImageSpec(width, height, channels, fmt)
+        if not out.open(tmp, spec) or not out.write_image(data):
+            message = out.geterror()
+            out.close()
+            raise OSError(f"cannot write {path}: {message}")
+        out.close()
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_image(path) -> np.ndarray:
+    """Float32 pixels (H, W, C) in [0, 1] for integer formats."""
+    import OpenImageIO as oiio
+
+    image = oiio.ImageInput.open(str(path))
+    if image is None:
+        raise OSError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        pixels = image.read_image(oiio.FLOAT)
+    finally:
+        image.close()
+    if pixels is None:
+        raise OSError(f"cannot read {path}: not a readable image")
+    return np.asarray(pixels, dtype=np.float32)

@@ -1,0 +1,71 @@
+"""Device selection is explicit and deterministic; build errors are readable."""
+
+import pytest
+
+import radfoam_cl as rf
+from radfoam_cl import device as device_module
+from radfoam_cl.device import DeviceInfo, KernelBuildError
+
+
+def fake_devices():
+    return [
+        DeviceInfo(0, 0, "Portable Computing Language", "OpenCL 3.0 PoCL 5.0+debian", "cpu-x", "cpu"),
+        DeviceInfo(1, 0, "Portable Computing Language", "OpenCL 3.0 PoCL 3.0-rc2", "cpu-x", "cpu"),
+        DeviceInfo(2, 0, "NVIDIA CUDA", "OpenCL 3.0 CUDA 13.0", "NVIDIA H100", "gpu"),
+    ]
+
+
+def test_gpu_preferred_and_choice_independent_of_platform_order(monkeypatch):
+    monkeypatch.delenv(device_module.ENV_VAR, raising=False)
+    monkeypatch.setattr(device_module, "list_devices", fake_devices)
+    assert rf.choose_device().info.device_type == "gpu"
+    monkeypatch.setattr(device_module, "list_devices", lambda: fake_devices()[::-1])
+    assert rf.choose_device().info.device_name == "NVIDIA H100"
+    cpu_only = [d for d in fake_devices() if d.device_type == "cpu"]
+    monkeypatch.setattr(device_module, "list_devices", lambda: cpu_only)
+    first = rf.choose_device().info
+    monkeypatch.setattr(device_module, "list_devices", lambda: cpu_only[::-1])
+    assert rf.choose_device().info == first
+    assert "no GPU" in rf.choose_device().reason
+
+
+def test_spec_forms(monkeypatch):
+    monkeypatch.setattr(device_module, "list_devices", fake_devices)
+    assert rf.choose_device("1:0").info.platform_version.endswith("3.0-rc2")
+    assert rf.choose_device("nvidia").info.device_type == "gpu"
+    assert rf.choose_device("cpu").info.device_type == "cpu"
+    assert rf.choose_device("3.0-rc2").info.platform_index == 1
+    monkeypatch.setenv(device_module.ENV_VAR, "cuda")
+    choice = rf.choose_device()
+    assert choice.info.device_type == "gpu" and device_module.ENV_VAR in choice.reason
+    for bad in ("7:0", "amd", "9"):
+        with pytest.raises(rf.DeviceError, match="radfoam devices"):
+            rf.choose_device(bad)
+
+
+def test_no_platform_is_one_clear_error(monkeypatch):
+    monkeypatch.setattr(device_module, "list_devices", lambda: [])
+    with pytest.raises(rf.DeviceError, match=r"pip install 'radfoam_cl\[pocl\]'"):
+        rf.choose_device()
+
+
+def test_real_devices_listed_and_pocl_selectable():
+    infos = rf.list_devices()
+    assert infos, "the pocl extra must provide at least one device"
+    choice = rf.choose_device("pocl")
+    assert choice.info in infos
+
+
+def test_build_error_names_the_file_and_shows_the_log(device, monkeypatch):
+    monkeypatch.setattr(device_module, "kernel_source",
+                        lambda stage: '#line 1 "broken.cl"\n__kernel void k() { int x = ; }\n')
+    with pytest.raises(KernelBuildError, match="broken.cl") as info:
+        device.program("broken_stage_for_test")
+    assert "error" in str(info.value).lower()
+
+
+def test_programs_are_memoized_per_context(device):
+    first = device.program("tet_trace", SH_DEGREE=1)
+    assert device.program("tet_trace", SH_DEGREE=1) is first
+    assert device.program("tet_trace", SH_DEGREE=2) is not first
+    assert device.kernel("camera", "pinhole_rays") is device.kernel("camera", "pinhole_rays")

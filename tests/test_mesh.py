@@ -1,0 +1,83 @@
+"""Delaunay tables: orientation, neighbour symmetry, hull faces, and named input errors."""
+
+import numpy as np
+import pytest
+
+from radfoam_cl.mesh import FACE_VERTS, build_mesh
+
+
+def check_tables(points, mesh):
+    tets, nb = mesh.tets, mesh.neighbors
+    v = points[tets]
+    volumes = np.linalg.det(v[:, 1:] - v[:, :1])
+    assert (volumes > 0).all(), "every kept tet must be positively oriented"
+    for t in range(len(tets)):
+        for k in range(4):
+            other = nb[t, k]
+            face = set(tets[t]) - {tets[t, k]}
+            if other < 0:
+                continue
+            assert t in nb[other], "neighbour relation must be symmetric"
+            k_back = list(nb[other]).index(t)
+            assert set(tets[other]) - {tets[other, k_back]} == face, "neighbours share the face"
+    # Hull faces point outward: the tet's fourth vertex lies behind them.
+    for a, b, c, code in mesh.hull_faces:
+        tet, k = divmod(int(code), 4)
+        assert nb[tet, k] == -1
+        assert list(tets[tet, FACE_VERTS[k]]) == [a, b, c]
+        normal = np.cross(points[b] - points[a], points[c] - points[a])
+        assert normal @ (points[tets[tet, k]] - points[a]) < 0
+
+
+def test_random_points_give_valid_tables(rng):
+    points = rng.uniform(-1, 1, (300, 3))
+    mesh = build_mesh(points)
+    check_tables(points, mesh)
+    # Euler: every tet face is shared by two tets or on the hull.
+    assert (4 * mesh.n_tets - len(mesh.hull_faces)) % 2 == 0
+
+
+def test_box_corners_drop_flat_hull_tets():
+    """Corners of a box face are coplanar: Qhull leaves zero-volume tets there."""
+    axis = np.linspace(0.0, 1.0, 4)
+    points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    mesh = build_mesh(points)
+    v = points[mesh.tets]
+    volumes = np.abs(np.linalg.det(v[:, 1:] - v[:, :1]))
+    assert np.isclose(volumes.sum() / 6.0, 1.0), "the tets must tile the unit cube"
+    touches_hull = (mesh.neighbors < 0).any(axis=1)
+    assert (volumes[touches_hull] > 1e-12).all()
+    # Hull faces all lie on the cube's faces.
+    hull_points = points[mesh.hull_faces[:, :3]]
+    on_box = np.isclose(hull_points, 0.0) | np.isclose(hull_points, 1.0)
+    assert on_box.all(axis=1).any(axis=1).all()
+
+
+def test_locate_finds_the_containing_tet(rng):
+    points = rng.uniform(-1, 1, (200, 3))
+    mesh = build_mesh(points)
+    queries = rng.uniform(-0.5, 0.5, (50, 3))
+    located = mesh.locate(queries)
+    assert (located >= 0).all()
+    for q, t in zip(queries, located):
+        v = points[mesh.tets[t]]
+        lam = np.linalg.solve((v[1:] - v[0]).T, q - v[0])
+        assert (lam >= -1e-9).all() and lam.sum() <= 1 + 1e-9
+    assert (mesh.locate(np.array([[5.0, 5.0, 5.0]])) == -1).all()
+
+
+@pytest.mark.parametrize(
+    "points, message",
+    [
+        (np.zeros((3, 3)), "at least 4 points"),
+        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, np.nan]]), "non-finite"),
+        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [2, 3, 0]]), "coplanar"),
+        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 1]]),
+         "2 duplicate point"),
+        (np.zeros((5, 2)), "shape"),
+    ],
+    ids=["too-few", "nan", "coplanar", "duplicates", "bad-shape"],
+)
+def test_bad_points_raise_named_errors(points, message):
+    with pytest.raises(ValueError, match=message):
+        build_mesh(points)
