@@ -19,6 +19,7 @@ install: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check radfoam_cl cli tests benchmarks examples
+	$(BIN)/ruff format --check radfoam_cl cli tests benchmarks examples
 
 test: $(STAMP) lint
 	mkdir -p $(POCL_CACHE_DIR)

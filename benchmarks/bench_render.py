@@ -45,8 +45,9 @@ def main():
         "outside": rf.look_at([0.5, -1.2, 0.7], [0.5, 0.5, 0.5]),
     }
     for name, c2w in cameras.items():
-        camera = rf.Camera.pinhole(args.size, args.size, focal, focal, args.size / 2,
-                                   args.size / 2, c2w)
+        camera = rf.Camera.pinhole(
+            args.size, args.size, focal, focal, args.size / 2, args.size / 2, c2w
+        )
         rf.render(foam, camera, device=device)  # JIT and buffer upload
         best = None
         for _ in range(args.repeats):
@@ -57,13 +58,17 @@ def main():
         kernel = sum(best.kernel_seconds.values())
         trace = best.kernel_seconds["trace"]
         rays = camera.n_pixels
-        print(f"[{name:7s}] {rays / best.total_seconds / 1e6:6.3f} M rays/s  "
-              f"{steps / best.total_seconds / 1e6:6.2f} M tet-steps/s (whole call)  "
-              f"{steps / trace / 1e6:6.2f} M tet-steps/s (trace kernel)  "
-              f"{steps / rays:6.1f} steps/ray  alpha {best.alpha.mean():.3f}")
+        print(
+            f"[{name:7s}] {rays / best.total_seconds / 1e6:6.3f} M rays/s  "
+            f"{steps / best.total_seconds / 1e6:6.2f} M tet-steps/s (whole call)  "
+            f"{steps / trace / 1e6:6.2f} M tet-steps/s (trace kernel)  "
+            f"{steps / rays:6.1f} steps/ray  alpha {best.alpha.mean():.3f}"
+        )
         parts = "  ".join(f"{k} {v * 1e3:.1f}" for k, v in best.kernel_seconds.items())
-        print(f"          whole call {best.total_seconds * 1e3:.1f} ms, kernels "
-              f"{kernel * 1e3:.1f} ms ({parts} ms)")
+        print(
+            f"          whole call {best.total_seconds * 1e3:.1f} ms, kernels "
+            f"{kernel * 1e3:.1f} ms ({parts} ms)"
+        )
 
 
 if __name__ == "__main__":

@@ -11,13 +11,30 @@ from .common import user_errors
 
 
 @click.command()
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              default=Path("demo_out"), show_default=True, help="Folder for the PNG images.")
-@click.option("--points", "n_points", type=click.IntRange(min=100), default=50_000,
-              show_default=True, help="Points in the built-in foam.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("demo_out"),
+    show_default=True,
+    help="Folder for the PNG images.",
+)
+@click.option(
+    "--points",
+    "n_points",
+    type=click.IntRange(min=100),
+    default=50_000,
+    show_default=True,
+    help="Points in the built-in foam.",
+)
 @click.option("--views", type=click.IntRange(min=1), default=6, show_default=True)
-@click.option("--size", type=click.IntRange(min=8), default=256, show_default=True,
-              help="Image width and height in pixels.")
+@click.option(
+    "--size",
+    type=click.IntRange(min=8),
+    default=256,
+    show_default=True,
+    help="Image width and height in pixels.",
+)
 def demo(out_dir: Path, n_points: int, views: int, size: int):
     """Render a built-in procedural foam from an orbit of cameras to PNGs.
 
@@ -47,6 +64,8 @@ def demo(out_dir: Path, n_points: int, views: int, size: int):
                 total_steps += int(image.steps.sum())
                 write_image(out_dir / f"view_{index:03d}.png", image.rgb)
         click.echo(f"{views} images of {size}x{size} in {out_dir}/")
-        click.echo(f"throughput: {total_rays / total_seconds / 1e6:.2f} M rays/s, "
-                   f"{total_steps / total_seconds / 1e6:.1f} M tet-steps/s "
-                   f"({np.mean(total_steps / total_rays):.0f} steps per ray)")
+        click.echo(
+            f"throughput: {total_rays / total_seconds / 1e6:.2f} M rays/s, "
+            f"{total_steps / total_seconds / 1e6:.1f} M tet-steps/s "
+            f"({np.mean(total_steps / total_rays):.0f} steps per ray)"
+        )

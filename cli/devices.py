@@ -17,8 +17,9 @@ def devices():
         choice = choose_device()
     for info in infos:
         mark = "*" if info == choice.info else " "
-        click.echo(f"{mark} {info.label}  {info.device_type:<4} {info.device_name}  "
-                   f"[{info.platform_name}, {info.platform_version}]")
+        click.echo(
+            f"{mark} {info.label}  {info.device_type:<4} {info.device_name}  "
+            f"[{info.platform_name}, {info.platform_version}]"
+        )
     click.echo(f"\n* = chosen: {choice.reason}")
-    click.echo(f"Choose with {ENV_VAR}=P:D (index above) or a name substring, e.g. "
-               f"{ENV_VAR}=pocl")
+    click.echo(f"Choose with {ENV_VAR}=P:D (index above) or a name substring, e.g. {ENV_VAR}=pocl")

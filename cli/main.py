@@ -22,3 +22,7 @@ def cli():
 
 cli.add_command(devices)
 cli.add_command(demo)
+
+
+if __name__ == "__main__":
+    cli()

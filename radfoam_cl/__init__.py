@@ -8,7 +8,17 @@ from .foam import Foam
 from .render import RenderConfig, RenderOutput, render, render_rays
 
 __all__ = [
-    "Camera", "DeviceError", "Foam", "KernelBuildError", "RenderConfig", "RenderOutput",
-    "__version__", "choose_device", "get_device", "list_devices", "look_at", "render",
+    "Camera",
+    "DeviceError",
+    "Foam",
+    "KernelBuildError",
+    "RenderConfig",
+    "RenderOutput",
+    "__version__",
+    "choose_device",
+    "get_device",
+    "list_devices",
+    "look_at",
+    "render",
     "render_rays",
 ]

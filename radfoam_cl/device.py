@@ -47,7 +47,10 @@ class DeviceInfo:
 
     @property
     def description(self) -> str:
-        return f"{self.device_name} [{self.device_type}] on {self.platform_name} ({self.platform_version})"
+        return (
+            f"{self.device_name} [{self.device_type}] on {self.platform_name} "
+            f"({self.platform_version})"
+        )
 
 
 @dataclass(frozen=True)
@@ -109,8 +112,14 @@ _TYPE_RANK = {"gpu": 0, "accelerator": 1, "cpu": 2, "other": 3}
 def _rank(info: DeviceInfo):
     # GPUs first; then a fixed, content-based order so the choice never depends on
     # the ICD loader's platform order.
-    return (_TYPE_RANK[info.device_type], info.platform_name, info.platform_version,
-            info.device_name, info.platform_index, info.device_index)
+    return (
+        _TYPE_RANK[info.device_type],
+        info.platform_name,
+        info.platform_version,
+        info.device_name,
+        info.platform_index,
+        info.device_index,
+    )
 
 
 def choose_device(spec: str | None = None) -> DeviceChoice:
@@ -145,7 +154,9 @@ def choose_device(spec: str | None = None) -> DeviceChoice:
         raise DeviceError(f"{ENV_VAR}={spec}: only {len(ranked)} device(s) (see `radfoam devices`)")
     needle = spec.lower()
     for info in ranked:
-        haystack = f"{info.platform_name} {info.platform_version} {info.device_name} {info.device_type}"
+        haystack = (
+            f"{info.platform_name} {info.platform_version} {info.device_name} {info.device_type}"
+        )
         if needle in haystack.lower():
             return DeviceChoice(info, f"{ENV_VAR}={spec} matches")
     raise DeviceError(f"{ENV_VAR}={spec}: matches no OpenCL device (see `radfoam devices`)")
@@ -217,10 +228,12 @@ def _build(context, stage: str, defines: dict[str, int]):
     try:
         return cl.Program(context, source).build(options=options)
     except cl.RuntimeError as exc:
-        raise KernelBuildError(f"building {stage}.cl with {' '.join(options)} failed:\n{exc}") from exc
+        raise KernelBuildError(
+            f"building {stage}.cl with {' '.join(options)} failed:\n{exc}"
+        ) from exc
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _device_for(spec: str | None) -> Device:
     return Device(choose_device(spec))
 

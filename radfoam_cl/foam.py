@@ -12,7 +12,9 @@ FIELDS = ("tet",)
 def sh_degree_for(n_coeffs: int) -> int:
     degree = {1: 0, 4: 1, 9: 2, 16: 3}.get(n_coeffs)
     if degree is None:
-        raise ValueError(f"sh must have K = (deg+1)^2 in {{1, 4, 9, 16}} coefficients, got {n_coeffs}")
+        raise ValueError(
+            f"sh must have K = (deg+1)^2 in {{1, 4, 9, 16}} coefficients, got {n_coeffs}"
+        )
     return degree
 
 
@@ -50,8 +52,10 @@ class Foam:
         return len(self.points)
 
     def __repr__(self) -> str:
-        return (f"Foam({self.n_points} points, {self.mesh.n_tets} tets, "
-                f"SH degree {self.sh_degree}, field={self.field!r})")
+        return (
+            f"Foam({self.n_points} points, {self.mesh.n_tets} tets, "
+            f"SH degree {self.sh_degree}, field={self.field!r})"
+        )
 
     def device_buffers(self, device) -> dict:
         """Read-only device copies of the foam, uploaded once per context."""
@@ -74,8 +78,11 @@ class Foam:
                 "sh": upload(self.sh.reshape(self.n_points, -1)),
                 "tets": upload(self.mesh.tets),
                 "neighbors": upload(self.mesh.neighbors),
-                "hull_faces": upload(self.mesh.hull_faces if len(self.mesh.hull_faces)
-                                     else np.zeros((1, 4), np.int32)),
+                "hull_faces": upload(
+                    self.mesh.hull_faces
+                    if len(self.mesh.hull_faces)
+                    else np.zeros((1, 4), np.int32)
+                ),
                 "sigma": cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * self.n_points),
             }
             self._device_state[key] = state

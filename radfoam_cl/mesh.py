@@ -93,9 +93,13 @@ def build_mesh(points: np.ndarray) -> TetMesh:
     volumes = _signed_volumes(points, simplices)
     negative = volumes < 0
     simplices[negative, 0], simplices[negative, 1] = (
-        simplices[negative, 1].copy(), simplices[negative, 0].copy())
+        simplices[negative, 1].copy(),
+        simplices[negative, 0].copy(),
+    )
     neighbors[negative, 0], neighbors[negative, 1] = (
-        neighbors[negative, 1].copy(), neighbors[negative, 0].copy())
+        neighbors[negative, 1].copy(),
+        neighbors[negative, 0].copy(),
+    )
 
     keep = _drop_flat_hull_tets(neighbors, _flat_mask(points, simplices, volumes))
     scipy_to_tet = np.full(len(simplices), -1, dtype=np.int64)

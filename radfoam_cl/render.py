@@ -40,9 +40,13 @@ class RenderOutput:
 
     def reshape(self, height: int, width: int) -> RenderOutput:
         return RenderOutput(
-            self.rgb.reshape(height, width, 3), self.alpha.reshape(height, width),
-            self.depth.reshape(height, width), self.steps.reshape(height, width),
-            self.kernel_seconds, self.total_seconds)
+            self.rgb.reshape(height, width, 3),
+            self.alpha.reshape(height, width),
+            self.depth.reshape(height, width),
+            self.steps.reshape(height, width),
+            self.kernel_seconds,
+            self.total_seconds,
+        )
 
 
 def _event_seconds(event) -> float:
@@ -52,8 +56,15 @@ def _event_seconds(event) -> float:
     return (event.profile.end - event.profile.start) * 1e-9
 
 
-def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.ndarray,
-           config: RenderConfig, hull_faces: np.ndarray | None = None) -> RenderOutput:
+def _trace(
+    foam: Foam,
+    device: Device,
+    origins_buf,
+    dirs_buf,
+    inside_tet: np.ndarray,
+    config: RenderConfig,
+    hull_faces: np.ndarray | None = None,
+) -> RenderOutput:
     """Trace prepared rays. ``hull_faces`` restricts the hull-entry search (default: all
     hull faces, which every ray may need)."""
     import pyopencl as cl
@@ -64,12 +75,20 @@ def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.nda
     mf = cl.mem_flags
     timings = {}
 
-    ev = device.launch(device.kernel("activations", "activate_density"), foam.n_points, np.int32(foam.n_points),
-                       buffers["density_raw"], buffers["sigma"])
+    ev = device.launch(
+        device.kernel("activations", "activate_density"),
+        foam.n_points,
+        np.int32(foam.n_points),
+        buffers["density_raw"],
+        buffers["sigma"],
+    )
     timings["activate"] = _event_seconds(ev)
 
-    inside_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                           hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32))
+    inside_buf = cl.Buffer(
+        ctx,
+        mf.READ_ONLY | mf.COPY_HOST_PTR,
+        hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32),
+    )
     start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     defines = {"SH_DEGREE": foam.sh_degree}
@@ -77,13 +96,25 @@ def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.nda
         hull_buf, n_hull = buffers["hull_faces"], len(foam.mesh.hull_faces)
     else:
         n_hull = len(hull_faces)
-        hull_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                             hostbuf=np.ascontiguousarray(hull_faces if n_hull else
-                                                          np.zeros((1, 4), np.int32)))
-    ev = device.launch(device.kernel("tet_trace", "hull_entry", **defines), n_rays, np.int32(n_rays), np.int32(n_hull),
-                       buffers["points"], buffers["tets"], hull_buf, origins_buf,
-                       dirs_buf,
-                       inside_buf, start_tet, start_face)
+        hull_buf = cl.Buffer(
+            ctx,
+            mf.READ_ONLY | mf.COPY_HOST_PTR,
+            hostbuf=np.ascontiguousarray(hull_faces if n_hull else np.zeros((1, 4), np.int32)),
+        )
+    ev = device.launch(
+        device.kernel("tet_trace", "hull_entry", **defines),
+        n_rays,
+        np.int32(n_rays),
+        np.int32(n_hull),
+        buffers["points"],
+        buffers["tets"],
+        hull_buf,
+        origins_buf,
+        dirs_buf,
+        inside_buf,
+        start_tet,
+        start_face,
+    )
     timings["hull_entry"] = _event_seconds(ev)
 
     rgba = np.empty((n_rays, 4), dtype=np.float32)
@@ -94,10 +125,25 @@ def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.nda
     steps_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=steps.nbytes)
     background = np.array([*config.background, 0.0], dtype=np.float32)
     ev = device.launch(
-        device.kernel("tet_trace", "tet_trace_forward", **defines), n_rays, np.int32(n_rays), buffers["points"], buffers["sigma"],
-        buffers["sh"], buffers["tets"], buffers["neighbors"], origins_buf, dirs_buf, start_tet,
-        start_face, background, np.float32(config.transmittance_threshold),
-        np.int32(config.max_steps), rgba_buf, depth_buf, steps_buf)
+        device.kernel("tet_trace", "tet_trace_forward", **defines),
+        n_rays,
+        np.int32(n_rays),
+        buffers["points"],
+        buffers["sigma"],
+        buffers["sh"],
+        buffers["tets"],
+        buffers["neighbors"],
+        origins_buf,
+        dirs_buf,
+        start_tet,
+        start_face,
+        background,
+        np.float32(config.transmittance_threshold),
+        np.int32(config.max_steps),
+        rgba_buf,
+        depth_buf,
+        steps_buf,
+    )
     timings["trace"] = _event_seconds(ev)
     cl.enqueue_copy(queue, rgba, rgba_buf)
     cl.enqueue_copy(queue, depth, depth_buf)
@@ -107,13 +153,20 @@ def _trace(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.nda
 
 
 def _config(background, transmittance_threshold, max_steps) -> RenderConfig:
-    return RenderConfig(tuple(float(c) for c in background), float(transmittance_threshold),
-                        int(max_steps))
+    return RenderConfig(
+        tuple(float(c) for c in background), float(transmittance_threshold), int(max_steps)
+    )
 
 
-def render_rays(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
-                transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
-                device: Device | None = None) -> RenderOutput:
+def render_rays(
+    foam: Foam,
+    origins,
+    directions,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+) -> RenderOutput:
     """Render arbitrary rays. ``origins``, ``directions``: (R, 3); directions are
     normalized here. Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,)."""
     start = time.perf_counter()
@@ -121,8 +174,10 @@ def render_rays(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
     origins = np.asarray(origins, dtype=np.float64)
     directions = np.asarray(directions, dtype=np.float64)
     if origins.ndim != 2 or origins.shape[1] != 3 or directions.shape != origins.shape:
-        raise ValueError(f"origins and directions must both be (R, 3), got {origins.shape} "
-                         f"and {directions.shape}")
+        raise ValueError(
+            f"origins and directions must both be (R, 3), got {origins.shape} "
+            f"and {directions.shape}"
+        )
     if not (np.isfinite(origins).all() and np.isfinite(directions).all()):
         raise ValueError("origins and directions must be finite")
     norms = np.linalg.norm(directions, axis=1, keepdims=True)
@@ -131,16 +186,19 @@ def render_rays(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
     n_rays = len(origins)
     if n_rays == 0:
         empty = np.zeros(0, dtype=np.float32)
-        return RenderOutput(np.zeros((0, 3), np.float32), empty, empty.copy(),
-                            np.zeros(0, np.int32))
+        return RenderOutput(
+            np.zeros((0, 3), np.float32), empty, empty.copy(), np.zeros(0, np.int32)
+        )
     device = device or get_device()
     import pyopencl as cl
 
     mf = cl.mem_flags
-    origins_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                            hostbuf=as_float4(origins))
-    dirs_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                         hostbuf=as_float4(directions / norms))
+    origins_buf = cl.Buffer(
+        device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(origins)
+    )
+    dirs_buf = cl.Buffer(
+        device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(directions / norms)
+    )
     out = _trace(foam, device, origins_buf, dirs_buf, foam.mesh.locate(origins), config)
     out.total_seconds = time.perf_counter() - start
     return out
@@ -156,11 +214,22 @@ def camera_rays_on_device(camera: Camera, device: Device):
     n = camera.n_pixels
     origins_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
     dirs_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
-    c2w = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                    hostbuf=np.ascontiguousarray(camera.c2w, dtype=np.float32))
+    c2w = cl.Buffer(
+        device.context,
+        mf.READ_ONLY | mf.COPY_HOST_PTR,
+        hostbuf=np.ascontiguousarray(camera.c2w, dtype=np.float32),
+    )
     intrinsics = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=np.float32)
-    ev = device.launch(device.kernel("camera", "pinhole_rays"), n, np.int32(camera.width), np.int32(camera.height),
-                       intrinsics, c2w, origins_buf, dirs_buf)
+    ev = device.launch(
+        device.kernel("camera", "pinhole_rays"),
+        n,
+        np.int32(camera.width),
+        np.int32(camera.height),
+        intrinsics,
+        c2w,
+        origins_buf,
+        dirs_buf,
+    )
     return origins_buf, dirs_buf, _event_seconds(ev)
 
 
@@ -176,9 +245,14 @@ def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:
     return faces[side > -1e-6 * scale]
 
 
-def render(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
-           transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
-           device: Device | None = None) -> RenderOutput:
+def render(
+    foam: Foam,
+    camera: Camera,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+) -> RenderOutput:
     """Render a camera's image; fields shaped (H, W, ...)."""
     start = time.perf_counter()
     config = _config(background, transmittance_threshold, max_steps)
@@ -211,7 +285,13 @@ def segment_integral(thickness_in, thickness_out, device: Device | None = None) 
     a_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
     b_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=b)
     out_buf = cl.Buffer(device.context, mf.WRITE_ONLY, size=out.nbytes)
-    device.launch(device.kernel("tet_trace", "eval_segment_integral", SH_DEGREE=0), len(a),
-                  np.int32(len(a)), a_buf, b_buf, out_buf)
+    device.launch(
+        device.kernel("tet_trace", "eval_segment_integral", SH_DEGREE=0),
+        len(a),
+        np.int32(len(a)),
+        a_buf,
+        b_buf,
+        out_buf,
+    )
     cl.enqueue_copy(device.queue, out, out_buf)
     return out

@@ -7,8 +7,9 @@ import numpy as np
 from .foam import Foam
 
 
-def blob_foam(n_points: int = 20_000, seed: int = 0, sh_degree: int = 1,
-              extent: float = 1.0) -> Foam:
+def blob_foam(
+    n_points: int = 20_000, seed: int = 0, sh_degree: int = 1, extent: float = 1.0
+) -> Foam:
     """Points uniform in a cube of half-size ``extent``, dense inside a few coloured
     blobs and nearly empty elsewhere, with a little view dependence in the SH."""
     rng = np.random.default_rng(seed)
@@ -30,8 +31,14 @@ def blob_foam(n_points: int = 20_000, seed: int = 0, sh_degree: int = 1,
     return Foam(points, density_raw, sh)
 
 
-def orbit_cameras(n_views: int, radius: float, width: int, height: int,
-                  fov_degrees: float = 50.0, elevation: float = 0.3):
+def orbit_cameras(
+    n_views: int,
+    radius: float,
+    width: int,
+    height: int,
+    fov_degrees: float = 50.0,
+    elevation: float = 0.3,
+):
     """Pinhole cameras on a circle around the origin, looking at it."""
     from .camera import Camera, look_at
 
@@ -39,6 +46,9 @@ def orbit_cameras(n_views: int, radius: float, width: int, height: int,
     cameras = []
     for angle in np.linspace(0.0, 2.0 * np.pi, n_views, endpoint=False):
         eye = radius * np.array([np.cos(angle), np.sin(angle), elevation])
-        cameras.append(Camera.pinhole(width, height, focal, focal, width / 2, height / 2,
-                                      look_at(eye, [0.0, 0.0, 0.0])))
+        cameras.append(
+            Camera.pinhole(
+                width, height, focal, focal, width / 2, height / 2, look_at(eye, [0.0, 0.0, 0.0])
+            )
+        )
     return cameras

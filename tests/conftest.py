@@ -21,8 +21,7 @@ def rng():
     return np.random.default_rng(20261213)
 
 
-def random_foam(rng, n_points=200, sh_degree=1, density_mean=0.0, density_std=1.5,
-                sh_std=0.3):
+def random_foam(rng, n_points=200, sh_degree=1, density_mean=0.0, density_std=1.5, sh_std=0.3):
     points = rng.uniform(-1.0, 1.0, (n_points, 3))
     density_raw = rng.normal(density_mean, density_std, n_points)
     sh = rng.normal(0.0, sh_std, (n_points, (sh_degree + 1) ** 2, 3))

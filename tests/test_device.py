@@ -9,7 +9,9 @@ from radfoam_cl.device import DeviceInfo, KernelBuildError
 
 def fake_devices():
     return [
-        DeviceInfo(0, 0, "Portable Computing Language", "OpenCL 3.0 PoCL 5.0+debian", "cpu-x", "cpu"),
+        DeviceInfo(
+            0, 0, "Portable Computing Language", "OpenCL 3.0 PoCL 5.0+debian", "cpu-x", "cpu"
+        ),
         DeviceInfo(1, 0, "Portable Computing Language", "OpenCL 3.0 PoCL 3.0-rc2", "cpu-x", "cpu"),
         DeviceInfo(2, 0, "NVIDIA CUDA", "OpenCL 3.0 CUDA 13.0", "NVIDIA H100", "gpu"),
     ]
@@ -57,8 +59,11 @@ def test_real_devices_listed_and_pocl_selectable():
 
 
 def test_build_error_names_the_file_and_shows_the_log(device, monkeypatch):
-    monkeypatch.setattr(device_module, "kernel_source",
-                        lambda stage: '#line 1 "broken.cl"\n__kernel void k() { int x = ; }\n')
+    monkeypatch.setattr(
+        device_module,
+        "kernel_source",
+        lambda stage: '#line 1 "broken.cl"\n__kernel void k() { int x = ; }\n',
+    )
     with pytest.raises(KernelBuildError, match="broken.cl") as info:
         device.program("broken_stage_for_test")
     assert "error" in str(info.value).lower()

@@ -59,7 +59,7 @@ def test_locate_finds_the_containing_tet(rng):
     queries = rng.uniform(-0.5, 0.5, (50, 3))
     located = mesh.locate(queries)
     assert (located >= 0).all()
-    for q, t in zip(queries, located):
+    for q, t in zip(queries, located, strict=True):
         v = points[mesh.tets[t]]
         lam = np.linalg.solve((v[1:] - v[0]).T, q - v[0])
         assert (lam >= -1e-9).all() and lam.sum() <= 1 + 1e-9
@@ -72,8 +72,10 @@ def test_locate_finds_the_containing_tet(rng):
         (np.zeros((3, 3)), "at least 4 points"),
         (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, np.nan]]), "non-finite"),
         (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [2, 3, 0]]), "coplanar"),
-        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 1]]),
-         "2 duplicate point"),
+        (
+            np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 1]]),
+            "2 duplicate point",
+        ),
         (np.zeros((5, 2)), "shape"),
     ],
     ids=["too-few", "nan", "coplanar", "duplicates", "bad-shape"],

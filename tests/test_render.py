@@ -12,12 +12,25 @@ BACKGROUND = (0.2, 0.3, 0.4)
 
 
 def compare(foam, origins, directions, device, threshold=0.0):
-    out = rf.render_rays(foam, origins, directions, background=BACKGROUND,
-                         transmittance_threshold=threshold, device=device)
+    out = rf.render_rays(
+        foam,
+        origins,
+        directions,
+        background=BACKGROUND,
+        transmittance_threshold=threshold,
+        device=device,
+    )
     assert_finite(out.rgb, out.alpha, out.depth)
-    rgb, alpha, depth = ref.render_rays(foam.mesh.delaunay.points, foam.density_raw, foam.sh,
-                                        foam.mesh.tets, origins, directions, BACKGROUND,
-                                        transmittance_threshold=threshold)
+    rgb, alpha, depth = ref.render_rays(
+        foam.mesh.delaunay.points,
+        foam.density_raw,
+        foam.sh,
+        foam.mesh.tets,
+        origins,
+        directions,
+        BACKGROUND,
+        transmittance_threshold=threshold,
+    )
     np.testing.assert_allclose(out.rgb, rgb, atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(out.alpha, alpha, atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(out.depth, depth, atol=ATOL, rtol=RTOL)
@@ -25,8 +38,9 @@ def compare(foam, origins, directions, device, threshold=0.0):
 
 
 @pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
-@pytest.mark.parametrize("density_mean", [-6.0, 0.0, 3.0, 8.0],
-                         ids=["transparent", "medium", "dense", "opaque"])
+@pytest.mark.parametrize(
+    "density_mean", [-6.0, 0.0, 3.0, 8.0], ids=["transparent", "medium", "dense", "opaque"]
+)
 def test_random_foam_matches_reference(device, rng, sh_degree, density_mean):
     foam = random_foam(rng, n_points=250, sh_degree=sh_degree, density_mean=density_mean)
     o_in, d_in = inside_rays(rng, 12)
@@ -60,10 +74,12 @@ def test_missing_rays_return_background(device, rng):
 def test_directions_need_not_be_unit(device, rng):
     foam = random_foam(rng, n_points=150)
     origins, directions = inside_rays(rng, 16)
-    unit = rf.render_rays(foam, origins, directions / np.linalg.norm(directions, axis=1)[:, None],
-                          device=device)
-    scaled = rf.render_rays(foam, origins, directions * rng.uniform(0.1, 10.0, (16, 1)),
-                            device=device)
+    unit = rf.render_rays(
+        foam, origins, directions / np.linalg.norm(directions, axis=1)[:, None], device=device
+    )
+    scaled = rf.render_rays(
+        foam, origins, directions * rng.uniform(0.1, 10.0, (16, 1)), device=device
+    )
     np.testing.assert_allclose(scaled.rgb, unit.rgb, atol=1e-6)
     np.testing.assert_allclose(scaled.depth, unit.depth, atol=1e-6)
 
@@ -113,8 +129,9 @@ def test_axis_aligned_rays_through_a_regular_grid(device):
     axis = np.linspace(-1.0, 1.0, 5)
     points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
     rng = np.random.default_rng(3)
-    foam = rf.Foam(points, rng.normal(0.5, 1.0, len(points)),
-                   rng.normal(0, 0.3, (len(points), 4, 3)))
+    foam = rf.Foam(
+        points, rng.normal(0.5, 1.0, len(points)), rng.normal(0, 0.3, (len(points), 4, 3))
+    )
     lattice = [(-0.5, -0.5), (0.0, 0.0), (0.5, 0.0), (0.0, -0.5)]
     generic = [(0.25, 0.3), (-0.3, 0.1), (0.6, -0.7)]
     origins, directions = [], []

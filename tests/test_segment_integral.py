@@ -15,8 +15,13 @@ def test_segment_integral_matches_quadrature_on_log_grid(device):
     b = np.concatenate([b, np.nextafter(np.float32([3.0, 8.0, 40.0, 1e3]), np.float32(1e9))])
     out = segment_integral(a, b, device=device).astype(np.float64)
     assert np.isfinite(out).all()
-    for i, (ai, bi) in enumerate(zip(a.astype(np.float32).astype(np.float64),
-                                     b.astype(np.float32).astype(np.float64))):
+    for i, (ai, bi) in enumerate(
+        zip(
+            a.astype(np.float32).astype(np.float64),
+            b.astype(np.float32).astype(np.float64),
+            strict=True,
+        )
+    ):
         psi, one_minus_psi, zeta = segment_psi(ai, bi)
         got_psi, got_one_minus_psi, got_zeta, got_psi_minus_zeta = out[i]
         context = f"a={ai:g} b={bi:g}"

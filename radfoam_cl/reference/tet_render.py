@@ -17,8 +17,7 @@ from scipy.integrate import quad, quad_vec
 SH_C0 = 0.28209479
 SH_C1 = 0.48860251
 SH_C2 = (1.09254843, -1.09254843, 0.31539157, -1.09254843, 0.54627422)
-SH_C3 = (-0.59004359, 2.89061144, -0.45704580, 0.37317633, -0.45704580, 1.44530572,
-         -0.59004359)
+SH_C3 = (-0.59004359, 2.89061144, -0.45704580, 0.37317633, -0.45704580, 1.44530572, -0.59004359)
 
 
 def softplus(x):
@@ -34,13 +33,23 @@ def sh_basis(direction: np.ndarray, degree: int) -> np.ndarray:
         basis += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
     if degree >= 2:
         xx, yy, zz = x * x, y * y, z * z
-        basis += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
-                  SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
+        basis += [
+            SH_C2[0] * x * y,
+            SH_C2[1] * y * z,
+            SH_C2[2] * (2 * zz - xx - yy),
+            SH_C2[3] * x * z,
+            SH_C2[4] * (xx - yy),
+        ]
     if degree >= 3:
-        basis += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
-                  SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                  SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
-                  SH_C3[6] * x * (xx - 3 * yy)]
+        basis += [
+            SH_C3[0] * y * (3 * xx - yy),
+            SH_C3[1] * x * y * z,
+            SH_C3[2] * y * (4 * zz - xx - yy),
+            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            SH_C3[4] * x * (4 * zz - xx - yy),
+            SH_C3[5] * z * (xx - yy),
+            SH_C3[6] * x * (xx - 3 * yy),
+        ]
     return np.array(basis)
 
 
@@ -58,18 +67,19 @@ def segment_psi(a: float, b: float) -> tuple[float, float, float]:
     def exponent(x):
         return a * x + 0.5 * delta * x * x
 
-    psi = quad(lambda x: np.exp(-exponent(x)), 0.0, 1.0, epsabs=1e-13, epsrel=1e-12,
-               limit=200)[0]
-    one_minus = quad(lambda x: -np.expm1(-exponent(x)), 0.0, 1.0, epsabs=1e-13,
-                     epsrel=1e-12, limit=200)[0]
+    psi = quad(lambda x: np.exp(-exponent(x)), 0.0, 1.0, epsabs=1e-13, epsrel=1e-12, limit=200)[0]
+    one_minus = quad(
+        lambda x: -np.expm1(-exponent(x)), 0.0, 1.0, epsabs=1e-13, epsrel=1e-12, limit=200
+    )[0]
     return psi, one_minus, float(np.exp(-0.5 * (a + b)))
 
 
 PARALLEL_TOLERANCE = 1e-10
 
 
-def ray_tet_intervals(points: np.ndarray, tets: np.ndarray, origin: np.ndarray,
-                      direction: np.ndarray):
+def ray_tet_intervals(
+    points: np.ndarray, tets: np.ndarray, origin: np.ndarray, direction: np.ndarray
+):
     """Parameter interval [t_min, t_max] (t >= 0) of the ray inside each tet, by clipping
     against the four face planes; empty intervals have t_min > t_max."""
     v = points[tets]  # (T, 4, 3)
@@ -124,7 +134,7 @@ def ray_segments(points, tets, origin, direction, tolerance=1e-9) -> list[Refere
     breaks = np.unique(np.concatenate([t_min[hit], t_max[hit]]))
     segments = []
     hit_index = np.nonzero(hit)[0]
-    for t0, t1 in zip(breaks[:-1], breaks[1:]):
+    for t0, t1 in zip(breaks[:-1], breaks[1:], strict=True):
         if t1 - t0 <= tolerance:
             continue
         mid = 0.5 * (t0 + t1)
@@ -136,8 +146,16 @@ def ray_segments(points, tets, origin, direction, tolerance=1e-9) -> list[Refere
     return segments
 
 
-def render_ray(points, density_raw, sh, tets, origin, direction, background=(0, 0, 0),
-               transmittance_threshold=1e-4):
+def render_ray(
+    points,
+    density_raw,
+    sh,
+    tets,
+    origin,
+    direction,
+    background=(0, 0, 0),
+    transmittance_threshold=1e-4,
+):
     """(rgb (3,), alpha, depth) of one ray; float64 throughout."""
     points = np.asarray(points, np.float64)
     origin = np.asarray(origin, np.float64)
@@ -174,11 +192,21 @@ def render_ray(points, density_raw, sh, tets, origin, direction, background=(0, 
     return rgb, 1.0 - transmittance, depth
 
 
-def render_rays(points, density_raw, sh, tets, origins, directions, background=(0, 0, 0),
-                transmittance_threshold=1e-4):
+def render_rays(
+    points,
+    density_raw,
+    sh,
+    tets,
+    origins,
+    directions,
+    background=(0, 0, 0),
+    transmittance_threshold=1e-4,
+):
     """Reference for ``radfoam_cl.render_rays``: (rgb (R, 3), alpha (R,), depth (R,))."""
-    results = [render_ray(points, density_raw, sh, tets, o, d, background,
-                          transmittance_threshold) for o, d in zip(origins, directions)]
+    results = [
+        render_ray(points, density_raw, sh, tets, o, d, background, transmittance_threshold)
+        for o, d in zip(origins, directions, strict=True)
+    ]
     rgb = np.array([r[0] for r in results]).reshape(-1, 3)
     alpha = np.array([r[1] for r in results])
     depth = np.array([r[2] for r in results])
