@@ -1,6 +1,6 @@
 """Render a random foam from one camera and save it: the smallest use of the API.
 
-    python examples/render_random_foam.py out.png
+python examples/render_random_foam.py out.png
 """
 
 import sys
