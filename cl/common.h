@@ -232,6 +232,61 @@ inline SegmentIntegral segment_integral(float a, float b) {
     return s;
 }
 
+/* First and second moments m1 = int_0^1 x T, m2 = int_0^1 x^2 T, for the backward
+ * pass (DESIGN.md 4.3), with the same node tiers as segment_integral. */
+inline float2 gauss_moments(__constant const float *nodes, __constant const float *weights,
+                            int n, float a, float half_delta, float x_max) {
+    float m1 = 0.0f, m2 = 0.0f;
+    for (int i = 0; i < n; ++i) {
+        float x = nodes[i] * x_max;
+        float wt = weights[i] * exp_neg(-(a + half_delta * x) * x);
+        m1 += wt * x;
+        m2 += wt * x * x;
+    }
+    return (float2)(m1 * x_max, m2 * x_max);
+}
+
+inline float2 segment_moments(float a, float b) {
+    float half_delta = 0.5f * (b - a);
+    float thickness = 0.5f * (a + b);
+    if (thickness <= 4.0f) {
+        return (a <= 1.0f && b <= 1.0f) ? gauss_moments(GL4_X, GL4_W, 4, a, half_delta, 1.0f)
+                                        : gauss_moments(GL8_X, GL8_W, 8, a, half_delta, 1.0f);
+    }
+    float x_max = 1.0f;
+    if (thickness > 20.0f) {
+        float disc = clamp0(a * a + 80.0f * half_delta);
+        x_max = 40.0f / (a + sqrt(disc));
+        x_max = x_max < 1.0f ? x_max : 1.0f;
+    }
+    return gauss_moments(GL16_X, GL16_W, 16, a, half_delta, x_max);
+}
+
+/* ---- Gradient accumulation -------------------------------------------------------
+ * Gradients are summed in 64-bit fixed point: integer addition is associative, so the
+ * result does not depend on the order in which work-items happen to add (float atomics
+ * would make every backward pass, and so training, non-reproducible).  Callers scale
+ * the incoming gradients to |g| <= 1 first.  A non-finite or out-of-range contribution
+ * is counted in status[0] / status[1] and the host raises: never silently dropped. */
+#pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+#define FIXED_POINT_SCALE 1073741824.0f /* 2^30 */
+#define FIXED_POINT_LIMIT 4.5e15f       /* ~2^52: far below overflow of the sums */
+
+inline void atomic_add_fixed(volatile __global long *target, float value,
+                             __global int *status) {  // [2] non-finite, overflow
+    if (value == 0.0f) return;
+    float scaled = value * FIXED_POINT_SCALE;
+    if (!isfinite(scaled)) {
+        atomic_inc(&status[0]);
+        return;
+    }
+    if (scaled > FIXED_POINT_LIMIT || scaled < -FIXED_POINT_LIMIT) {
+        atomic_inc(&status[1]);
+        return;
+    }
+    atom_add(target, convert_long_rte(scaled));
+}
+
 /* Softplus, the density activation: log(1 + e^x), linear past 20. */
 inline float softplus(float x) { return x > 20.0f ? x : log1p(exp(x)); }
 

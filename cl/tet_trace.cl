@@ -1,19 +1,24 @@
-/* Tet field: hull entry, traversal and forward integration (DESIGN.md section 4).
+/* Tet field: hull entry, traversal, forward integration and its backward pass
+ * (DESIGN.md section 4).
  *
  * Every ray is walked tet to tet through shared faces.  Vertices are translated to
  * the ray origin and projected on a plane orthogonal to the ray; the exit face of a
  * tet then follows from the signs of 2D edge cross products, each edge's value being
  * computed from the same two projected endpoints in every tet, so two tets can never
  * disagree about which side of an edge the ray passes (the walk is watertight).
+ *
+ * Forward and backward share step_geometry(), so the backward re-trace crosses exactly
+ * the cells the forward crossed, with bit-identical segment end points.
  */
 
 /* A tet vertex as the ray sees it. */
 typedef struct {
     int id;
-    vec2 q;      /* projection on (e1, e2) of vertex - origin */
-    float z;     /* distance along the ray of the vertex's foot point */
-    float sigma; /* activated density */
+    vec2 q;        /* projection on (e1, e2) of vertex - origin */
+    float z;       /* distance along the ray of the vertex's foot point */
+    float sigma;   /* activated density */
     float4 colour; /* clamped SH colour along the ray */
+    int unclamped; /* bit c set where colour channel c was not clamped at 0 */
 } RayVertex;
 
 typedef struct {
@@ -32,7 +37,9 @@ inline RayVertex make_vertex(int id, const Ray *ray,
     v.q.y = ray->e2.x * p.x + ray->e2.y * p.y + ray->e2.z * p.z;
     v.z = ray->dir.x * p.x + ray->dir.y * p.y + ray->dir.z * p.z;
     v.sigma = sigma[id];
-    v.colour = clamp_colour(sh_colour(sh, id, ray->basis));
+    float4 raw = sh_colour(sh, id, ray->basis);
+    v.colour = clamp_colour(raw);
+    v.unclamped = (raw.x > 0.0f ? 1 : 0) | (raw.y > 0.0f ? 2 : 0) | (raw.z > 0.0f ? 4 : 0);
     return v;
 }
 
@@ -40,10 +47,14 @@ inline float vertex_cross(const RayVertex *a, const RayVertex *b) {
     return edge_cross(a->q, a->id, b->q, b->id);
 }
 
+inline float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+
 /* Where the ray crosses face (a, b, c), given its three edge crosses.  A face the ray
  * only grazes (all crosses zero) gets the centroid; its segment has zero length. */
 typedef struct {
     float lam[3];
+    float weight[3]; /* the clamped crosses the barycentrics were normalized from */
+    float weight_sum;
     float t;
     float sigma;
     float4 colour;
@@ -54,6 +65,10 @@ inline FacePoint face_point(const RayVertex *a, const RayVertex *b, const RayVer
     FacePoint f;
     float wa = clamp0(cross_bc), wb = clamp0(cross_ca), wc = clamp0(cross_ab);
     float sum = wa + wb + wc;
+    f.weight[0] = wa;
+    f.weight[1] = wb;
+    f.weight[2] = wc;
+    f.weight_sum = sum;
     if (sum > 0.0f) {
         float inv = 1.0f / sum;
         wa *= inv;
@@ -78,23 +93,26 @@ typedef struct {
     float depth;
 } Pixel;
 
-/* Integrate one segment into the pixel.  Parts behind the ray origin (t < 0, walked
- * only by rays whose start had to be found from the hull, see hull_entry) are cut off;
- * sigma and colour are linear in t along a segment, so the cut is exact. */
+/* Parts of a segment behind the ray origin (t < 0, walked only by rays whose start had
+ * to be found from the hull, see hull_entry) are cut off; sigma and colour are linear
+ * in t along a segment, so the cut is exact.  Returns the cut fraction. */
+inline float clip_to_origin(float *t_in, float t_out, float *sigma_in, float sigma_out,
+                            float4 *colour_in, float4 colour_out) {
+    if (*t_in >= 0.0f) return 0.0f;
+    float f = -*t_in / (t_out - *t_in);
+    *sigma_in += (sigma_out - *sigma_in) * f;
+    *colour_in += (colour_out - *colour_in) * f;
+    *t_in = 0.0f;
+    return f;
+}
+
 inline void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in,
                               float sigma_out, float4 colour_in, float4 colour_out) {
     if (t_out <= 0.0f) return;
-    if (t_in < 0.0f) {
-        float f = -t_in / (t_out - t_in);
-        sigma_in += (sigma_out - sigma_in) * f;
-        colour_in += (colour_out - colour_in) * f;
-        t_in = 0.0f;
-    }
+    clip_to_origin(&t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
     float length = clamp0(t_out - t_in);
     SegmentIntegral s = segment_integral(sigma_in * length, sigma_out * length);
-    float weight_in = s.one_minus_psi;
-    float weight_out = s.psi_minus_zeta;
-    float4 seg_colour = weight_in * colour_in + weight_out * colour_out;
+    float4 seg_colour = s.one_minus_psi * colour_in + s.psi_minus_zeta * colour_out;
     /* t_in - t_out zeta + D psi, rearranged to avoid cancellation. */
     float seg_depth = t_in * s.one_minus_zeta + length * s.psi_minus_zeta;
     px->colour += px->transmittance * seg_colour;
@@ -130,45 +148,59 @@ inline float orient3(float4 p0, float4 p1, float4 p2, float4 p3) {
            u.z * (v.x * w.y - v.y * w.x);
 }
 
+inline float4 cross3(float4 a, float4 b) {
+    return (float4)(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x, 0.0f);
+}
+
 /* Walk state: the face through which the ray entered the current tet, ordered so
- * its three edge crosses are positive, and the field at the entry point. */
+ * its three edge crosses are positive, and the entry point on it. */
 typedef struct {
     int tet;
     RayVertex face[3];
-    float t_in, sigma_in;
-    float4 colour_in;
+    FacePoint entry;
 } WalkState;
 
-/* First segment of a ray whose origin lies in `tet`: from the origin to the exit face.
- * Returns the neighbour across the exit face (-1 past the hull). */
-inline int start_inside(WalkState *st, Pixel *px, const Ray *ray, int tet,
-                        __global const float4 *points, __global const float *sigma,
-                        __global const float *sh, __global const int4 *tets,
-                        __global const int4 *neighbors) {
-    int4 tv = tets[tet];
+/* The start tet of a ray whose origin lies inside the mesh: its four vertices, the
+ * barycentrics of the origin, and the exit face. */
+typedef struct {
     RayVertex v[4];
-    v[0] = make_vertex(tv.x, ray, points, sigma, sh);
-    v[1] = make_vertex(tv.y, ray, points, sigma, sh);
-    v[2] = make_vertex(tv.z, ray, points, sigma, sh);
-    v[3] = make_vertex(tv.w, ray, points, sigma, sh);
-
-    /* Barycentrics of the origin: volumes with vertex k replaced by the origin. */
-    float4 p[4];
-    for (int k = 0; k < 4; ++k) p[k] = points[tet_vertex(tv, k)] - ray->origin;
-    float4 zero = (float4)(0.0f);
+    float4 p[4];     /* vertex - origin */
+    float volume[4]; /* clamped volumes with vertex k replaced by the origin */
+    float volume_sum;
     float lam[4];
-    lam[0] = clamp0(orient3(zero, p[1], p[2], p[3]));
-    lam[1] = clamp0(orient3(p[0], zero, p[2], p[3]));
-    lam[2] = clamp0(orient3(p[0], p[1], zero, p[3]));
-    lam[3] = clamp0(orient3(p[0], p[1], p[2], zero));
-    float lam_sum = lam[0] + lam[1] + lam[2] + lam[3];
-    float inv = lam_sum > 0.0f ? 1.0f / lam_sum : 0.0f;
-    float sigma0 = 0.0f;
-    float4 colour0 = (float4)(0.0f);
+    float sigma0;
+    float4 colour0;
+    int exit_face;
+    FacePoint exit;
+    int next;
+} StartInside;
+
+inline StartInside start_inside_geometry(const Ray *ray, int tet,
+                                         __global const float4 *points,
+                                         __global const float *sigma,
+                                         __global const float *sh,
+                                         __global const int4 *tets,
+                                         __global const int4 *neighbors) {
+    StartInside s;
+    int4 tv = tets[tet];
     for (int k = 0; k < 4; ++k) {
-        float w = lam_sum > 0.0f ? lam[k] * inv : 0.25f;
-        sigma0 += w * v[k].sigma;
-        colour0 += w * v[k].colour;
+        s.v[k] = make_vertex(tet_vertex(tv, k), ray, points, sigma, sh);
+        s.p[k] = points[s.v[k].id] - ray->origin;
+    }
+    /* Barycentrics of the origin: volumes with vertex k replaced by the origin. */
+    float4 zero = (float4)(0.0f);
+    s.volume[0] = clamp0(orient3(zero, s.p[1], s.p[2], s.p[3]));
+    s.volume[1] = clamp0(orient3(s.p[0], zero, s.p[2], s.p[3]));
+    s.volume[2] = clamp0(orient3(s.p[0], s.p[1], zero, s.p[3]));
+    s.volume[3] = clamp0(orient3(s.p[0], s.p[1], s.p[2], zero));
+    s.volume_sum = s.volume[0] + s.volume[1] + s.volume[2] + s.volume[3];
+    float inv = s.volume_sum > 0.0f ? 1.0f / s.volume_sum : 0.0f;
+    s.sigma0 = 0.0f;
+    s.colour0 = (float4)(0.0f);
+    for (int k = 0; k < 4; ++k) {
+        s.lam[k] = s.volume_sum > 0.0f ? s.volume[k] * inv : 0.25f;
+        s.sigma0 += s.lam[k] * s.v[k].sigma;
+        s.colour0 += s.lam[k] * s.v[k].colour;
     }
 
     /* Exit face: the outward face whose three edge crosses are all non-negative. */
@@ -176,9 +208,9 @@ inline int start_inside(WalkState *st, Pixel *px, const Ray *ray, int tet,
     float best_score = -INFINITY;
     float crosses[4][3];
     for (int k = 0; k < 4; ++k) {
-        const RayVertex *a = &v[FACE_VERTS[k][0]];
-        const RayVertex *b = &v[FACE_VERTS[k][1]];
-        const RayVertex *c = &v[FACE_VERTS[k][2]];
+        const RayVertex *a = &s.v[FACE_VERTS[k][0]];
+        const RayVertex *b = &s.v[FACE_VERTS[k][1]];
+        const RayVertex *c = &s.v[FACE_VERTS[k][2]];
         crosses[k][0] = vertex_cross(b, c);
         crosses[k][1] = vertex_cross(c, a);
         crosses[k][2] = vertex_cross(a, b);
@@ -192,50 +224,56 @@ inline int start_inside(WalkState *st, Pixel *px, const Ray *ray, int tet,
             best = k;
         }
     }
-    const RayVertex *a = &v[FACE_VERTS[best][0]];
-    const RayVertex *b = &v[FACE_VERTS[best][1]];
-    const RayVertex *c = &v[FACE_VERTS[best][2]];
-    FacePoint exit = face_point(a, b, c, crosses[best][0], crosses[best][1], crosses[best][2]);
-    composite_segment(px, 0.0f, exit.t, sigma0, exit.sigma, colour0, exit.colour);
-
-    st->face[0] = *a;
-    st->face[1] = *b;
-    st->face[2] = *c;
-    /* Not clamped: with the origin on the tet's boundary the exit can lie (a rounding
-     * error) behind it, and the walk must then go on from there. */
-    st->t_in = exit.t;
-    st->sigma_in = exit.sigma;
-    st->colour_in = exit.colour;
-    int4 nb = neighbors[tet];
-    return tet_vertex(nb, best);
+    s.exit_face = best;
+    s.exit = face_point(&s.v[FACE_VERTS[best][0]], &s.v[FACE_VERTS[best][1]],
+                        &s.v[FACE_VERTS[best][2]], crosses[best][0], crosses[best][1],
+                        crosses[best][2]);
+    s.next = tet_vertex(neighbors[tet], best);
+    return s;
 }
 
-/* Entry through hull face `face` (outward-ordered) of `tet` for a ray from outside. */
-inline void start_outside(WalkState *st, const Ray *ray, int tet, int face,
-                          __global const float4 *points, __global const float *sigma,
-                          __global const float *sh, __global const int4 *tets) {
+/* Enter the walk at the start tet's exit face.  The exit is not clamped to t >= 0:
+ * with the origin on the tet's boundary it can lie (a rounding error) behind it, and
+ * the walk must then go on from there. */
+inline void enter_from_inside(WalkState *st, const StartInside *s) {
+    for (int k = 0; k < 3; ++k) st->face[k] = s->v[FACE_VERTS[s->exit_face][k]];
+    st->entry = s->exit;
+    st->tet = s->next;
+}
+
+/* Entry through hull face `face` (outward-ordered) of `tet` for a ray from outside.
+ * t may be negative for a start found from the hull (see hull_entry). */
+inline void enter_from_hull(WalkState *st, const Ray *ray, int tet, int face,
+                            __global const float4 *points, __global const float *sigma,
+                            __global const float *sh, __global const int4 *tets) {
     int4 tv = tets[tet];
     /* Reverse the outward order so the entry face's crosses are positive. */
-    RayVertex a = make_vertex(tet_vertex(tv, FACE_VERTS[face][0]), ray, points, sigma, sh);
-    RayVertex b = make_vertex(tet_vertex(tv, FACE_VERTS[face][2]), ray, points, sigma, sh);
-    RayVertex c = make_vertex(tet_vertex(tv, FACE_VERTS[face][1]), ray, points, sigma, sh);
-    FacePoint entry =
-        face_point(&a, &b, &c, vertex_cross(&b, &c), vertex_cross(&c, &a), vertex_cross(&a, &b));
-    st->face[0] = a;
-    st->face[1] = b;
-    st->face[2] = c;
-    st->t_in = entry.t; /* negative only for a start found from the hull */
-    st->sigma_in = entry.sigma;
-    st->colour_in = entry.colour;
+    st->face[0] = make_vertex(tet_vertex(tv, FACE_VERTS[face][0]), ray, points, sigma, sh);
+    st->face[1] = make_vertex(tet_vertex(tv, FACE_VERTS[face][2]), ray, points, sigma, sh);
+    st->face[2] = make_vertex(tet_vertex(tv, FACE_VERTS[face][1]), ray, points, sigma, sh);
+    st->entry = face_point(&st->face[0], &st->face[1], &st->face[2],
+                           vertex_cross(&st->face[1], &st->face[2]),
+                           vertex_cross(&st->face[2], &st->face[0]),
+                           vertex_cross(&st->face[0], &st->face[1]));
     st->tet = tet;
 }
 
-/* One step through st->tet: integrate to the exit face, move the state onto it.
- * Returns the next tet (-1 past the hull, -2 on a broken mesh). */
-inline int walk_step(WalkState *st, Pixel *px, const Ray *ray,
-                     __global const float4 *points, __global const float *sigma,
-                     __global const float *sh, __global const int4 *tets,
-                     __global const int4 *neighbors) {
+/* One step through st->tet, geometry only: the new vertex, the exit face (N, X, Y)
+ * and the point where the ray leaves. */
+typedef struct {
+    RayVertex n;
+    int drop;      /* index in st->face of the vertex not on the exit face */
+    int x, y;      /* indices in st->face of X and Y */
+    FacePoint exit;
+    float t_out;   /* exit.t, never before the entry point */
+    int next;      /* next tet; -1 past the hull, -2 on a broken mesh */
+} Step;
+
+inline Step step_geometry(const WalkState *st, const Ray *ray,
+                          __global const float4 *points, __global const float *sigma,
+                          __global const float *sh, __global const int4 *tets,
+                          __global const int4 *neighbors) {
+    Step s;
     int4 tv = tets[st->tet];
     int id_a = st->face[0].id, id_b = st->face[1].id, id_c = st->face[2].id;
     int slot_n = -1;
@@ -243,32 +281,37 @@ inline int walk_step(WalkState *st, Pixel *px, const Ray *ray,
         int id = tet_vertex(tv, k);
         if (id != id_a && id != id_b && id != id_c) slot_n = k;
     }
-    if (slot_n < 0) return -2;
-    RayVertex n = make_vertex(tet_vertex(tv, slot_n), ray, points, sigma, sh);
+    if (slot_n < 0) {
+        s.next = -2;
+        s.t_out = st->entry.t;
+        return s;
+    }
+    s.n = make_vertex(tet_vertex(tv, slot_n), ray, points, sigma, sh);
 
-    /* DESIGN.md 4.1: at most two sign tests pick the exit face (N, X, Y); Z is dropped. */
-    bool s_a = vertex_cross(&n, &st->face[0]) >= 0.0f;
-    bool s_b = vertex_cross(&n, &st->face[1]) >= 0.0f;
-    bool s_c = vertex_cross(&n, &st->face[2]) >= 0.0f;
-    int drop = s_a ? (s_b ? 0 : 2) : (s_c ? 1 : 0);
-    RayVertex x = st->face[drop == 0 ? 1 : (drop == 1 ? 2 : 0)];
-    RayVertex y = st->face[drop == 0 ? 2 : (drop == 1 ? 0 : 1)];
-    int id_drop = st->face[drop].id;
+    /* DESIGN.md 4.1: at most two sign tests pick the exit face (N, X, Y). */
+    bool s_a = vertex_cross(&s.n, &st->face[0]) >= 0.0f;
+    bool s_b = vertex_cross(&s.n, &st->face[1]) >= 0.0f;
+    bool s_c = vertex_cross(&s.n, &st->face[2]) >= 0.0f;
+    s.drop = s_a ? (s_b ? 0 : 2) : (s_c ? 1 : 0);
+    s.x = s.drop == 0 ? 1 : (s.drop == 1 ? 2 : 0);
+    s.y = s.drop == 0 ? 2 : (s.drop == 1 ? 0 : 1);
+    const RayVertex *x = &st->face[s.x];
+    const RayVertex *y = &st->face[s.y];
+    s.exit = face_point(&s.n, x, y, vertex_cross(x, y), vertex_cross(y, &s.n),
+                        vertex_cross(&s.n, x));
+    s.t_out = s.exit.t > st->entry.t ? s.exit.t : st->entry.t;
+    s.next = tet_vertex(neighbors[st->tet], slot_of(tv, st->face[s.drop].id));
+    return s;
+}
 
-    FacePoint exit =
-        face_point(&n, &x, &y, vertex_cross(&x, &y), vertex_cross(&y, &n), vertex_cross(&n, &x));
-    float t_out = exit.t > st->t_in ? exit.t : st->t_in;
-    composite_segment(px, st->t_in, t_out, st->sigma_in, exit.sigma, st->colour_in,
-                      exit.colour);
-
-    st->face[0] = n;
+inline void advance(WalkState *st, const Step *s) {
+    RayVertex x = st->face[s->x], y = st->face[s->y];
+    st->face[0] = s->n;
     st->face[1] = x;
     st->face[2] = y;
-    st->t_in = t_out;
-    st->sigma_in = exit.sigma;
-    st->colour_in = exit.colour;
-    int4 nb = neighbors[st->tet];
-    return tet_vertex(nb, slot_of(tv, id_drop));
+    st->entry = s->exit;
+    st->entry.t = s->t_out;
+    st->tet = s->next;
 }
 
 /* Does the ray leave `tet` through a face whose edge crosses are all positive?  False
@@ -357,6 +400,24 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
     }
 }
 
+/* Starts the walk of ray `gid`.  Returns false for a ray that misses the mesh. */
+inline bool start_walk(WalkState *st, Pixel *px, int *steps, const Ray *ray, int tet, int face,
+                       __global const float4 *points, __global const float *sigma,
+                       __global const float *sh, __global const int4 *tets,
+                       __global const int4 *neighbors) {
+    if (tet < 0) return false;
+    if (face < 0) {
+        StartInside s = start_inside_geometry(ray, tet, points, sigma, sh, tets, neighbors);
+        composite_segment(px, 0.0f, s.exit.t, s.sigma0, s.exit.sigma, s.colour0, s.exit.colour);
+        enter_from_inside(st, &s);
+        *steps = 1;
+    } else {
+        enter_from_hull(st, ray, tet, face, points, sigma, sh, tets);
+        *steps = 0;
+    }
+    return true;
+}
+
 __kernel void tet_trace_forward(const int n_rays,
                                 __global const float4 *points,       // [N] xyz, w unused
                                 __global const float *sigma,         // [N] softplus(density_raw)
@@ -369,9 +430,9 @@ __kernel void tet_trace_forward(const int n_rays,
                                 __global const int *start_face,      // [R] -1 = origin inside
                                 const float4 background,
                                 const float transmittance_threshold, const int max_steps,
-                                __global float4 *out_rgba,   // [R] rgb + T*background, alpha
-                                __global float *out_depth,   // [R]
-                                __global int *out_steps) {   // [R]
+                                __global float4 *out_colour,  // [R] rgb + T*background, T
+                                __global float *out_depth,    // [R]
+                                __global int *out_steps) {    // [R]
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
 
@@ -380,32 +441,353 @@ __kernel void tet_trace_forward(const int n_rays,
     px.colour = (float4)(0.0f);
     px.depth = 0.0f;
     int steps = 0;
-
-    int tet = start_tet[gid];
-    if (tet >= 0) {
-        Ray ray;
-        init_ray(&ray, ray_origins, ray_dirs, gid);
-        WalkState st;
-        int face = start_face[gid];
-        int next;
-        if (face < 0) {
-            next = start_inside(&st, &px, &ray, tet, points, sigma, sh, tets, neighbors);
-            steps = 1;
-        } else {
-            start_outside(&st, &ray, tet, face, points, sigma, sh, tets);
-            next = tet;
-        }
-        while (next >= 0 && steps < max_steps && px.transmittance >= transmittance_threshold) {
-            st.tet = next;
-            next = walk_step(&st, &px, &ray, points, sigma, sh, tets, neighbors);
+    Ray ray;
+    init_ray(&ray, ray_origins, ray_dirs, gid);
+    WalkState st;
+    if (start_walk(&st, &px, &steps, &ray, start_tet[gid], start_face[gid], points, sigma, sh,
+                   tets, neighbors)) {
+        while (st.tet >= 0 && steps < max_steps &&
+               px.transmittance >= transmittance_threshold) {
+            Step s = step_geometry(&st, &ray, points, sigma, sh, tets, neighbors);
+            if (s.next == -2) break;
+            composite_segment(&px, st.entry.t, s.t_out, st.entry.sigma, s.exit.sigma,
+                              st.entry.colour, s.exit.colour);
+            advance(&st, &s);
             ++steps;
         }
     }
-    float4 rgba = px.colour + px.transmittance * background;
-    rgba.w = 1.0f - px.transmittance;
-    out_rgba[gid] = rgba;
+    float4 colour = px.colour + px.transmittance * background;
+    colour.w = px.transmittance;
+    out_colour[gid] = colour;
     out_depth[gid] = px.depth;
     out_steps[gid] = steps;
+}
+
+/* ---- Backward ----------------------------------------------------------------------
+ * DESIGN.md 4.3.  The ray is re-traced with step_geometry; per segment the loss
+ * gradient reaches (sigma, colour) at the entry and exit points and the two distances.
+ * Per-vertex gradients are summed in registers while the vertex stays on the walk's
+ * face and written (atomically, fixed point) once, when it leaves. */
+
+typedef struct {
+    float4 position;
+    float sigma;
+    float4 colour;
+} VertexGrad;
+
+inline VertexGrad zero_grad(void) {
+    VertexGrad g;
+    g.position = (float4)(0.0f);
+    g.sigma = 0.0f;
+    g.colour = (float4)(0.0f);
+    return g;
+}
+
+typedef struct {
+    __global long *points;  // [N, 4] fixed point
+    __global long *sigma;   // [N]
+    __global long *sh;      // [N, SH_K, 3]
+    __global int *status;   // [2]
+} GradTargets;
+
+inline void flush_vertex(const GradTargets *out, const RayVertex *v, const VertexGrad *g,
+                         const Ray *ray) {
+    size_t id = (size_t)v->id;
+    atomic_add_fixed(&out->points[4 * id + 0], g->position.x, out->status);
+    atomic_add_fixed(&out->points[4 * id + 1], g->position.y, out->status);
+    atomic_add_fixed(&out->points[4 * id + 2], g->position.z, out->status);
+    atomic_add_fixed(&out->sigma[id], g->sigma, out->status);
+    /* Colour = max(0, 0.5 + sum_k Y_k sh_k): where the clamp bit, nothing flows. */
+    float gr = (v->unclamped & 1) ? g->colour.x : 0.0f;
+    float gg = (v->unclamped & 2) ? g->colour.y : 0.0f;
+    float gb = (v->unclamped & 4) ? g->colour.z : 0.0f;
+    __global long *sh_grad = out->sh + id * (SH_K * 3);
+    for (int k = 0; k < SH_K; ++k) {
+        atomic_add_fixed(&sh_grad[3 * k + 0], ray->basis[k] * gr, out->status);
+        atomic_add_fixed(&sh_grad[3 * k + 1], ray->basis[k] * gg, out->status);
+        atomic_add_fixed(&sh_grad[3 * k + 2], ray->basis[k] * gb, out->status);
+    }
+}
+
+inline float4 vec2_to_world(const Ray *ray, float gx, float gy, float gz) {
+    return gx * ray->e1 + gy * ray->e2 + gz * ray->dir;
+}
+
+/* Pull the gradient of a face point (upstream: dL/dlam_k for the interpolated values and
+ * dL/dt) back to the positions of its three vertices, through the normalized edge
+ * crosses: lam_k = w_k / W, w_a = cross(q_b, q_c) (cyclic), t = sum lam_k z_k. */
+inline void face_point_backward(const FacePoint *f, const RayVertex *v0, const RayVertex *v1,
+                                const RayVertex *v2, const float *grad_lam, float grad_t,
+                                const Ray *ray, VertexGrad *g0, VertexGrad *g1,
+                                VertexGrad *g2) {
+    if (!(f->weight_sum > 0.0f)) return;
+    float z[3] = {v0->z, v1->z, v2->z};
+    float gl[3];
+    for (int k = 0; k < 3; ++k) gl[k] = grad_lam[k] + grad_t * z[k];
+    float mean = f->lam[0] * gl[0] + f->lam[1] * gl[1] + f->lam[2] * gl[2];
+    float inv = 1.0f / f->weight_sum;
+    float gw[3];
+    for (int k = 0; k < 3; ++k) gw[k] = f->weight[k] > 0.0f ? (gl[k] - mean) * inv : 0.0f;
+    vec2 q0 = v0->q, q1 = v1->q, q2 = v2->q;
+    /* w0 = cross(q1, q2), w1 = cross(q2, q0), w2 = cross(q0, q1). */
+    /* d cross(a, b)/da = (b.y, -b.x), d cross(a, b)/db = (-a.y, a.x). */
+    float g0x = gw[2] * q1.y - gw[1] * q2.y;
+    float g0y = gw[1] * q2.x - gw[2] * q1.x;
+    float g1x = gw[0] * q2.y - gw[2] * q0.y;
+    float g1y = gw[2] * q0.x - gw[0] * q2.x;
+    float g2x = gw[1] * q0.y - gw[0] * q1.y;
+    float g2y = gw[0] * q1.x - gw[1] * q0.x;
+    g0->position += vec2_to_world(ray, g0x, g0y, grad_t * f->lam[0]);
+    g1->position += vec2_to_world(ray, g1x, g1y, grad_t * f->lam[1]);
+    g2->position += vec2_to_world(ray, g2x, g2y, grad_t * f->lam[2]);
+}
+
+/* Pixel state of the backward re-trace: the forward's running sums, and what the loss
+ * says about the final pixel. */
+typedef struct {
+    float transmittance;
+    float4 colour;  /* C up to and including the current segment */
+    float depth;
+    float4 grad_rgb;
+    float grad_depth;
+    float4 final_rgb; /* rgb with background, from the forward */
+    float final_depth;
+    float tail;       /* -T_final * dL/dalpha */
+} BackPixel;
+
+typedef struct {
+    float sigma_in, sigma_out, t_in, t_out;
+    float4 colour_in, colour_out;
+} SegmentGrad;
+
+inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, float sigma_in,
+                                    float sigma_out, float4 colour_in, float4 colour_out) {
+    SegmentGrad g;
+    g.sigma_in = g.sigma_out = g.t_in = g.t_out = 0.0f;
+    g.colour_in = g.colour_out = (float4)(0.0f);
+    if (t_out <= 0.0f) return g;
+    float clipped = clip_to_origin(&t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
+    float length = clamp0(t_out - t_in);
+    float a = sigma_in * length, b = sigma_out * length;
+    SegmentIntegral s = segment_integral(a, b);
+    float2 m = segment_moments(a, b);
+
+    float transmittance = px->transmittance;
+    float4 seg_colour = s.one_minus_psi * colour_in + s.psi_minus_zeta * colour_out;
+    float seg_depth = t_in * s.one_minus_zeta + length * s.psi_minus_zeta;
+    px->colour += transmittance * seg_colour;
+    px->depth += transmittance * seg_depth;
+    px->transmittance *= s.zeta;
+    /* dL/dzeta * dzeta/da: zeta scales everything behind this segment, and
+     * dzeta/da = -zeta/2, so only the sum behind (not divided by T) is needed. */
+    float behind = dot3(px->grad_rgb, px->final_rgb - px->colour) +
+                   px->grad_depth * (px->final_depth - px->depth) + px->tail;
+
+    float4 grad_c = transmittance * px->grad_rgb;
+    float grad_d = transmittance * px->grad_depth;
+    float psi_a = -(m.x - 0.5f * m.y), psi_b = -0.5f * m.y, half_zeta = 0.5f * s.zeta;
+    float4 colour_step = colour_out - colour_in;
+    float grad_a = dot3(grad_c, colour_step * psi_a + colour_out * half_zeta) +
+                   grad_d * (t_in * half_zeta + length * (psi_a + half_zeta)) - 0.5f * behind;
+    float grad_b = dot3(grad_c, colour_step * psi_b + colour_out * half_zeta) +
+                   grad_d * (t_in * half_zeta + length * (psi_b + half_zeta)) - 0.5f * behind;
+    float grad_length = grad_a * sigma_in + grad_b * sigma_out + grad_d * s.psi_minus_zeta;
+    g.sigma_in = grad_a * length;
+    g.sigma_out = grad_b * length;
+    g.colour_in = grad_c * s.one_minus_psi;
+    g.colour_out = grad_c * s.psi_minus_zeta;
+    g.t_out = grad_length;
+    g.t_in = -grad_length + grad_d * s.one_minus_zeta;
+    if (clipped > 0.0f) {
+        /* The cut point moves with the segment; that (rare, degenerate-start) position
+         * dependence is left out, the field values are distributed exactly. */
+        g.sigma_out += g.sigma_in * clipped;
+        g.sigma_in *= 1.0f - clipped;
+        g.colour_out += g.colour_in * clipped;
+        g.colour_in *= 1.0f - clipped;
+        g.t_in = 0.0f;
+    }
+    return g;
+}
+
+/* dL/dlam for the three vertices of a face point, from dL/dsigma and dL/dcolour there. */
+inline void grad_lam_of(const RayVertex *v0, const RayVertex *v1, const RayVertex *v2,
+                        float grad_sigma, float4 grad_colour, float *out) {
+    out[0] = grad_sigma * v0->sigma + dot3(grad_colour, v0->colour);
+    out[1] = grad_sigma * v1->sigma + dot3(grad_colour, v1->colour);
+    out[2] = grad_sigma * v2->sigma + dot3(grad_colour, v2->colour);
+}
+
+inline void add_field_grad(VertexGrad *g, float lam, float grad_sigma, float4 grad_colour) {
+    g->sigma += lam * grad_sigma;
+    g->colour += lam * grad_colour;
+}
+
+/* The first segment of a ray starting inside: from the origin (barycentrics from
+ * volumes) to the exit face.  Flushes the vertex not on the exit face; leaves the
+ * exit face's gradients in face_grad and its pending point gradient in pending. */
+inline void start_inside_backward(BackPixel *px, const StartInside *s, const Ray *ray,
+                                  const GradTargets *out, VertexGrad *face_grad,
+                                  float *pending_lam, float *pending_t) {
+    VertexGrad vg[4];
+    for (int k = 0; k < 4; ++k) vg[k] = zero_grad();
+    SegmentGrad g =
+        segment_backward(px, 0.0f, s->exit.t, s->sigma0, s->exit.sigma, s->colour0,
+                         s->exit.colour);
+    /* Origin end: lam_k = V_k / sum V, V_k = orient3 with vertex k replaced by 0. */
+    float grad_lam[4];
+    float mean = 0.0f;
+    for (int k = 0; k < 4; ++k) {
+        add_field_grad(&vg[k], s->lam[k], g.sigma_in, g.colour_in);
+        grad_lam[k] = g.sigma_in * s->v[k].sigma + dot3(g.colour_in, s->v[k].colour);
+        mean += s->lam[k] * grad_lam[k];
+    }
+    if (s->volume_sum > 0.0f) {
+        float inv = 1.0f / s->volume_sum;
+        float4 zero = (float4)(0.0f);
+        for (int k = 0; k < 4; ++k) {
+            if (!(s->volume[k] > 0.0f)) continue;
+            float gv = (grad_lam[k] - mean) * inv;
+            float4 q[4];
+            for (int j = 0; j < 4; ++j) q[j] = j == k ? zero : s->p[j];
+            /* d orient3(q0..q3)/dq_j for u = q1-q0, v = q2-q0, w = q3-q0. */
+            float4 u = q[1] - q[0], v = q[2] - q[0], w = q[3] - q[0];
+            float4 d1 = cross3(v, w), d2 = cross3(w, u), d3 = cross3(u, v);
+            float4 d[4] = {-(d1 + d2 + d3), d1, d2, d3};
+            for (int j = 0; j < 4; ++j)
+                if (j != k) vg[j].position += gv * d[j];
+        }
+    }
+    /* Exit end. */
+    int f = s->exit_face;
+    const RayVertex *e0 = &s->v[FACE_VERTS[f][0]];
+    const RayVertex *e1 = &s->v[FACE_VERTS[f][1]];
+    const RayVertex *e2 = &s->v[FACE_VERTS[f][2]];
+    for (int k = 0; k < 3; ++k)
+        add_field_grad(&vg[FACE_VERTS[f][k]], s->exit.lam[k], g.sigma_out, g.colour_out);
+    grad_lam_of(e0, e1, e2, g.sigma_out, g.colour_out, pending_lam);
+    *pending_t = g.t_out;
+    flush_vertex(out, &s->v[f], &vg[f], ray); /* vertex f is opposite the exit face */
+    for (int k = 0; k < 3; ++k) face_grad[k] = vg[FACE_VERTS[f][k]];
+}
+
+__kernel void tet_trace_backward(const int n_rays,
+                                 __global const float4 *points,       // [N]
+                                 __global const float *sigma,         // [N]
+                                 __global const float *sh,            // [N, SH_K, 3]
+                                 __global const int4 *tets,           // [T]
+                                 __global const int4 *neighbors,      // [T]
+                                 __global const float4 *ray_origins,  // [R]
+                                 __global const float4 *ray_dirs,     // [R]
+                                 __global const int *start_tet,       // [R]
+                                 __global const int *start_face,      // [R]
+                                 const float transmittance_threshold, const int max_steps,
+                                 __global const float4 *out_colour,   // [R] forward output
+                                 __global const float *out_depth,     // [R] forward output
+                                 __global const float4 *grad_colour,  // [R] dL/drgb, dL/dalpha
+                                 __global const float *grad_depth,    // [R]
+                                 const float grad_scale,  // makes |incoming gradients| <= 1
+                                 __global long *grad_points,  // [N, 4] fixed point, out
+                                 __global long *grad_sigma,   // [N] fixed point, out
+                                 __global long *grad_sh,      // [N, SH_K, 3] fixed point, out
+                                 __global int *status) {      // [2] non-finite, overflow
+    int gid = get_global_id(0);
+    if (gid >= n_rays) return;
+    int tet = start_tet[gid];
+    if (tet < 0) return;
+
+    GradTargets out = {grad_points, grad_sigma, grad_sh, status};
+    float4 g_in = grad_colour[gid] * grad_scale;
+    BackPixel px;
+    px.transmittance = 1.0f;
+    px.colour = (float4)(0.0f);
+    px.depth = 0.0f;
+    px.grad_rgb = (float4)(g_in.x, g_in.y, g_in.z, 0.0f);
+    px.grad_depth = grad_depth[gid] * grad_scale;
+    float4 final = out_colour[gid];
+    px.final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
+    px.final_depth = out_depth[gid];
+    px.tail = -final.w * g_in.w; /* alpha = 1 - T_final */
+
+    Ray ray;
+    init_ray(&ray, ray_origins, ray_dirs, gid);
+    WalkState st;
+    VertexGrad face_grad[3];
+    float pending_lam[3] = {0.0f, 0.0f, 0.0f};
+    float pending_t = 0.0f;
+    int steps;
+    int face = start_face[gid];
+    if (face < 0) {
+        StartInside s = start_inside_geometry(&ray, tet, points, sigma, sh, tets, neighbors);
+        start_inside_backward(&px, &s, &ray, &out, face_grad, pending_lam, &pending_t);
+        enter_from_inside(&st, &s);
+        steps = 1;
+    } else {
+        enter_from_hull(&st, &ray, tet, face, points, sigma, sh, tets);
+        for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
+        steps = 0;
+    }
+
+    while (st.tet >= 0 && steps < max_steps && px.transmittance >= transmittance_threshold) {
+        Step s = step_geometry(&st, &ray, points, sigma, sh, tets, neighbors);
+        if (s.next == -2) break;
+        SegmentGrad g = segment_backward(&px, st.entry.t, s.t_out, st.entry.sigma,
+                                         s.exit.sigma, st.entry.colour, s.exit.colour);
+        /* Entry point: finish its gradient (the previous segment left its part pending)
+         * and pull it back to the entry face's vertices. */
+        float lam_in[3];
+        grad_lam_of(&st.face[0], &st.face[1], &st.face[2], g.sigma_in, g.colour_in, lam_in);
+        for (int k = 0; k < 3; ++k) {
+            add_field_grad(&face_grad[k], st.entry.lam[k], g.sigma_in, g.colour_in);
+            pending_lam[k] += lam_in[k];
+        }
+        face_point_backward(&st.entry, &st.face[0], &st.face[1], &st.face[2], pending_lam,
+                            pending_t + g.t_in, &ray, &face_grad[0], &face_grad[1],
+                            &face_grad[2]);
+        /* Exit point, on (N, X, Y): field gradients now, the point's own gradient once
+         * the next segment has added its share. */
+        VertexGrad n_grad = zero_grad();
+        add_field_grad(&n_grad, s.exit.lam[0], g.sigma_out, g.colour_out);
+        add_field_grad(&face_grad[s.x], s.exit.lam[1], g.sigma_out, g.colour_out);
+        add_field_grad(&face_grad[s.y], s.exit.lam[2], g.sigma_out, g.colour_out);
+        grad_lam_of(&s.n, &st.face[s.x], &st.face[s.y], g.sigma_out, g.colour_out,
+                    pending_lam);
+        pending_t = g.t_out;
+        flush_vertex(&out, &st.face[s.drop], &face_grad[s.drop], &ray);
+        VertexGrad gx = face_grad[s.x], gy = face_grad[s.y];
+        face_grad[0] = n_grad;
+        face_grad[1] = gx;
+        face_grad[2] = gy;
+        advance(&st, &s);
+        ++steps;
+    }
+    /* The last exit point, and the vertices still on the face. */
+    face_point_backward(&st.entry, &st.face[0], &st.face[1], &st.face[2], pending_lam, pending_t,
+                        &ray, &face_grad[0], &face_grad[1], &face_grad[2]);
+    for (int k = 0; k < 3; ++k) flush_vertex(&out, &st.face[k], &face_grad[k], &ray);
+}
+
+/* Fixed-point sums -> float gradients of the parameters (softplus chained on sigma). */
+__kernel void finalize_gradients(const int n_points,
+                                 __global const float *density_raw,   // [N]
+                                 __global const long *grad_points_fx, // [N, 4]
+                                 __global const long *grad_sigma_fx,  // [N]
+                                 __global const long *grad_sh_fx,     // [N, SH_K, 3]
+                                 const float unscale,  // 1 / (grad_scale * 2^30)
+                                 __global float4 *grad_points,        // [N]
+                                 __global float *grad_density_raw,    // [N]
+                                 __global float *grad_sh) {           // [N, SH_K, 3]
+    int gid = get_global_id(0);
+    if (gid >= n_points) return;
+    size_t i = (size_t)gid;
+    grad_points[i] = (float4)((float)grad_points_fx[4 * i + 0] * unscale,
+                              (float)grad_points_fx[4 * i + 1] * unscale,
+                              (float)grad_points_fx[4 * i + 2] * unscale, 0.0f);
+    float rho = density_raw[i];
+    float dsigma_drho = 1.0f / (1.0f + exp(-rho));
+    grad_density_raw[i] = (float)grad_sigma_fx[i] * unscale * dsigma_drho;
+    for (int k = 0; k < SH_K * 3; ++k)
+        grad_sh[i * (SH_K * 3) + k] = (float)grad_sh_fx[i * (SH_K * 3) + k] * unscale;
 }
 
 /* Segment integral alone, for tests against quadrature. */

@@ -4,13 +4,22 @@ __version__ = "0.1.0"
 
 from .camera import Camera, look_at
 from .device import DeviceError, KernelBuildError, choose_device, get_device, list_devices
-from .foam import Foam
-from .render import RenderConfig, RenderOutput, render, render_rays
+from .foam import Foam, Gradients
+from .render import (
+    RenderConfig,
+    RenderOutput,
+    TracedRays,
+    render,
+    render_rays,
+    trace,
+    trace_camera,
+)
 
 __all__ = [
     "Camera",
     "DeviceError",
     "Foam",
+    "Gradients",
     "KernelBuildError",
     "RenderConfig",
     "RenderOutput",
@@ -21,4 +30,7 @@ __all__ = [
     "look_at",
     "render",
     "render_rays",
+    "trace",
+    "trace_camera",
+    "TracedRays",
 ]

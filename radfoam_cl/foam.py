@@ -2,11 +2,30 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .mesh import TetMesh, build_mesh
 
 FIELDS = ("tet",)
+# Gradients are summed on the device in fixed point with this many units per 1.0
+# (FIXED_POINT_SCALE in cl/common.h).
+FIXED_POINT_SCALE = 2.0**30
+
+
+@dataclass
+class Gradients:
+    """dL/d(parameter), shaped like the foam's arrays."""
+
+    points: np.ndarray  # (N, 3)
+    density_raw: np.ndarray  # (N,)
+    sh: np.ndarray  # (N, K, 3)
+
+    @classmethod
+    def zeros_like(cls, foam) -> Gradients:
+        return cls(np.zeros_like(foam.points), np.zeros_like(foam.density_raw),
+                   np.zeros_like(foam.sh))
 
 
 def sh_degree_for(n_coeffs: int) -> int:
@@ -25,7 +44,9 @@ class Foam:
     sh: (N, K, 3) with K = (deg+1)^2, deg in 0..3; colour = max(0, 0.5 + sum Y_k sh_k).
     """
 
-    def __init__(self, points, density_raw, sh, field: str = "tet"):
+    def __init__(self, points, density_raw, sh, field: str = "tet", mesh: TetMesh | None = None):
+        """``mesh``: reuse these tables instead of tetrahedralizing (the caller vouches
+        that they belong to ``points``)."""
         if field not in FIELDS:
             raise ValueError(f"unknown field {field!r}; available: {', '.join(FIELDS)}")
         points = np.asarray(points)
@@ -41,7 +62,7 @@ class Foam:
             if not np.isfinite(values).all():
                 raise ValueError(f"{name} has non-finite values")
         self.field = field
-        self.mesh: TetMesh = build_mesh(points)
+        self.mesh: TetMesh = build_mesh(points) if mesh is None else mesh
         self.points = np.ascontiguousarray(points, dtype=np.float32)
         self.density_raw = np.ascontiguousarray(density_raw, dtype=np.float32)
         self.sh = np.ascontiguousarray(sh, dtype=np.float32)
@@ -66,7 +87,8 @@ class Foam:
         if state is None:
             from .device import as_float4
 
-            flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+            # Read-write: training updates the parameters in place on the device.
+            flags = cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR
             ctx = device.context
 
             def upload(array):
@@ -87,3 +109,63 @@ class Foam:
             }
             self._device_state[key] = state
         return state
+
+    def gradient_buffers(self, device) -> dict:
+        """Device buffers the backward pass accumulates into (fixed point) and the float
+        gradients it finalizes them to, allocated once per context."""
+        import pyopencl as cl
+
+        state = self.device_buffers(device)
+        grads = state.get("grads")
+        if grads is None:
+            ctx, rw = device.context, cl.mem_flags.READ_WRITE
+            n, k3 = self.n_points, self.sh.shape[1] * 3
+            grads = {
+                "points_fx": cl.Buffer(ctx, rw, size=8 * 4 * n),
+                "sigma_fx": cl.Buffer(ctx, rw, size=8 * n),
+                "sh_fx": cl.Buffer(ctx, rw, size=8 * k3 * n),
+                "status": cl.Buffer(ctx, rw, size=8),
+                "points": cl.Buffer(ctx, rw, size=16 * n),
+                "density_raw": cl.Buffer(ctx, rw, size=4 * n),
+                "sh": cl.Buffer(ctx, rw, size=4 * k3 * n),
+            }
+            state["grads"] = grads
+        return grads
+
+    def zero_gradients(self, device) -> None:
+        import pyopencl as cl
+
+        grads = self.gradient_buffers(device)
+        for name in ("points_fx", "sigma_fx", "sh_fx", "status"):
+            cl.enqueue_fill_buffer(device.queue, grads[name], np.int32(0), 0, grads[name].size)
+
+    def check_gradient_status(self, device) -> None:
+        """Raise if the backward pass met a non-finite or out-of-range contribution."""
+        import pyopencl as cl
+
+        status = np.empty(2, dtype=np.int32)
+        cl.enqueue_copy(device.queue, status, self.gradient_buffers(device)["status"])
+        if status[0]:
+            raise FloatingPointError(
+                f"backward pass produced {status[0]} non-finite gradient contribution(s)")
+        if status[1]:
+            raise FloatingPointError(
+                f"backward pass: {status[1]} gradient contribution(s) exceeded the "
+                "fixed-point range")
+
+    def read_gradients(self, device) -> Gradients:
+        import pyopencl as cl
+
+        grads = self.gradient_buffers(device)
+        points = np.empty((self.n_points, 4), dtype=np.float32)
+        density = np.empty(self.n_points, dtype=np.float32)
+        sh = np.empty(self.sh.shape, dtype=np.float32)
+        cl.enqueue_copy(device.queue, points, grads["points"])
+        cl.enqueue_copy(device.queue, density, grads["density_raw"])
+        cl.enqueue_copy(device.queue, sh, grads["sh"])
+        device.queue.finish()
+        result = Gradients(points[:, :3].copy(), density, sh)
+        for name in ("points", "density_raw", "sh"):
+            if not np.isfinite(getattr(result, name)).all():
+                raise FloatingPointError(f"non-finite gradient of {name}")
+        return result

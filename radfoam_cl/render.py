@@ -9,7 +9,7 @@ import numpy as np
 
 from .camera import Camera
 from .device import Device, as_float4, get_device
-from .foam import Foam
+from .foam import FIXED_POINT_SCALE, Foam, Gradients
 
 DEFAULT_MAX_STEPS = 100_000
 
@@ -56,100 +56,150 @@ def _event_seconds(event) -> float:
     return (event.profile.end - event.profile.start) * 1e-9
 
 
-def _trace(
-    foam: Foam,
-    device: Device,
-    origins_buf,
-    dirs_buf,
-    inside_tet: np.ndarray,
-    config: RenderConfig,
-    hull_faces: np.ndarray | None = None,
-) -> RenderOutput:
-    """Trace prepared rays. ``hull_faces`` restricts the hull-entry search (default: all
-    hull faces, which every ray may need)."""
+class TracedRays:
+    """Rays traced on the device, with what the backward pass needs kept there.
+
+    ``output()`` reads the forward result back; ``backward(grad_rgb, grad_alpha,
+    grad_depth)`` returns the gradients of the loss with respect to the foam's
+    parameters (see Gradients)."""
+
+    def __init__(self, foam: Foam, device: Device, origins_buf, dirs_buf, start_tet, start_face,
+                 n_rays: int, config: RenderConfig, timings: dict):
+        import pyopencl as cl
+
+        self.foam, self.device, self.config, self.n_rays = foam, device, config, n_rays
+        self.origins_buf, self.dirs_buf = origins_buf, dirs_buf
+        self.start_tet, self.start_face = start_tet, start_face
+        self.kernel_seconds = timings
+        mf = cl.mem_flags
+        self.colour_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * max(n_rays, 1))
+        self.depth_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
+        self.steps_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
+
+    def _defines(self):
+        return {"SH_DEGREE": self.foam.sh_degree}
+
+    def _foam_args(self):
+        b = self.foam.device_buffers(self.device)
+        return [b["points"], b["sigma"], b["sh"], b["tets"], b["neighbors"]]
+
+    def forward(self):
+        background = np.array([*self.config.background, 0.0], dtype=np.float32)
+        ev = self.device.launch(
+            self.device.kernel("tet_trace", "tet_trace_forward", **self._defines()),
+            self.n_rays, np.int32(self.n_rays), *self._foam_args(), self.origins_buf,
+            self.dirs_buf, self.start_tet, self.start_face, background,
+            np.float32(self.config.transmittance_threshold), np.int32(self.config.max_steps),
+            self.colour_buf, self.depth_buf, self.steps_buf)
+        self.kernel_seconds["trace"] = _event_seconds(ev)
+
+    def output(self) -> RenderOutput:
+        import pyopencl as cl
+
+        queue = self.device.queue
+        colour = np.empty((self.n_rays, 4), dtype=np.float32)
+        depth = np.empty(self.n_rays, dtype=np.float32)
+        steps = np.empty(self.n_rays, dtype=np.int32)
+        cl.enqueue_copy(queue, colour, self.colour_buf)
+        cl.enqueue_copy(queue, depth, self.depth_buf)
+        cl.enqueue_copy(queue, steps, self.steps_buf)
+        queue.finish()
+        return RenderOutput(colour[:, :3].copy(), 1.0 - colour[:, 3], depth, steps,
+                            dict(self.kernel_seconds))
+
+    def backward_device(self, grad_colour_buf, grad_depth_buf, grad_scale: float) -> None:
+        """Accumulate into the foam's device gradient buffers (zeroed first).
+        ``grad_colour_buf``: float4 [R] (dL/drgb, dL/dalpha); ``grad_depth_buf``: [R];
+        ``grad_scale`` makes every incoming value at most 1 in magnitude."""
+        foam, device = self.foam, self.device
+        grads = foam.gradient_buffers(device)
+        foam.zero_gradients(device)
+        ev = device.launch(
+            device.kernel("tet_trace", "tet_trace_backward", **self._defines()),
+            self.n_rays, np.int32(self.n_rays), *self._foam_args(), self.origins_buf,
+            self.dirs_buf, self.start_tet, self.start_face,
+            np.float32(self.config.transmittance_threshold), np.int32(self.config.max_steps),
+            self.colour_buf, self.depth_buf, grad_colour_buf, grad_depth_buf,
+            np.float32(grad_scale), grads["points_fx"], grads["sigma_fx"], grads["sh_fx"],
+            grads["status"])
+        self.kernel_seconds["backward"] = _event_seconds(ev)
+        unscale = np.float32(1.0 / (grad_scale * FIXED_POINT_SCALE))
+        b = foam.device_buffers(device)
+        ev = device.launch(
+            device.kernel("tet_trace", "finalize_gradients", **self._defines()),
+            foam.n_points, np.int32(foam.n_points), b["density_raw"], grads["points_fx"],
+            grads["sigma_fx"], grads["sh_fx"], unscale, grads["points"], grads["density_raw"],
+            grads["sh"])
+        self.kernel_seconds["finalize_gradients"] = _event_seconds(ev)
+        foam.check_gradient_status(device)
+
+    def backward(self, grad_rgb, grad_alpha=None, grad_depth=None) -> Gradients:
+        """Gradients of a loss given its gradients with respect to this trace's outputs
+        (grad_rgb (R, 3), grad_alpha (R,), grad_depth (R,); None means zero)."""
+        import pyopencl as cl
+
+        n = self.n_rays
+        grad_colour = np.zeros((n, 4), dtype=np.float32)
+        grad_colour[:, :3] = _as_ray_array(grad_rgb, (n, 3), "grad_rgb")
+        if grad_alpha is not None:
+            grad_colour[:, 3] = _as_ray_array(grad_alpha, (n,), "grad_alpha")
+        depth = np.zeros(n, dtype=np.float32)
+        if grad_depth is not None:
+            depth[:] = _as_ray_array(grad_depth, (n,), "grad_depth")
+        largest = float(max(np.abs(grad_colour).max(initial=0.0), np.abs(depth).max(initial=0.0)))
+        if largest == 0.0:
+            return Gradients.zeros_like(self.foam)
+        mf = cl.mem_flags
+        ctx = self.device.context
+        colour_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=grad_colour)
+        depth_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=depth)
+        self.backward_device(colour_buf, depth_buf, 1.0 / largest)
+        return self.foam.read_gradients(self.device)
+
+
+def _as_ray_array(values, shape, name) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {values.shape}")
+    if not np.isfinite(values).all():
+        raise FloatingPointError(f"{name} has non-finite values")
+    return values.astype(np.float32)
+
+
+def _start_rays(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.ndarray,
+                config: RenderConfig, hull_faces: np.ndarray | None = None) -> TracedRays:
+    """Activate the density, find every ray's start, and return the (not yet traced)
+    rays. ``hull_faces`` restricts the hull-entry search (default: all hull faces,
+    which every ray may need)."""
     import pyopencl as cl
 
-    ctx, queue = device.context, device.queue
+    ctx = device.context
     n_rays = len(inside_tet)
     buffers = foam.device_buffers(device)
     mf = cl.mem_flags
     timings = {}
-
-    ev = device.launch(
-        device.kernel("activations", "activate_density"),
-        foam.n_points,
-        np.int32(foam.n_points),
-        buffers["density_raw"],
-        buffers["sigma"],
-    )
+    ev = device.launch(device.kernel("activations", "activate_density"), foam.n_points,
+                       np.int32(foam.n_points), buffers["density_raw"], buffers["sigma"])
     timings["activate"] = _event_seconds(ev)
 
-    inside_buf = cl.Buffer(
-        ctx,
-        mf.READ_ONLY | mf.COPY_HOST_PTR,
-        hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32),
-    )
+    inside_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                           hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32))
     start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
-    defines = {"SH_DEGREE": foam.sh_degree}
     if hull_faces is None:
         hull_buf, n_hull = buffers["hull_faces"], len(foam.mesh.hull_faces)
     else:
         n_hull = len(hull_faces)
-        hull_buf = cl.Buffer(
-            ctx,
-            mf.READ_ONLY | mf.COPY_HOST_PTR,
-            hostbuf=np.ascontiguousarray(hull_faces if n_hull else np.zeros((1, 4), np.int32)),
-        )
-    ev = device.launch(
-        device.kernel("tet_trace", "hull_entry", **defines),
-        n_rays,
-        np.int32(n_rays),
-        np.int32(n_hull),
-        buffers["points"],
-        buffers["tets"],
-        hull_buf,
-        origins_buf,
-        dirs_buf,
-        inside_buf,
-        start_tet,
-        start_face,
-    )
+        hull_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                             hostbuf=np.ascontiguousarray(
+                                 hull_faces if n_hull else np.zeros((1, 4), np.int32)))
+    ev = device.launch(device.kernel("tet_trace", "hull_entry", SH_DEGREE=foam.sh_degree),
+                       n_rays, np.int32(n_rays), np.int32(n_hull), buffers["points"],
+                       buffers["tets"], hull_buf, origins_buf, dirs_buf, inside_buf, start_tet,
+                       start_face)
     timings["hull_entry"] = _event_seconds(ev)
-
-    rgba = np.empty((n_rays, 4), dtype=np.float32)
-    depth = np.empty(n_rays, dtype=np.float32)
-    steps = np.empty(n_rays, dtype=np.int32)
-    rgba_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=rgba.nbytes)
-    depth_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=depth.nbytes)
-    steps_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=steps.nbytes)
-    background = np.array([*config.background, 0.0], dtype=np.float32)
-    ev = device.launch(
-        device.kernel("tet_trace", "tet_trace_forward", **defines),
-        n_rays,
-        np.int32(n_rays),
-        buffers["points"],
-        buffers["sigma"],
-        buffers["sh"],
-        buffers["tets"],
-        buffers["neighbors"],
-        origins_buf,
-        dirs_buf,
-        start_tet,
-        start_face,
-        background,
-        np.float32(config.transmittance_threshold),
-        np.int32(config.max_steps),
-        rgba_buf,
-        depth_buf,
-        steps_buf,
-    )
-    timings["trace"] = _event_seconds(ev)
-    cl.enqueue_copy(queue, rgba, rgba_buf)
-    cl.enqueue_copy(queue, depth, depth_buf)
-    cl.enqueue_copy(queue, steps, steps_buf)
-    queue.finish()
-    return RenderOutput(rgba[:, :3].copy(), rgba[:, 3].copy(), depth, steps, timings)
+    return TracedRays(foam, device, origins_buf, dirs_buf, start_tet, start_face, n_rays,
+                      config, timings)
 
 
 def _config(background, transmittance_threshold, max_steps) -> RenderConfig:
@@ -158,48 +208,55 @@ def _config(background, transmittance_threshold, max_steps) -> RenderConfig:
     )
 
 
-def render_rays(
-    foam: Foam,
-    origins,
-    directions,
-    background=(0.0, 0.0, 0.0),
-    transmittance_threshold: float = 1e-4,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    device: Device | None = None,
-) -> RenderOutput:
-    """Render arbitrary rays. ``origins``, ``directions``: (R, 3); directions are
-    normalized here. Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,)."""
-    start = time.perf_counter()
-    config = _config(background, transmittance_threshold, max_steps)
+def _prepare_rays(foam, origins, directions, config, device):
     origins = np.asarray(origins, dtype=np.float64)
     directions = np.asarray(directions, dtype=np.float64)
     if origins.ndim != 2 or origins.shape[1] != 3 or directions.shape != origins.shape:
         raise ValueError(
             f"origins and directions must both be (R, 3), got {origins.shape} "
-            f"and {directions.shape}"
-        )
+            f"and {directions.shape}")
     if not (np.isfinite(origins).all() and np.isfinite(directions).all()):
         raise ValueError("origins and directions must be finite")
     norms = np.linalg.norm(directions, axis=1, keepdims=True)
     if (norms == 0).any():
         raise ValueError(f"{int((norms == 0).sum())} ray direction(s) have zero length")
-    n_rays = len(origins)
-    if n_rays == 0:
-        empty = np.zeros(0, dtype=np.float32)
-        return RenderOutput(
-            np.zeros((0, 3), np.float32), empty, empty.copy(), np.zeros(0, np.int32)
-        )
-    device = device or get_device()
+    if len(origins) == 0:
+        raise ValueError("no rays to trace")
     import pyopencl as cl
 
     mf = cl.mem_flags
-    origins_buf = cl.Buffer(
-        device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(origins)
-    )
-    dirs_buf = cl.Buffer(
-        device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(directions / norms)
-    )
-    out = _trace(foam, device, origins_buf, dirs_buf, foam.mesh.locate(origins), config)
+    origins_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                            hostbuf=as_float4(origins))
+    dirs_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                         hostbuf=as_float4(directions / norms))
+    return _start_rays(foam, device, origins_buf, dirs_buf, foam.mesh.locate(origins), config)
+
+
+def trace(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
+          transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
+          device: Device | None = None) -> TracedRays:
+    """Differentiable render of arbitrary rays: ``fwd = trace(...)``; ``fwd.output()``
+    is what render_rays returns, ``fwd.backward(grad_rgb, grad_alpha, grad_depth)`` the
+    gradients with respect to the foam's points, density_raw and sh."""
+    config = _config(background, transmittance_threshold, max_steps)
+    device = device or get_device()
+    traced = _prepare_rays(foam, origins, directions, config, device)
+    traced.forward()
+    return traced
+
+
+def render_rays(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
+                transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
+                device: Device | None = None) -> RenderOutput:
+    """Render arbitrary rays. ``origins``, ``directions``: (R, 3); directions are
+    normalized here. Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,)."""
+    start = time.perf_counter()
+    if len(np.asarray(origins)) == 0 and np.asarray(origins).ndim == 2:
+        empty = np.zeros(0, dtype=np.float32)
+        return RenderOutput(np.zeros((0, 3), np.float32), empty, empty.copy(),
+                            np.zeros(0, np.int32))
+    out = trace(foam, origins, directions, background, transmittance_threshold, max_steps,
+                device).output()
     out.total_seconds = time.perf_counter() - start
     return out
 
@@ -245,16 +302,10 @@ def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:
     return faces[side > -1e-6 * scale]
 
 
-def render(
-    foam: Foam,
-    camera: Camera,
-    background=(0.0, 0.0, 0.0),
-    transmittance_threshold: float = 1e-4,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    device: Device | None = None,
-) -> RenderOutput:
-    """Render a camera's image; fields shaped (H, W, ...)."""
-    start = time.perf_counter()
+def trace_camera(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
+                 transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
+                 device: Device | None = None) -> TracedRays:
+    """trace() for a camera's pixels (rays generated on the device)."""
     config = _config(background, transmittance_threshold, max_steps)
     device = device or get_device()
     origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device)
@@ -262,8 +313,19 @@ def render(
     start_tet = int(foam.mesh.locate(camera.centre[None])[0])
     inside_tet = np.full(camera.n_pixels, start_tet, dtype=np.int32)
     hull_faces = front_facing_hull_faces(foam, camera.centre) if start_tet < 0 else None
-    out = _trace(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
-    out.kernel_seconds["rays"] = ray_seconds
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
+    traced.kernel_seconds["rays"] = ray_seconds
+    traced.forward()
+    return traced
+
+
+def render(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
+           transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
+           device: Device | None = None) -> RenderOutput:
+    """Render a camera's image; fields shaped (H, W, ...)."""
+    start = time.perf_counter()
+    out = trace_camera(foam, camera, background, transmittance_threshold, max_steps,
+                       device).output()
     out.total_seconds = time.perf_counter() - start
     return out.reshape(camera.height, camera.width)
 
