@@ -77,14 +77,17 @@ def segment_psi(a: float, b: float) -> tuple[float, float, float]:
 PARALLEL_TOLERANCE = 1e-10
 
 
-def ray_tet_intervals(
-    points: np.ndarray, tets: np.ndarray, origin: np.ndarray, direction: np.ndarray
-):
+def ray_tet_intervals(points: np.ndarray, tets: np.ndarray, origin: np.ndarray,
+                      direction: np.ndarray, return_faces: bool = False):
     """Parameter interval [t_min, t_max] (t >= 0) of the ray inside each tet, by clipping
-    against the four face planes; empty intervals have t_min > t_max."""
+    against the four face planes; empty intervals have t_min > t_max. With
+    ``return_faces``, also the index (opposite vertex) of the face that sets each bound,
+    -1 where t_min is the ray origin."""
     v = points[tets]  # (T, 4, 3)
     t_min = np.zeros(len(tets))
     t_max = np.full(len(tets), np.inf)
+    face_min = np.full(len(tets), -1)
+    face_max = np.full(len(tets), -1)
     for k in range(4):
         others = [j for j in range(4) if j != k]
         a, b, c = v[:, others[0]], v[:, others[1]], v[:, others[2]]
@@ -100,12 +103,16 @@ def ray_tet_intervals(
         parallel = np.abs(rate) < PARALLEL_TOLERANCE
         with np.errstate(divide="ignore", invalid="ignore"):
             t_cross = -distance / rate
-        entering = ~parallel & (rate > 0)
-        leaving = ~parallel & (rate < 0)
+        entering = ~parallel & (rate > 0) & (t_cross > t_min)
+        leaving = ~parallel & (rate < 0) & (t_cross < t_max)
         parallel_out = parallel & (distance < -PARALLEL_TOLERANCE)
-        t_min = np.where(entering, np.maximum(t_min, t_cross), t_min)
-        t_max = np.where(leaving, np.minimum(t_max, t_cross), t_max)
+        t_min = np.where(entering, t_cross, t_min)
+        face_min = np.where(entering, k, face_min)
+        t_max = np.where(leaving, t_cross, t_max)
+        face_max = np.where(leaving, k, face_max)
         t_max = np.where(parallel_out, -np.inf, t_max)
+    if return_faces:
+        return t_min, t_max, face_min, face_max
     return t_min, t_max
 
 

@@ -1,0 +1,127 @@
+"""Gradients of the tet render (DESIGN.md 4.3).
+
+(a) the float64 reference's analytic gradients against central finite differences of
+the float64 reference forward; (b) the kernel's backward, as a vector-Jacobian product
+with one random cotangent, against the reference. Rays are random, so they avoid
+faces and edges with probability one: no outliers are allowed."""
+
+import numpy as np
+import pytest
+from conftest import inside_rays, outside_rays, random_foam
+
+import radfoam_cl as rf
+from radfoam_cl.reference import tet_gradients, tet_render
+
+BACKGROUND = (0.3, 0.2, 0.1)
+
+
+def cotangent(rng, n):
+    return rng.normal(size=(n, 3)), rng.normal(size=n), rng.normal(size=n)
+
+
+def mixed_rays(rng, n_inside, n_outside):
+    o_in, d_in = inside_rays(rng, n_inside)
+    o_out, d_out = outside_rays(rng, n_outside)
+    return np.concatenate([o_in, o_out]), np.concatenate([d_in, d_out])
+
+
+def test_reference_gradients_match_finite_differences(rng):
+    foam = random_foam(rng, n_points=60, sh_degree=2, density_mean=0.5)
+    points = foam.mesh.delaunay.points.copy()
+    density = foam.density_raw.astype(np.float64)
+    sh = foam.sh.astype(np.float64)
+    tets = foam.mesh.tets
+    origins, directions = mixed_rays(rng, 3, 3)
+    grad_rgb, grad_alpha, grad_depth = cotangent(rng, len(origins))
+
+    def loss(p, d, s):
+        rgb, alpha, depth = tet_render.render_rays(
+            p, d, s, tets, origins, directions, BACKGROUND, transmittance_threshold=0.0
+        )
+        return (rgb * grad_rgb).sum() + alpha @ grad_alpha + depth @ grad_depth
+
+    g_points, g_density, g_sh = tet_gradients.render_gradients(
+        points, density, sh, tets, origins, directions, grad_rgb, grad_alpha, grad_depth, BACKGROUND
+    )
+    touched = np.nonzero(np.abs(g_density) > 1e-6)[0]
+    assert len(touched) >= 6, "the rays must see some points"
+    h = 1e-6
+    for i in rng.choice(touched, 6, replace=False):
+        for name, array, index, analytic in (
+            ("points", points, (i, int(rng.integers(3))), g_points),
+            ("density", density, (i,), g_density),
+            ("sh", sh, (i, int(rng.integers(sh.shape[1])), int(rng.integers(3))), g_sh),
+        ):
+            plus, minus = array.copy(), array.copy()
+            plus[index] += h
+            minus[index] -= h
+            args_plus = [plus if a is array else a for a in (points, density, sh)]
+            args_minus = [minus if a is array else a for a in (points, density, sh)]
+            numeric = (loss(*args_plus) - loss(*args_minus)) / (2 * h)
+            assert abs(analytic[index] - numeric) <= 1e-6 + 1e-5 * abs(numeric), (
+                f"{name}{index}: analytic {analytic[index]} vs numeric {numeric}"
+            )
+
+
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])
+def test_kernel_backward_matches_reference(device, sh_degree, density_mean):
+    rng = np.random.default_rng(100 + sh_degree)
+    foam = random_foam(rng, n_points=150, sh_degree=sh_degree, density_mean=density_mean)
+    origins, directions = mixed_rays(rng, 20, 20)
+    grad_rgb, grad_alpha, grad_depth = cotangent(rng, len(origins))
+    traced = rf.trace(
+        foam, origins, directions, background=BACKGROUND, transmittance_threshold=0.0, device=device
+    )
+    grads = traced.backward(grad_rgb, grad_alpha, grad_depth)
+    expected = tet_gradients.render_gradients(
+        foam.mesh.delaunay.points,
+        foam.density_raw,
+        foam.sh,
+        foam.mesh.tets,
+        origins,
+        directions,
+        grad_rgb,
+        grad_alpha,
+        grad_depth,
+        BACKGROUND,
+    )
+    for name, got, want in zip(
+        ("points", "density_raw", "sh"),
+        (grads.points, grads.density_raw, grads.sh),
+        expected,
+        strict=True,
+    ):
+        assert got.shape == want.shape and np.isfinite(got).all()
+        scale = np.abs(want).max()
+        assert scale > 0
+        error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
+        assert error.max() < 2e-3, f"{name}: worst relative error {error.max():.2e}"
+
+
+def test_backward_is_deterministic_and_linear(device, rng):
+    foam = random_foam(rng, n_points=200, sh_degree=1)
+    origins, directions = mixed_rays(rng, 64, 64)
+    grad_rgb, grad_alpha, grad_depth = cotangent(rng, len(origins))
+    traced = rf.trace(foam, origins, directions, device=device)
+    first = traced.backward(grad_rgb, grad_alpha, grad_depth)
+    second = traced.backward(grad_rgb, grad_alpha, grad_depth)
+    # Fixed-point accumulation: the same sums in any order, bit for bit.
+    np.testing.assert_array_equal(first.points, second.points)
+    np.testing.assert_array_equal(first.sh, second.sh)
+    doubled = traced.backward(2 * grad_rgb, 2 * grad_alpha, 2 * grad_depth)
+    np.testing.assert_allclose(doubled.density_raw, 2 * first.density_raw, rtol=1e-5, atol=1e-9)
+    zero = traced.backward(np.zeros_like(grad_rgb))
+    assert not zero.points.any() and not zero.sh.any()
+
+
+def test_non_finite_cotangent_is_rejected(device, rng):
+    foam = random_foam(rng, n_points=100)
+    origins, directions = inside_rays(rng, 8)
+    traced = rf.trace(foam, origins, directions, device=device)
+    bad = np.ones((8, 3))
+    bad[3, 1] = np.nan
+    with pytest.raises(FloatingPointError, match="grad_rgb"):
+        traced.backward(bad)
+    with pytest.raises(ValueError, match="shape"):
+        traced.backward(np.ones((7, 3)))
