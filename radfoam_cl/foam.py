@@ -24,8 +24,9 @@ class Gradients:
 
     @classmethod
     def zeros_like(cls, foam) -> Gradients:
-        return cls(np.zeros_like(foam.points), np.zeros_like(foam.density_raw),
-                   np.zeros_like(foam.sh))
+        return cls(
+            np.zeros_like(foam.points), np.zeros_like(foam.density_raw), np.zeros_like(foam.sh)
+        )
 
 
 def sh_degree_for(n_coeffs: int) -> int:
@@ -147,11 +148,13 @@ class Foam:
         cl.enqueue_copy(device.queue, status, self.gradient_buffers(device)["status"])
         if status[0]:
             raise FloatingPointError(
-                f"backward pass produced {status[0]} non-finite gradient contribution(s)")
+                f"backward pass produced {status[0]} non-finite gradient contribution(s)"
+            )
         if status[1]:
             raise FloatingPointError(
                 f"backward pass: {status[1]} gradient contribution(s) exceeded the "
-                "fixed-point range")
+                "fixed-point range"
+            )
 
     def read_gradients(self, device) -> Gradients:
         import pyopencl as cl

@@ -63,8 +63,18 @@ class TracedRays:
     grad_depth)`` returns the gradients of the loss with respect to the foam's
     parameters (see Gradients)."""
 
-    def __init__(self, foam: Foam, device: Device, origins_buf, dirs_buf, start_tet, start_face,
-                 n_rays: int, config: RenderConfig, timings: dict):
+    def __init__(
+        self,
+        foam: Foam,
+        device: Device,
+        origins_buf,
+        dirs_buf,
+        start_tet,
+        start_face,
+        n_rays: int,
+        config: RenderConfig,
+        timings: dict,
+    ):
         import pyopencl as cl
 
         self.foam, self.device, self.config, self.n_rays = foam, device, config, n_rays
@@ -87,10 +97,20 @@ class TracedRays:
         background = np.array([*self.config.background, 0.0], dtype=np.float32)
         ev = self.device.launch(
             self.device.kernel("tet_trace", "tet_trace_forward", **self._defines()),
-            self.n_rays, np.int32(self.n_rays), *self._foam_args(), self.origins_buf,
-            self.dirs_buf, self.start_tet, self.start_face, background,
-            np.float32(self.config.transmittance_threshold), np.int32(self.config.max_steps),
-            self.colour_buf, self.depth_buf, self.steps_buf)
+            self.n_rays,
+            np.int32(self.n_rays),
+            *self._foam_args(),
+            self.origins_buf,
+            self.dirs_buf,
+            self.start_tet,
+            self.start_face,
+            background,
+            np.float32(self.config.transmittance_threshold),
+            np.int32(self.config.max_steps),
+            self.colour_buf,
+            self.depth_buf,
+            self.steps_buf,
+        )
         self.kernel_seconds["trace"] = _event_seconds(ev)
 
     def output(self) -> RenderOutput:
@@ -104,8 +124,9 @@ class TracedRays:
         cl.enqueue_copy(queue, depth, self.depth_buf)
         cl.enqueue_copy(queue, steps, self.steps_buf)
         queue.finish()
-        return RenderOutput(colour[:, :3].copy(), 1.0 - colour[:, 3], depth, steps,
-                            dict(self.kernel_seconds))
+        return RenderOutput(
+            colour[:, :3].copy(), 1.0 - colour[:, 3], depth, steps, dict(self.kernel_seconds)
+        )
 
     def backward_device(self, grad_colour_buf, grad_depth_buf, grad_scale: float) -> None:
         """Accumulate into the foam's device gradient buffers (zeroed first).
@@ -116,20 +137,41 @@ class TracedRays:
         foam.zero_gradients(device)
         ev = device.launch(
             device.kernel("tet_trace", "tet_trace_backward", **self._defines()),
-            self.n_rays, np.int32(self.n_rays), *self._foam_args(), self.origins_buf,
-            self.dirs_buf, self.start_tet, self.start_face,
-            np.float32(self.config.transmittance_threshold), np.int32(self.config.max_steps),
-            self.colour_buf, self.depth_buf, grad_colour_buf, grad_depth_buf,
-            np.float32(grad_scale), grads["points_fx"], grads["sigma_fx"], grads["sh_fx"],
-            grads["status"])
+            self.n_rays,
+            np.int32(self.n_rays),
+            *self._foam_args(),
+            self.origins_buf,
+            self.dirs_buf,
+            self.start_tet,
+            self.start_face,
+            np.float32(self.config.transmittance_threshold),
+            np.int32(self.config.max_steps),
+            self.colour_buf,
+            self.depth_buf,
+            grad_colour_buf,
+            grad_depth_buf,
+            np.float32(grad_scale),
+            grads["points_fx"],
+            grads["sigma_fx"],
+            grads["sh_fx"],
+            grads["status"],
+        )
         self.kernel_seconds["backward"] = _event_seconds(ev)
         unscale = np.float32(1.0 / (grad_scale * FIXED_POINT_SCALE))
         b = foam.device_buffers(device)
         ev = device.launch(
             device.kernel("tet_trace", "finalize_gradients", **self._defines()),
-            foam.n_points, np.int32(foam.n_points), b["density_raw"], grads["points_fx"],
-            grads["sigma_fx"], grads["sh_fx"], unscale, grads["points"], grads["density_raw"],
-            grads["sh"])
+            foam.n_points,
+            np.int32(foam.n_points),
+            b["density_raw"],
+            grads["points_fx"],
+            grads["sigma_fx"],
+            grads["sh_fx"],
+            unscale,
+            grads["points"],
+            grads["density_raw"],
+            grads["sh"],
+        )
         self.kernel_seconds["finalize_gradients"] = _event_seconds(ev)
         foam.check_gradient_status(device)
 
@@ -166,8 +208,15 @@ def _as_ray_array(values, shape, name) -> np.ndarray:
     return values.astype(np.float32)
 
 
-def _start_rays(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: np.ndarray,
-                config: RenderConfig, hull_faces: np.ndarray | None = None) -> TracedRays:
+def _start_rays(
+    foam: Foam,
+    device: Device,
+    origins_buf,
+    dirs_buf,
+    inside_tet: np.ndarray,
+    config: RenderConfig,
+    hull_faces: np.ndarray | None = None,
+) -> TracedRays:
     """Activate the density, find every ray's start, and return the (not yet traced)
     rays. ``hull_faces`` restricts the hull-entry search (default: all hull faces,
     which every ray may need)."""
@@ -178,28 +227,49 @@ def _start_rays(foam: Foam, device: Device, origins_buf, dirs_buf, inside_tet: n
     buffers = foam.device_buffers(device)
     mf = cl.mem_flags
     timings = {}
-    ev = device.launch(device.kernel("activations", "activate_density"), foam.n_points,
-                       np.int32(foam.n_points), buffers["density_raw"], buffers["sigma"])
+    ev = device.launch(
+        device.kernel("activations", "activate_density"),
+        foam.n_points,
+        np.int32(foam.n_points),
+        buffers["density_raw"],
+        buffers["sigma"],
+    )
     timings["activate"] = _event_seconds(ev)
 
-    inside_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                           hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32))
+    inside_buf = cl.Buffer(
+        ctx,
+        mf.READ_ONLY | mf.COPY_HOST_PTR,
+        hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32),
+    )
     start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     if hull_faces is None:
         hull_buf, n_hull = buffers["hull_faces"], len(foam.mesh.hull_faces)
     else:
         n_hull = len(hull_faces)
-        hull_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                             hostbuf=np.ascontiguousarray(
-                                 hull_faces if n_hull else np.zeros((1, 4), np.int32)))
-    ev = device.launch(device.kernel("tet_trace", "hull_entry", SH_DEGREE=foam.sh_degree),
-                       n_rays, np.int32(n_rays), np.int32(n_hull), buffers["points"],
-                       buffers["tets"], hull_buf, origins_buf, dirs_buf, inside_buf, start_tet,
-                       start_face)
+        hull_buf = cl.Buffer(
+            ctx,
+            mf.READ_ONLY | mf.COPY_HOST_PTR,
+            hostbuf=np.ascontiguousarray(hull_faces if n_hull else np.zeros((1, 4), np.int32)),
+        )
+    ev = device.launch(
+        device.kernel("tet_trace", "hull_entry", SH_DEGREE=foam.sh_degree),
+        n_rays,
+        np.int32(n_rays),
+        np.int32(n_hull),
+        buffers["points"],
+        buffers["tets"],
+        hull_buf,
+        origins_buf,
+        dirs_buf,
+        inside_buf,
+        start_tet,
+        start_face,
+    )
     timings["hull_entry"] = _event_seconds(ev)
-    return TracedRays(foam, device, origins_buf, dirs_buf, start_tet, start_face, n_rays,
-                      config, timings)
+    return TracedRays(
+        foam, device, origins_buf, dirs_buf, start_tet, start_face, n_rays, config, timings
+    )
 
 
 def _config(background, transmittance_threshold, max_steps) -> RenderConfig:
@@ -214,7 +284,8 @@ def _prepare_rays(foam, origins, directions, config, device):
     if origins.ndim != 2 or origins.shape[1] != 3 or directions.shape != origins.shape:
         raise ValueError(
             f"origins and directions must both be (R, 3), got {origins.shape} "
-            f"and {directions.shape}")
+            f"and {directions.shape}"
+        )
     if not (np.isfinite(origins).all() and np.isfinite(directions).all()):
         raise ValueError("origins and directions must be finite")
     norms = np.linalg.norm(directions, axis=1, keepdims=True)
@@ -225,16 +296,24 @@ def _prepare_rays(foam, origins, directions, config, device):
     import pyopencl as cl
 
     mf = cl.mem_flags
-    origins_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                            hostbuf=as_float4(origins))
-    dirs_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                         hostbuf=as_float4(directions / norms))
+    origins_buf = cl.Buffer(
+        device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(origins)
+    )
+    dirs_buf = cl.Buffer(
+        device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(directions / norms)
+    )
     return _start_rays(foam, device, origins_buf, dirs_buf, foam.mesh.locate(origins), config)
 
 
-def trace(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
-          transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
-          device: Device | None = None) -> TracedRays:
+def trace(
+    foam: Foam,
+    origins,
+    directions,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+) -> TracedRays:
     """Differentiable render of arbitrary rays: ``fwd = trace(...)``; ``fwd.output()``
     is what render_rays returns, ``fwd.backward(grad_rgb, grad_alpha, grad_depth)`` the
     gradients with respect to the foam's points, density_raw and sh."""
@@ -245,18 +324,26 @@ def trace(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
     return traced
 
 
-def render_rays(foam: Foam, origins, directions, background=(0.0, 0.0, 0.0),
-                transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
-                device: Device | None = None) -> RenderOutput:
+def render_rays(
+    foam: Foam,
+    origins,
+    directions,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+) -> RenderOutput:
     """Render arbitrary rays. ``origins``, ``directions``: (R, 3); directions are
     normalized here. Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,)."""
     start = time.perf_counter()
     if len(np.asarray(origins)) == 0 and np.asarray(origins).ndim == 2:
         empty = np.zeros(0, dtype=np.float32)
-        return RenderOutput(np.zeros((0, 3), np.float32), empty, empty.copy(),
-                            np.zeros(0, np.int32))
-    out = trace(foam, origins, directions, background, transmittance_threshold, max_steps,
-                device).output()
+        return RenderOutput(
+            np.zeros((0, 3), np.float32), empty, empty.copy(), np.zeros(0, np.int32)
+        )
+    out = trace(
+        foam, origins, directions, background, transmittance_threshold, max_steps, device
+    ).output()
     out.total_seconds = time.perf_counter() - start
     return out
 
@@ -302,9 +389,14 @@ def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:
     return faces[side > -1e-6 * scale]
 
 
-def trace_camera(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
-                 transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
-                 device: Device | None = None) -> TracedRays:
+def trace_camera(
+    foam: Foam,
+    camera: Camera,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+) -> TracedRays:
     """trace() for a camera's pixels (rays generated on the device)."""
     config = _config(background, transmittance_threshold, max_steps)
     device = device or get_device()
@@ -319,13 +411,19 @@ def trace_camera(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
     return traced
 
 
-def render(foam: Foam, camera: Camera, background=(0.0, 0.0, 0.0),
-           transmittance_threshold: float = 1e-4, max_steps: int = DEFAULT_MAX_STEPS,
-           device: Device | None = None) -> RenderOutput:
+def render(
+    foam: Foam,
+    camera: Camera,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+) -> RenderOutput:
     """Render a camera's image; fields shaped (H, W, ...)."""
     start = time.perf_counter()
-    out = trace_camera(foam, camera, background, transmittance_threshold, max_steps,
-                       device).output()
+    out = trace_camera(
+        foam, camera, background, transmittance_threshold, max_steps, device
+    ).output()
     out.total_seconds = time.perf_counter() - start
     return out.reshape(camera.height, camera.width)
 

@@ -43,12 +43,15 @@ class _Segment:
 def _segments(points, tets, origin, direction, tolerance=1e-9):
     """The ray's pieces in order, each with its own tet's bounding faces (generic rays:
     every piece is exactly one tet's interval)."""
-    t_min, t_max, face_min, face_max = ray_tet_intervals(points, tets, origin, direction,
-                                                         return_faces=True)
+    t_min, t_max, face_min, face_max = ray_tet_intervals(
+        points, tets, origin, direction, return_faces=True
+    )
     hit = np.nonzero(np.isfinite(t_max) & (t_max > t_min + tolerance))[0]
     order = hit[np.argsort(t_min[hit])]
-    return [_Segment(int(k), int(face_min[k]), int(face_max[k]), float(t_min[k]),
-                     float(t_max[k])) for k in order]
+    return [
+        _Segment(int(k), int(face_min[k]), int(face_max[k]), float(t_min[k]), float(t_max[k]))
+        for k in order
+    ]
 
 
 def _plane_t(a, b, c, origin, direction):
@@ -80,8 +83,18 @@ def _barycentric_backward(v, lam, matrix, grad_lam):
     return u, -lam[:, None] * u[None, :]
 
 
-def ray_gradients(points, density_raw, sh, tets, origin, direction, grad_rgb, grad_alpha,
-                  grad_depth, background=(0.0, 0.0, 0.0)):
+def ray_gradients(
+    points,
+    density_raw,
+    sh,
+    tets,
+    origin,
+    direction,
+    grad_rgb,
+    grad_alpha,
+    grad_depth,
+    background=(0.0, 0.0, 0.0),
+):
     """Gradients of <grad_rgb, rgb> + grad_alpha*alpha + grad_depth*depth for one ray
     (no early termination): (points (N, 3), density_raw (N,), sh (N, K, 3))."""
     points = np.asarray(points, np.float64)
@@ -114,10 +127,26 @@ def ray_gradients(points, density_raw, sh, tets, origin, direction, grad_rgb, gr
         psi, zeta = terms["psi"], terms["zeta"]
         seg_colour = colour0 * (1 - psi) + colour1 * (psi - zeta)
         seg_depth = seg.t_in - seg.t_out * zeta + length * psi
-        records.append(dict(seg=seg, ids=ids, v=v, lam_in=lam_in, m_in=m_in, lam_out=lam_out,
-                            m_out=m_out, sigma0=sigma0, sigma1=sigma1, colour0=colour0,
-                            colour1=colour1, length=length, terms=terms, T=transmittance,
-                            seg_colour=seg_colour, seg_depth=seg_depth))
+        records.append(
+            dict(
+                seg=seg,
+                ids=ids,
+                v=v,
+                lam_in=lam_in,
+                m_in=m_in,
+                lam_out=lam_out,
+                m_out=m_out,
+                sigma0=sigma0,
+                sigma1=sigma1,
+                colour0=colour0,
+                colour1=colour1,
+                length=length,
+                terms=terms,
+                T=transmittance,
+                seg_colour=seg_colour,
+                seg_depth=seg_depth,
+            )
+        )
         transmittance *= zeta
     final_t = transmittance
 
@@ -133,10 +162,16 @@ def ray_gradients(points, density_raw, sh, tets, origin, direction, grad_rgb, gr
         gc, gd = T * grad_rgb, T * grad_depth
         psi_a, psi_b = -(m1 - 0.5 * m2), -0.5 * m2
         # d/da, d/db of C_seg, D_seg; zeta's effect on everything behind: -behind / 2.
-        grad_a = (gc @ ((c1 - c0) * psi_a + c1 * zeta / 2)
-                  + gd * (seg.t_in * zeta / 2 + length * (psi_a + zeta / 2)) - behind / 2)
-        grad_b = (gc @ ((c1 - c0) * psi_b + c1 * zeta / 2)
-                  + gd * (seg.t_in * zeta / 2 + length * (psi_b + zeta / 2)) - behind / 2)
+        grad_a = (
+            gc @ ((c1 - c0) * psi_a + c1 * zeta / 2)
+            + gd * (seg.t_in * zeta / 2 + length * (psi_a + zeta / 2))
+            - behind / 2
+        )
+        grad_b = (
+            gc @ ((c1 - c0) * psi_b + c1 * zeta / 2)
+            + gd * (seg.t_in * zeta / 2 + length * (psi_b + zeta / 2))
+            - behind / 2
+        )
         behind += T * (grad_rgb @ r["seg_colour"] + grad_depth * r["seg_depth"])
         grad_sigma0, grad_sigma1 = grad_a * length, grad_b * length
         grad_c0, grad_c1 = gc * (1 - psi), gc * (psi - zeta)
@@ -167,13 +202,32 @@ def ray_gradients(points, density_raw, sh, tets, origin, direction, grad_rgb, gr
     return grad_points, grad_density, grad_sh
 
 
-def render_gradients(points, density_raw, sh, tets, origins, directions, grad_rgb, grad_alpha,
-                     grad_depth, background=(0.0, 0.0, 0.0)):
+def render_gradients(
+    points,
+    density_raw,
+    sh,
+    tets,
+    origins,
+    directions,
+    grad_rgb,
+    grad_alpha,
+    grad_depth,
+    background=(0.0, 0.0, 0.0),
+):
     """Sum of ray_gradients over rays: the vector-Jacobian product of render_rays."""
     total = None
     for i in range(len(origins)):
-        grads = ray_gradients(points, density_raw, sh, tets, origins[i], directions[i],
-                              grad_rgb[i], grad_alpha[i], grad_depth[i], background)
-        total = grads if total is None else tuple(t + g for t, g in zip(total, grads,
-                                                                           strict=True))
+        grads = ray_gradients(
+            points,
+            density_raw,
+            sh,
+            tets,
+            origins[i],
+            directions[i],
+            grad_rgb[i],
+            grad_alpha[i],
+            grad_depth[i],
+            background,
+        )
+        total = grads if total is None else tuple(t + g for t, g in zip(total, grads, strict=True))
     return total

@@ -77,8 +77,13 @@ def segment_psi(a: float, b: float) -> tuple[float, float, float]:
 PARALLEL_TOLERANCE = 1e-10
 
 
-def ray_tet_intervals(points: np.ndarray, tets: np.ndarray, origin: np.ndarray,
-                      direction: np.ndarray, return_faces: bool = False):
+def ray_tet_intervals(
+    points: np.ndarray,
+    tets: np.ndarray,
+    origin: np.ndarray,
+    direction: np.ndarray,
+    return_faces: bool = False,
+):
     """Parameter interval [t_min, t_max] (t >= 0) of the ray inside each tet, by clipping
     against the four face planes; empty intervals have t_min > t_max. With
     ``return_faces``, also the index (opposite vertex) of the face that sets each bound,

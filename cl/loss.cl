@@ -1,0 +1,149 @@
+/* Photometric loss L = (1 - lambda) L1 + lambda (1 - SSIM) and its gradient
+ * (DESIGN.md section 6), on an h x w prediction against a window of a larger target.
+ *
+ * SSIM follows 3DGS: per channel, separable 11-tap Gaussian (sigma 1.5) with zero
+ * padding, population moments, C1 = 0.01^2, C2 = 0.03^2, mean over every pixel and
+ * channel.  Its gradient is three more blurs of per-pixel terms (the blur is
+ * self-adjoint).  Planes are [n_planes, h, w] float arrays.
+ */
+
+#define SSIM_RADIUS 5
+#define SSIM_C1 0.0001f
+#define SSIM_C2 0.0009f
+#define MOMENT_PLANES 15 /* per channel: x, y, x^2, y^2, x*y */
+#define GRADIENT_PLANES 9 /* per channel: alpha, beta, gamma */
+
+inline float4 target_pixel(__global const float4 *target, int target_width, int2 offset,
+                           int col, int row) {
+    return target[(size_t)(row + offset.y) * target_width + (col + offset.x)];
+}
+
+inline float channel(float4 v, int c) { return c == 0 ? v.x : (c == 1 ? v.y : v.z); }
+
+__kernel void ssim_moments(const int width, const int height, const int target_width,
+                           const int2 offset,
+                           __global const float4 *pred,    // [h*w] rgb (+ unused w)
+                           __global const float4 *target,  // [H*W] rgb (+ unused w)
+                           __global float *planes) {       // [15, h, w]
+    int gid = get_global_id(0);
+    int n = width * height;
+    if (gid >= n) return;
+    float4 x = pred[gid];
+    float4 y = target_pixel(target, target_width, offset, gid % width, gid / width);
+    for (int c = 0; c < 3; ++c) {
+        float xc = channel(x, c), yc = channel(y, c);
+        __global float *p = planes + (size_t)(5 * c) * n + gid;
+        p[0] = xc;
+        p[n] = yc;
+        p[2 * n] = xc * xc;
+        p[3 * n] = yc * yc;
+        p[4 * n] = xc * yc;
+    }
+}
+
+/* One separable pass of the Gaussian: along rows (step 1) or columns (step w). */
+inline float blur_at(__global const float *plane, __constant const float *weights, int col,
+                     int row, int width, int height, int along_rows) {
+    float acc = 0.0f;
+    for (int k = -SSIM_RADIUS; k <= SSIM_RADIUS; ++k) {
+        int c = along_rows ? col + k : col;
+        int r = along_rows ? row : row + k;
+        if (c >= 0 && c < width && r >= 0 && r < height)
+            acc += weights[k + SSIM_RADIUS] * plane[r * width + c];
+    }
+    return acc;
+}
+
+__kernel void gaussian_blur(const int width, const int height, const int n_planes,
+                            const int along_rows,
+                            __constant const float *weights,  // [11]
+                            __global const float *src,        // [n_planes, h, w]
+                            __global float *dst) {            // [n_planes, h, w]
+    int gid = get_global_id(0);
+    int n = width * height;
+    if (gid >= n * n_planes) return;
+    int plane = gid / n, pixel = gid % n;
+    dst[gid] = blur_at(src + (size_t)plane * n, weights, pixel % width, pixel / width, width,
+                       height, along_rows);
+}
+
+/* Per pixel: the SSIM map and the terms whose blurs give its gradient; the loss terms
+ * (sum over channels of |x - y|, S and (x - y)^2) for the partial sums. */
+__kernel void ssim_terms(const int width, const int height, const int target_width,
+                         const int2 offset,
+                         __global const float4 *pred,           // [h*w]
+                         __global const float4 *target,         // [H*W]
+                         __global const float *blurred_moments, // [15, h, w]
+                         __global float *gradient_planes,       // [9, h, w]
+                         __global float4 *pixel_terms) {        // [h*w] l1, ssim, sse, 0
+    int gid = get_global_id(0);
+    int n = width * height;
+    if (gid >= n) return;
+    float4 x = pred[gid];
+    float4 y = target_pixel(target, target_width, offset, gid % width, gid / width);
+    float l1 = 0.0f, ssim = 0.0f, sse = 0.0f;
+    for (int c = 0; c < 3; ++c) {
+        __global const float *m = blurred_moments + (size_t)(5 * c) * n + gid;
+        float mu_x = m[0], mu_y = m[n];
+        float var_x = m[2 * n] - mu_x * mu_x;
+        float var_y = m[3 * n] - mu_y * mu_y;
+        float cov = m[4 * n] - mu_x * mu_y;
+        float a1 = 2.0f * mu_x * mu_y + SSIM_C1, a2 = 2.0f * cov + SSIM_C2;
+        float b1 = mu_x * mu_x + mu_y * mu_y + SSIM_C1, b2 = var_x + var_y + SSIM_C2;
+        float s = (a1 * a2) / (b1 * b2);
+        float ds_dmu = s * (2.0f * mu_y / a1 - 2.0f * mu_x / b1);
+        float beta = -2.0f * s / b2;  /* 2 dS/dvar_x */
+        float gamma = 2.0f * s / a2;  /* dS/dcov */
+        __global float *g = gradient_planes + (size_t)(3 * c) * n + gid;
+        g[0] = ds_dmu - beta * mu_x - gamma * mu_y;
+        g[n] = beta;
+        g[2 * n] = gamma;
+        float diff = channel(x, c) - channel(y, c);
+        l1 += diff > 0.0f ? diff : -diff;
+        sse += diff * diff;
+        ssim += s;
+    }
+    pixel_terms[gid] = (float4)(l1, ssim, sse, 0.0f);
+}
+
+/* dL/dx per pixel and channel: (1 - lambda) sign(x - y) / N - lambda dmeanS/dx with
+ * dmeanS/dx = (G*alpha + x G*beta + y G*gamma) / N.  dL/dalpha = 0. */
+__kernel void loss_gradient(const int width, const int height, const int target_width,
+                            const int2 offset, const float ssim_weight,
+                            __global const float4 *pred,             // [h*w]
+                            __global const float4 *target,           // [H*W]
+                            __global const float *blurred_gradient,  // [9, h, w]
+                            __global float4 *grad_colour) {          // [h*w]
+    int gid = get_global_id(0);
+    int n = width * height;
+    if (gid >= n) return;
+    float4 x = pred[gid];
+    float4 y = target_pixel(target, target_width, offset, gid % width, gid / width);
+    float inv_n = 1.0f / (3.0f * (float)n);
+    float out[3];
+    for (int c = 0; c < 3; ++c) {
+        __global const float *g = blurred_gradient + (size_t)(3 * c) * n + gid;
+        float xc = channel(x, c), yc = channel(y, c);
+        float dssim = (g[0] + xc * g[n] + yc * g[2 * n]) * inv_n;
+        float diff = xc - yc;
+        float sign = diff > 0.0f ? 1.0f : (diff < 0.0f ? -1.0f : 0.0f);
+        out[c] = (1.0f - ssim_weight) * sign * inv_n - ssim_weight * dssim;
+    }
+    grad_colour[gid] = (float4)(out[0], out[1], out[2], 0.0f);
+}
+
+/* Work-group partial sums of float4 terms (the host adds the few partials in float64).
+ * No early return: every work-item must reach the barriers. */
+__kernel void partial_sums(const int n,
+                           __global const float4 *terms,  // [n]
+                           __local float4 *scratch,       // [local size]
+                           __global float4 *partials) {   // [groups]
+    int gid = get_global_id(0), lid = get_local_id(0), size = get_local_size(0);
+    scratch[lid] = gid < n ? terms[gid] : (float4)(0.0f);
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int stride = size / 2; stride > 0; stride /= 2) {
+        if (lid < stride) scratch[lid] += scratch[lid + stride];
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0) partials[get_group_id(0)] = scratch[0];
+}

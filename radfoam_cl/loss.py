@@ -1,0 +1,166 @@
+"""Photometric loss on the device (cl/loss.cl): L = (1 - lambda) L1 + lambda (1 - SSIM).
+
+SSIM is the 3DGS definition (11-tap Gaussian, sigma 1.5, zero padding, mean over the
+full map and all channels); see DESIGN.md section 6 for how it differs from skimage's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .device import LOCAL_SIZE, Device, get_device
+
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+
+
+def gaussian_weights() -> np.ndarray:
+    offsets = np.arange(SSIM_WINDOW) - SSIM_WINDOW // 2
+    weights = np.exp(-(offsets**2) / (2 * SSIM_SIGMA**2))
+    return (weights / weights.sum()).astype(np.float32)
+
+
+@dataclass
+class LossValues:
+    loss: float
+    l1: float  # mean |x - y| over pixels and channels
+    ssim: float  # 3DGS SSIM
+    mse: float
+
+    @property
+    def psnr(self) -> float:
+        return float(-10.0 * np.log10(max(self.mse, 1e-12)))
+
+
+class PhotometricLoss:
+    """Device buffers and launches of the loss for crops of one size (reallocated when
+    the size changes). ``compute`` leaves the gradient on the device; ``values`` reads
+    the few partial sums back."""
+
+    def __init__(self, device: Device | None = None, ssim_weight: float = 0.2):
+        import pyopencl as cl
+
+        if not 0.0 <= ssim_weight <= 1.0:
+            raise ValueError("ssim_weight must be in [0, 1]")
+        self.device = device or get_device()
+        self.ssim_weight = float(ssim_weight)
+        self._size = None
+        self.weights = cl.Buffer(
+            self.device.context,
+            cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+            hostbuf=gaussian_weights(),
+        )
+
+    def _allocate(self, width: int, height: int):
+        import pyopencl as cl
+
+        if self._size == (width, height):
+            return
+        ctx, rw, n = self.device.context, cl.mem_flags.READ_WRITE, width * height
+        self.moments = cl.Buffer(ctx, rw, size=4 * 15 * n)
+        self.scratch = cl.Buffer(ctx, rw, size=4 * 15 * n)
+        self.gradient_planes = cl.Buffer(ctx, rw, size=4 * 9 * n)
+        self.pixel_terms = cl.Buffer(ctx, rw, size=16 * n)
+        self.grad_colour = cl.Buffer(ctx, rw, size=16 * n)
+        self.n_groups = -(-n // LOCAL_SIZE)
+        self.partials = cl.Buffer(ctx, rw, size=16 * self.n_groups)
+        self._size = (width, height)
+
+    def _blur(self, planes, n_planes: int, width: int, height: int):
+        """Separable blur of ``planes`` in place (through the scratch buffer)."""
+        kernel = self.device.kernel("loss", "gaussian_blur")
+        n = width * height * n_planes
+        args = (np.int32(width), np.int32(height), np.int32(n_planes))
+        self.device.launch(kernel, n, *args, np.int32(1), self.weights, planes, self.scratch)
+        self.device.launch(kernel, n, *args, np.int32(0), self.weights, self.scratch, planes)
+
+    def compute(
+        self, pred_buf, target_buf, width: int, height: int, target_width: int, offset=(0, 0)
+    ):
+        """Loss of the h x w prediction ``pred_buf`` (float4 [h*w]) against the window at
+        ``offset`` (x, y) of ``target_buf`` (float4 [H*W], row length target_width).
+        Returns the gradient buffer (float4 [h*w]: dL/drgb, 0)."""
+        self._allocate(width, height)
+        dev = self.device
+        n = width * height
+        geometry = (
+            np.int32(width),
+            np.int32(height),
+            np.int32(target_width),
+            np.array(offset, dtype=np.int32),
+        )
+        dev.launch(
+            dev.kernel("loss", "ssim_moments"), n, *geometry, pred_buf, target_buf, self.moments
+        )
+        self._blur(self.moments, 15, width, height)
+        dev.launch(
+            dev.kernel("loss", "ssim_terms"),
+            n,
+            *geometry,
+            pred_buf,
+            target_buf,
+            self.moments,
+            self.gradient_planes,
+            self.pixel_terms,
+        )
+        self._blur(self.gradient_planes, 9, width, height)
+        dev.launch(
+            dev.kernel("loss", "loss_gradient"),
+            n,
+            *geometry,
+            np.float32(self.ssim_weight),
+            pred_buf,
+            target_buf,
+            self.gradient_planes,
+            self.grad_colour,
+        )
+        return self.grad_colour
+
+    def values(self) -> LossValues:
+        import pyopencl as cl
+
+        width, height = self._size
+        n = width * height
+        dev = self.device
+        dev.launch(
+            dev.kernel("loss", "partial_sums"),
+            n,
+            np.int32(n),
+            self.pixel_terms,
+            cl.LocalMemory(16 * LOCAL_SIZE),
+            self.partials,
+        )
+        partials = np.empty((self.n_groups, 4), dtype=np.float32)
+        cl.enqueue_copy(dev.queue, partials, self.partials)
+        l1, ssim, sse, _ = partials.astype(np.float64).sum(axis=0) / (3.0 * n)
+        loss = (1.0 - self.ssim_weight) * l1 + self.ssim_weight * (1.0 - ssim)
+        return LossValues(float(loss), float(l1), float(ssim), float(sse))
+
+
+def photometric_loss(
+    pred: np.ndarray, target: np.ndarray, ssim_weight: float = 0.2, device: Device | None = None
+) -> tuple[LossValues, np.ndarray]:
+    """Host convenience (tests, evaluation): loss values and dL/dpred for (H, W, 3)."""
+    import pyopencl as cl
+
+    pred = np.asarray(pred, dtype=np.float32)
+    target = np.asarray(target, dtype=np.float32)
+    if pred.shape != target.shape or pred.ndim != 3 or pred.shape[2] != 3:
+        raise ValueError(
+            f"pred and target must both be (H, W, 3), got {pred.shape}, {target.shape}"
+        )
+    height, width, _ = pred.shape
+    loss = PhotometricLoss(device, ssim_weight)
+    ctx, ro = loss.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+
+    def upload(image):
+        padded = np.zeros((height * width, 4), dtype=np.float32)
+        padded[:, :3] = image.reshape(-1, 3)
+        return cl.Buffer(ctx, ro, hostbuf=padded)
+
+    grad_buf = loss.compute(upload(pred), upload(target), width, height, width)
+    grad = np.empty((height * width, 4), dtype=np.float32)
+    cl.enqueue_copy(loss.device.queue, grad, grad_buf)
+    return loss.values(), grad[:, :3].reshape(height, width, 3)

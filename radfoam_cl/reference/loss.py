@@ -1,0 +1,60 @@
+"""Float64 reference of the photometric loss (L1 + D-SSIM, 3DGS definition), tests only."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import convolve1d
+
+C1, C2 = 0.01**2, 0.03**2
+
+
+def gaussian_window(size: int = 11, sigma: float = 1.5) -> np.ndarray:
+    x = np.arange(size) - size // 2
+    w = np.exp(-(x**2) / (2 * sigma**2))
+    return w / w.sum()
+
+
+def blur(image: np.ndarray) -> np.ndarray:
+    """Separable Gaussian on the first two axes, zero padding."""
+    w = gaussian_window()
+    out = convolve1d(image, w, axis=0, mode="constant", cval=0.0)
+    return convolve1d(out, w, axis=1, mode="constant", cval=0.0)
+
+
+def ssim_map(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    mu_x, mu_y = blur(x), blur(y)
+    var_x = blur(x * x) - mu_x**2
+    var_y = blur(y * y) - mu_y**2
+    cov = blur(x * y) - mu_x * mu_y
+    return ((2 * mu_x * mu_y + C1) * (2 * cov + C2)) / (
+        (mu_x**2 + mu_y**2 + C1) * (var_x + var_y + C2)
+    )
+
+
+def loss(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2) -> float:
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    l1 = np.abs(x - y).mean()
+    return (1 - ssim_weight) * l1 + ssim_weight * (1 - ssim_map(x, y).mean())
+
+
+def loss_gradient(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2) -> np.ndarray:
+    """dL/dx by the chain rule through each blur (DESIGN.md section 6)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    n = x.size
+    mu_x, mu_y = blur(x), blur(y)
+    var_x = blur(x * x) - mu_x**2
+    var_y = blur(y * y) - mu_y**2
+    cov = blur(x * y) - mu_x * mu_y
+    a1, a2 = 2 * mu_x * mu_y + C1, 2 * cov + C2
+    b1, b2 = mu_x**2 + mu_y**2 + C1, var_x + var_y + C2
+    s = a1 * a2 / (b1 * b2)
+    ds_dmu = s * (2 * mu_y / a1 - 2 * mu_x / b1)
+    ds_dvar = -s / b2
+    ds_dcov = 2 * s / a2
+    # mu_x = G x; var_x = G x^2 - mu_x^2; cov = G xy - mu_x mu_y; G is symmetric.
+    grad_ssim = (
+        blur(ds_dmu - 2 * ds_dvar * mu_x - ds_dcov * mu_y)
+        + 2 * x * blur(ds_dvar)
+        + y * blur(ds_dcov)
+    ) / n
+    return (1 - ssim_weight) * np.sign(x - y) / n - ssim_weight * grad_ssim

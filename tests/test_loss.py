@@ -1,0 +1,70 @@
+"""Photometric loss (L1 + D-SSIM, 3DGS definition) and PSNR on the device vs float64."""
+
+import numpy as np
+import pytest
+from skimage.metrics import structural_similarity
+
+from radfoam_cl.loss import photometric_loss
+from radfoam_cl.reference import loss as ref
+
+
+def images(rng, height=23, width=31):
+    target = rng.uniform(0, 1, (height, width, 3))
+    pred = np.clip(target + rng.normal(0, 0.15, target.shape), 0, 1)
+    return pred, target
+
+
+def test_reference_gradient_matches_finite_differences(rng):
+    pred, target = images(rng, 12, 14)
+    grad = ref.loss_gradient(pred, target)
+    h = 1e-6
+    for _ in range(12):
+        index = tuple(int(rng.integers(s)) for s in pred.shape)
+        plus, minus = pred.copy(), pred.copy()
+        plus[index] += h
+        minus[index] -= h
+        numeric = (ref.loss(plus, target) - ref.loss(minus, target)) / (2 * h)
+        assert abs(grad[index] - numeric) <= 1e-9 + 1e-5 * abs(numeric)
+
+
+@pytest.mark.parametrize("ssim_weight", [0.0, 0.2, 1.0])
+def test_kernel_matches_reference(device, rng, ssim_weight):
+    pred, target = images(rng)
+    values, grad = photometric_loss(pred, target, ssim_weight, device=device)
+    assert np.isfinite(grad).all()
+    assert values.loss == pytest.approx(ref.loss(pred, target, ssim_weight), abs=1e-5)
+    assert values.ssim == pytest.approx(ref.ssim_map(pred, target).mean(), abs=1e-5)
+    assert values.l1 == pytest.approx(np.abs(pred - target).mean(), abs=1e-6)
+    mse = ((pred - target) ** 2).mean()
+    assert values.psnr == pytest.approx(-10 * np.log10(mse), abs=1e-3)
+    want = ref.loss_gradient(pred, target, ssim_weight)
+    np.testing.assert_allclose(grad, want, atol=1e-5 * np.abs(want).max())
+
+
+def test_identical_images_give_perfect_ssim(device, rng):
+    _, target = images(rng)
+    values, grad = photometric_loss(target, target, device=device)
+    assert values.ssim == pytest.approx(1.0, abs=1e-5) and values.l1 == 0.0
+    assert np.abs(grad).max() < 1e-6
+
+
+def test_ssim_agrees_with_skimage_away_from_the_border(rng):
+    """skimage with these options is the same map; it only averages after cropping."""
+    pred, target = images(rng, 40, 40)
+    ours = ref.ssim_map(pred, target)
+    _, theirs = structural_similarity(
+        pred,
+        target,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        data_range=1.0,
+        channel_axis=2,
+        full=True,
+    )
+    np.testing.assert_allclose(ours[5:-5, 5:-5], theirs[5:-5, 5:-5], atol=1e-6)
+
+
+def test_bad_shapes_rejected(device):
+    with pytest.raises(ValueError, match="H, W, 3"):
+        photometric_loss(np.zeros((4, 4, 3)), np.zeros((4, 5, 3)), device=device)
