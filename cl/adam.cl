@@ -1,0 +1,27 @@
+/* Adam, exactly as torch.optim.Adam (DESIGN.md section 6):
+ *   m <- b1 m + (1 - b1) g;  v <- b2 v + (1 - b2) g^2
+ *   p <- p - lr (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps)
+ * Parameters are rows of `row_length` floats; the first `head_length` of each row use
+ * lr_head and the rest lr_tail (SH: the DC coefficients vs the higher bands). */
+
+__kernel void adam_step(const int n,               /* number of floats */
+                        const int row_length, const int head_length,
+                        __global float *param,     // [n]
+                        __global const float *grad,  // [n]
+                        __global float *moment1,   // [n]
+                        __global float *moment2,   // [n]
+                        const float lr_head, const float lr_tail, const float beta1,
+                        const float beta2, const float eps,
+                        const float bias_correction1,  /* 1 - beta1^t */
+                        const float bias_correction2) { /* 1 - beta2^t */
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    float g = grad[gid];
+    float m = beta1 * moment1[gid] + (1.0f - beta1) * g;
+    float v = beta2 * moment2[gid] + (1.0f - beta2) * g * g;
+    moment1[gid] = m;
+    moment2[gid] = v;
+    float lr = (gid % row_length) < head_length ? lr_head : lr_tail;
+    float denom = sqrt(v / bias_correction2) + eps;
+    param[gid] -= lr * (m / bias_correction1) / denom;
+}
