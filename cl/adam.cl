@@ -11,14 +11,18 @@ __kernel void adam_step(const int n,               /* number of floats */
                         __global float *moment1,   // [n]
                         __global float *moment2,   // [n]
                         const float lr_head, const float lr_tail, const float beta1,
-                        const float beta2, const float eps,
+                        const float beta2,
+                        /* 1 - beta, rounded from double: 1.0f - 0.999f is off by 1e-5
+                         * relative, which the bias correction would not cancel. */
+                        const float one_minus_beta1, const float one_minus_beta2,
+                        const float eps,
                         const float bias_correction1,  /* 1 - beta1^t */
                         const float bias_correction2) { /* 1 - beta2^t */
     int gid = get_global_id(0);
     if (gid >= n) return;
     float g = grad[gid];
-    float m = beta1 * moment1[gid] + (1.0f - beta1) * g;
-    float v = beta2 * moment2[gid] + (1.0f - beta2) * g * g;
+    float m = beta1 * moment1[gid] + one_minus_beta1 * g;
+    float v = beta2 * moment2[gid] + one_minus_beta2 * g * g;
     moment1[gid] = m;
     moment2[gid] = v;
     float lr = (gid % row_length) < head_length ? lr_head : lr_tail;

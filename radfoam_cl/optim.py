@@ -103,6 +103,8 @@ class Adam:
                 np.float32(learning_rates[tail_group]),
                 np.float32(self.beta1),
                 np.float32(self.beta2),
+                np.float32(1.0 - self.beta1),
+                np.float32(1.0 - self.beta2),
                 np.float32(self.eps),
                 np.float32(bias1),
                 np.float32(bias2),
