@@ -1,15 +1,17 @@
 /* Ray generation, one work-item per pixel (DESIGN.md section 3: OpenCV frame,
- * pixel centres at (i + 0.5, j + 0.5), unit directions). */
+ * pixel centres at (i + 0.5, j + 0.5), unit directions).  A window of the image
+ * (offset, size) can be generated alone, for training on random crops. */
 
-__kernel void pinhole_rays(const int width, const int height,
-                           const float4 intrinsics,          // fx, fy, cx, cy
-                           __global const float *c2w,        // [4, 4] row-major camera-to-world
-                           __global float4 *ray_origins,     // [H*W]
-                           __global float4 *ray_dirs) {      // [H*W]
+__kernel void pinhole_rays(const int width, const int height,  /* of the window */
+                           const int2 offset,                  /* window origin in pixels */
+                           const float4 intrinsics,            // fx, fy, cx, cy
+                           __global const float *c2w,          // [4, 4] row-major camera-to-world
+                           __global float4 *ray_origins,       // [h*w]
+                           __global float4 *ray_dirs) {        // [h*w]
     int gid = get_global_id(0);
     if (gid >= width * height) return;
-    int col = gid % width;
-    int row = gid / width;
+    int col = gid % width + offset.x;
+    int row = gid / width + offset.y;
     float x = ((float)col + 0.5f - intrinsics.z) / intrinsics.x;
     float y = ((float)row + 0.5f - intrinsics.w) / intrinsics.y;
     float dx = c2w[0] * x + c2w[1] * y + c2w[2];

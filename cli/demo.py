@@ -1,4 +1,5 @@
-"""`radfoam demo`: render a built-in foam from a few cameras and report throughput."""
+"""`radfoam demo`: the whole pipeline on the built-in scene: generate, train,
+evaluate, render an orbit."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import click
 
 from .common import user_errors
 
+DEMO_ITERATIONS = 4000
+
 
 @click.command()
 @click.option(
@@ -17,55 +20,54 @@ from .common import user_errors
     type=click.Path(file_okay=False, path_type=Path),
     default=Path("demo_out"),
     show_default=True,
-    help="Folder for the PNG images.",
+    help="Folder for the scene, the run and the renders.",
 )
 @click.option(
-    "--points",
-    "n_points",
-    type=click.IntRange(min=100),
-    default=50_000,
-    show_default=True,
-    help="Points in the built-in foam.",
+    "--iterations", type=click.IntRange(min=1), default=DEMO_ITERATIONS, show_default=True
 )
-@click.option("--views", type=click.IntRange(min=1), default=6, show_default=True)
 @click.option(
     "--size",
-    type=click.IntRange(min=8),
-    default=256,
+    type=click.IntRange(min=16),
+    default=64,
     show_default=True,
-    help="Image width and height in pixels.",
+    help="Image width and height of the built-in scene.",
 )
-def demo(out_dir: Path, n_points: int, views: int, size: int):
-    """Render a built-in procedural foam from an orbit of cameras to PNGs.
+@click.option(
+    "--views",
+    type=click.IntRange(min=2),
+    default=48,
+    show_default=True,
+    help="Training views (plus 8 test views).",
+)
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
+    """Generate the built-in scene, train a foam on it, print its test PSNR, and render
+    an orbit of novel views to OUT/orbit."""
+    from radfoam_cl.data.synthetic import SceneSpec, write_scene
+    from radfoam_cl.train import TrainConfig
 
-    Prints the device and the rendering throughput (rays/s and tet-steps/s)."""
-    import numpy as np
-
-    from radfoam_cl import get_device, render
-    from radfoam_cl.data.images import write_image
-    from radfoam_cl.scenes import blob_foam, orbit_cameras
+    from .eval import evaluate_run
+    from .render import render_run
+    from .train import run_training
 
     with user_errors():
-        device = get_device()
-        click.echo(f"device: {device.name}  ({device.choice.reason})")
         t0 = time.perf_counter()
-        foam = blob_foam(n_points, seed=0, sh_degree=1)
-        click.echo(f"built {foam} in {time.perf_counter() - t0:.1f} s")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        cameras = orbit_cameras(views, radius=2.8, width=size, height=size)
-        render(foam, cameras[0], device=device)  # compile and warm up
-        total_rays = total_steps = 0
-        total_seconds = 0.0
-        with click.progressbar(list(enumerate(cameras)), label="rendering") as bar:
-            for index, camera in bar:
-                image = render(foam, camera, background=(1.0, 1.0, 1.0), device=device)
-                total_seconds += image.total_seconds
-                total_rays += camera.n_pixels
-                total_steps += int(image.steps.sum())
-                write_image(out_dir / f"view_{index:03d}.png", image.rgb)
-        click.echo(f"{views} images of {size}x{size} in {out_dir}/")
+        scene = out_dir / f"scene_{size}"
+        if not scene.exists():
+            click.echo(f"rendering the built-in scene ({views} + 8 views, {size}x{size}) ...")
+            write_scene(scene, SceneSpec(n_train=views, n_test=8, width=size, height=size))
+        run = out_dir / "run"
+        if (run / "checkpoint.h5").exists():
+            import shutil
+
+            shutil.rmtree(run)
+        config = TrainConfig(iterations=iterations, seed=0)
+        run_training(scene, run, config, resume=False, stop_after=None, quiet=quiet)
+        result = evaluate_run(run, None, "test", progress=not quiet)
+        paths = render_run(run, out_dir / "orbit", None, None, 8, depth=False)
         click.echo(
-            f"throughput: {total_rays / total_seconds / 1e6:.2f} M rays/s, "
-            f"{total_steps / total_seconds / 1e6:.1f} M tet-steps/s "
-            f"({np.mean(total_steps / total_rays):.0f} steps per ray)"
+            f"test PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.4f} over "
+            f"{result['n_images']} novel views; {result['fps']:.1f} FPS; "
+            f"{len(paths)} orbit images in {out_dir / 'orbit'}/; "
+            f"total {time.perf_counter() - t0:.0f} s"
         )

@@ -8,6 +8,9 @@ from radfoam_cl import __version__
 
 from .demo import demo
 from .devices import devices
+from .eval import eval_command
+from .render import render_command
+from .train import train
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -21,6 +24,9 @@ def cli():
 
 
 cli.add_command(devices)
+cli.add_command(train)
+cli.add_command(eval_command)
+cli.add_command(render_command, name="render")
 cli.add_command(demo)
 
 

@@ -125,11 +125,12 @@ class Foam:
                 "points_fx": cl.Buffer(ctx, rw, size=8 * 4 * n),
                 "sigma_fx": cl.Buffer(ctx, rw, size=8 * n),
                 "sh_fx": cl.Buffer(ctx, rw, size=8 * k3 * n),
-                "status": cl.Buffer(ctx, rw, size=8),
+                "status": cl.Buffer(ctx, rw, size=8),  # zeroed after every check
                 "points": cl.Buffer(ctx, rw, size=16 * n),
                 "density_raw": cl.Buffer(ctx, rw, size=4 * n),
                 "sh": cl.Buffer(ctx, rw, size=4 * k3 * n),
             }
+            cl.enqueue_fill_buffer(device.queue, grads["status"], np.int32(0), 0, 8)
             state["grads"] = grads
         return grads
 
@@ -137,15 +138,17 @@ class Foam:
         import pyopencl as cl
 
         grads = self.gradient_buffers(device)
-        for name in ("points_fx", "sigma_fx", "sh_fx", "status"):
+        for name in ("points_fx", "sigma_fx", "sh_fx"):
             cl.enqueue_fill_buffer(device.queue, grads[name], np.int32(0), 0, grads[name].size)
 
     def check_gradient_status(self, device) -> None:
         """Raise if the backward pass met a non-finite or out-of-range contribution."""
         import pyopencl as cl
 
+        status_buf = self.gradient_buffers(device)["status"]
         status = np.empty(2, dtype=np.int32)
-        cl.enqueue_copy(device.queue, status, self.gradient_buffers(device)["status"])
+        cl.enqueue_copy(device.queue, status, status_buf)
+        cl.enqueue_fill_buffer(device.queue, status_buf, np.int32(0), 0, status_buf.size)
         if status[0]:
             raise FloatingPointError(
                 f"backward pass produced {status[0]} non-finite gradient contribution(s)"
@@ -172,3 +175,17 @@ class Foam:
             if not np.isfinite(getattr(result, name)).all():
                 raise FloatingPointError(f"non-finite gradient of {name}")
         return result
+
+    def download(self, device) -> None:
+        """Refresh the host arrays from the device (after training steps)."""
+        import pyopencl as cl
+
+        state = self.device_buffers(device)
+        points = np.empty((self.n_points, 4), dtype=np.float32)
+        cl.enqueue_copy(device.queue, points, state["points"])
+        cl.enqueue_copy(device.queue, self.density_raw, state["density_raw"])
+        sh = np.empty((self.n_points, self.sh.shape[1] * 3), dtype=np.float32)
+        cl.enqueue_copy(device.queue, sh, state["sh"])
+        device.queue.finish()
+        self.points = points[:, :3].copy()
+        self.sh = sh.reshape(self.sh.shape)

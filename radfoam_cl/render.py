@@ -128,10 +128,14 @@ class TracedRays:
             colour[:, :3].copy(), 1.0 - colour[:, 3], depth, steps, dict(self.kernel_seconds)
         )
 
-    def backward_device(self, grad_colour_buf, grad_depth_buf, grad_scale: float) -> None:
+    def backward_device(
+        self, grad_colour_buf, grad_depth_buf, grad_scale: float, check: bool = True
+    ) -> None:
         """Accumulate into the foam's device gradient buffers (zeroed first).
         ``grad_colour_buf``: float4 [R] (dL/drgb, dL/dalpha); ``grad_depth_buf``: [R];
-        ``grad_scale`` makes every incoming value at most 1 in magnitude."""
+        ``grad_scale`` brings the incoming values to order 1 (the fixed-point range).
+        ``check=False`` defers the non-finite/overflow check (the status accumulates
+        until the next ``foam.check_gradient_status``)."""
         foam, device = self.foam, self.device
         grads = foam.gradient_buffers(device)
         foam.zero_gradients(device)
@@ -173,7 +177,8 @@ class TracedRays:
             grads["sh"],
         )
         self.kernel_seconds["finalize_gradients"] = _event_seconds(ev)
-        foam.check_gradient_status(device)
+        if check:
+            foam.check_gradient_status(device)
 
     def backward(self, grad_rgb, grad_alpha=None, grad_depth=None) -> Gradients:
         """Gradients of a loss given its gradients with respect to this trace's outputs
@@ -348,14 +353,16 @@ def render_rays(
     return out
 
 
-def camera_rays_on_device(camera: Camera, device: Device):
-    """Device buffers of the camera's rays (origins, unit directions), one per pixel."""
+def camera_rays_on_device(camera: Camera, device: Device, window=None):
+    """Device buffers of the camera's rays (origins, unit directions), one per pixel of
+    ``window`` = (x, y, width, height) (default: the whole image), row-major."""
     import pyopencl as cl
 
     if camera.model != "pinhole":
         raise ValueError(f"camera model {camera.model!r} has no ray kernel")
+    x0, y0, width, height = window or (0, 0, camera.width, camera.height)
     mf = cl.mem_flags
-    n = camera.n_pixels
+    n = width * height
     origins_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
     dirs_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
     c2w = cl.Buffer(
@@ -367,8 +374,9 @@ def camera_rays_on_device(camera: Camera, device: Device):
     ev = device.launch(
         device.kernel("camera", "pinhole_rays"),
         n,
-        np.int32(camera.width),
-        np.int32(camera.height),
+        np.int32(width),
+        np.int32(height),
+        np.array([x0, y0], dtype=np.int32),
         intrinsics,
         c2w,
         origins_buf,
@@ -396,14 +404,17 @@ def trace_camera(
     transmittance_threshold: float = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
+    window=None,
 ) -> TracedRays:
-    """trace() for a camera's pixels (rays generated on the device)."""
+    """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
+    generated on the device."""
     config = _config(background, transmittance_threshold, max_steps)
     device = device or get_device()
-    origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device)
+    origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window)
+    n_rays = camera.n_pixels if window is None else window[2] * window[3]
     # Every pixel shares the camera centre: one point location for the whole image.
     start_tet = int(foam.mesh.locate(camera.centre[None])[0])
-    inside_tet = np.full(camera.n_pixels, start_tet, dtype=np.int32)
+    inside_tet = np.full(n_rays, start_tet, dtype=np.int32)
     hull_faces = front_facing_hull_faces(foam, camera.centre) if start_tet < 0 else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
     traced.kernel_seconds["rays"] = ray_seconds

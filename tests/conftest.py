@@ -43,3 +43,30 @@ def outside_rays(rng, n, distance=3.0):
 def assert_finite(*arrays):
     for array in arrays:
         assert np.isfinite(array).all(), "non-finite values in a kernel output"
+
+
+@pytest.fixture(scope="session")
+def tiny_scene(tmp_path_factory):
+    """The built-in scene at 32x32: 8 training and 2 test views."""
+    from radfoam_cl.data.synthetic import SceneSpec, write_scene
+
+    return write_scene(
+        tmp_path_factory.mktemp("data") / "scene",
+        SceneSpec(n_train=8, n_test=2, width=32, height=32),
+    )
+
+
+def tiny_config(**overrides):
+    from radfoam_cl.train import TrainConfig
+
+    values = dict(
+        iterations=40,
+        init_points=1500,
+        shell_points=200,
+        crop_size=24,
+        check_every=10,
+        rebuild_every=20,
+        sh_degree=1,
+    )
+    values.update(overrides)
+    return TrainConfig(**values)

@@ -1,0 +1,122 @@
+"""`radfoam train`: fit a foam to a dataset's training images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .common import user_errors
+
+
+@click.command()
+@click.argument("data", type=click.Path(path_type=Path))
+@click.option(
+    "--out",
+    "run",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Run folder: checkpoint.h5, config.json, log.jsonl.",
+)
+@click.option("--iterations", type=click.IntRange(min=1), help="Total iterations.")
+@click.option("--seed", type=int, help="Random seed (runs are reproducible per device).")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="JSON file of TrainConfig options.",
+)
+@click.option("--points", "init_points", type=click.IntRange(min=1), help="Initial point count.")
+@click.option("--sh-degree", type=click.IntRange(0, 3))
+@click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.h5.")
+@click.option(
+    "--stop-after",
+    type=click.IntRange(min=1),
+    help="Save and stop at this iteration (resume later with --resume).",
+)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def train(
+    data, run, iterations, seed, config_file, init_points, sh_degree, resume, stop_after, quiet
+):
+    """Train a foam on DATA (a NeRF-synthetic folder) into the run folder RUN.
+
+    Example: radfoam train scene/ --out runs/scene --iterations 3000"""
+    with user_errors():
+        from radfoam_cl.train import load_config
+
+        overrides = {
+            "iterations": iterations,
+            "seed": seed,
+            "init_points": init_points,
+            "sh_degree": sh_degree,
+        }
+        config = load_config(config_file, overrides)
+        run_training(data, run, config, resume, stop_after, quiet, overrides)
+
+
+def run_training(
+    data: Path,
+    run: Path,
+    config,
+    resume: bool,
+    stop_after,
+    quiet: bool,
+    overrides: dict | None = None,
+) -> dict:
+    """The train command's work (also used by the demo): returns the last log record."""
+    import dataclasses
+    import json
+
+    from radfoam_cl import get_device
+    from radfoam_cl.checkpoint import load_train_state, save_checkpoint
+    from radfoam_cl.data.dataset import load_dataset
+    from radfoam_cl.run import checkpoint_path, write_json_atomic
+    from radfoam_cl.train import Trainer
+
+    device = get_device()
+    state = None
+    if resume:
+        state, stored, normalization = load_train_state(checkpoint_path(run), device)
+        extend = {"iterations": (overrides or {}).get("iterations")}
+        config = dataclasses.replace(stored, **{k: v for k, v in extend.items() if v})
+        dataset = load_dataset(data, "train", config.background, normalization)
+    else:
+        if (run / "checkpoint.h5").exists():
+            raise click.ClickException(
+                f"{run} already holds a run: use --resume to continue it, or choose another --out"
+            )
+        dataset = load_dataset(data, "train", config.background)
+    run.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run / "config.json", json.loads(config.to_json()))
+    write_json_atomic(run / "run.json", {"data": str(Path(data).resolve())})
+    click.echo(f"device: {device.name}", err=True)
+    click.echo(
+        f"{len(dataset)} training images of {dataset.cameras[0].width}x"
+        f"{dataset.cameras[0].height} from {data}",
+        err=True,
+    )
+    trainer = Trainer(config, dataset, device, state)
+    log_file = (run / "log.jsonl").open("a")
+
+    def on_check(record):
+        log_file.write(json.dumps(record) + "\n")
+        log_file.flush()
+
+    def on_checkpoint(train_state):
+        save_checkpoint(run / "checkpoint.h5", train_state, config, dataset.normalization)
+
+    try:
+        trainer.train(
+            until=stop_after, progress=not quiet, on_check=on_check, on_checkpoint=on_checkpoint
+        )
+    finally:
+        log_file.close()
+    state = trainer.state
+    save_checkpoint(run / "checkpoint.h5", state, config, dataset.normalization)
+    last = state.log[-1] if state.log else {}
+    click.echo(
+        f"iteration {state.iteration}/{config.iterations}: training PSNR "
+        f"{last.get('psnr', float('nan')):.2f} dB, {state.foam.n_points} points, "
+        f"{trainer.timings['train_seconds']:.0f} s; checkpoint {run / 'checkpoint.h5'}"
+    )
+    return last

@@ -1,0 +1,55 @@
+"""Rendering a split of a dataset with a trained foam, and its image metrics."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .data.dataset import Dataset
+from .foam import Foam
+from .loss import photometric_loss
+from .render import render
+
+
+def evaluate(foam: Foam, dataset: Dataset, device, progress=None) -> dict:
+    """PSNR, SSIM (3DGS definition: full map, zero padding) and skimage's SSIM (5 px
+    border cropped), per image and mean, and rendering FPS."""
+    from skimage.metrics import structural_similarity
+
+    per_image, seconds = [], []
+    for i, (camera, target) in enumerate(zip(dataset.cameras, dataset.images, strict=True)):
+        if i == 0:
+            render(foam, camera, device=device)  # compile outside the timing
+        t0 = time.perf_counter()
+        out = render(foam, camera, device=device)
+        seconds.append(time.perf_counter() - t0)
+        values, _ = photometric_loss(out.rgb, target, device=device)
+        ssim_sk = structural_similarity(
+            np.clip(out.rgb, 0, 1),
+            target,
+            gaussian_weights=True,
+            sigma=1.5,
+            use_sample_covariance=False,
+            data_range=1.0,
+            channel_axis=2,
+        )
+        per_image.append(
+            {
+                "name": dataset.image_names[i],
+                "psnr": values.psnr,
+                "ssim": values.ssim,
+                "ssim_skimage": float(ssim_sk),
+            }
+        )
+        if progress:
+            progress(i + 1, len(dataset))
+    return {
+        "psnr": float(np.mean([p["psnr"] for p in per_image])),
+        "ssim": float(np.mean([p["ssim"] for p in per_image])),
+        "ssim_skimage": float(np.mean([p["ssim_skimage"] for p in per_image])),
+        "fps": float(len(seconds) / np.sum(seconds)),
+        "n_images": len(per_image),
+        "device": device.name,
+        "per_image": per_image,
+    }

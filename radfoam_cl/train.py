@@ -1,0 +1,380 @@
+"""Training a tet foam from posed images, with the whole optimizer on the device.
+
+Per iteration: one random crop of one training image is rendered, the loss and its
+gradient image computed, the gradients back-propagated and Adam stepped. Parameters,
+gradients and moments stay on the device; the host reads back the loss (and the
+gradient/inversion status) every ``check_every`` iterations, and rebuilds the
+Delaunay mesh on a schedule or when a tet inverts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .data.dataset import Dataset
+from .device import Device, as_float4, get_device
+from .foam import Foam
+from .loss import PhotometricLoss
+from .mesh import build_mesh
+from .optim import Adam, Schedule
+from .render import RenderConfig, _start_rays, camera_rays_on_device
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run (saved as config.json beside the checkpoint)."""
+
+    iterations: int = 3000
+    seed: int = 0
+    sh_degree: int = 1
+    init_points: int = 12000
+    init_radius: float = 0.8  # random points in this ball (normalized units)
+    init_density: float = -1.0  # raw density of the initial points
+    shell_points: int = 600  # far bounding shell: every camera is inside the mesh
+    shell_radius: float = 4.0
+    crop_size: int = 64  # square random crops; 0 = whole images
+    ssim_weight: float = 0.2
+    lr_positions: tuple[float, float] = (2e-3, 5e-5)
+    lr_density: tuple[float, float] = (5e-2, 5e-3)
+    lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
+    lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
+    lr_decay: str = "cosine"
+    warmup: int = 50
+    adam_eps: float = 1e-15
+    rebuild_every: int = 100
+    check_every: int = 10
+    checkpoint_every: int = 0  # 0: only at the end
+    transmittance_threshold: float = 1e-4
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
+    inverted_tolerance: float = 1e-6
+
+    def __post_init__(self):
+        for name in ("iterations", "init_points", "shell_points", "rebuild_every", "check_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if not 0 <= self.sh_degree <= 3:
+            raise ValueError("sh_degree must be 0..3")
+        if self.crop_size < 0:
+            raise ValueError("crop_size must be >= 0")
+        for name in ("lr_positions", "lr_density", "lr_sh_dc", "lr_sh_rest", "background"):
+            setattr(self, name, tuple(float(v) for v in getattr(self, name)))
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown config option(s): {', '.join(sorted(unknown))}")
+        return cls(**values)
+
+    def schedules(self) -> dict[str, Schedule]:
+        def make(pair):
+            return Schedule(pair[0], pair[1], self.lr_decay, self.warmup, self.iterations)
+
+        return {
+            "positions": make(self.lr_positions),
+            "density": make(self.lr_density),
+            "sh_dc": make(self.lr_sh_dc),
+            "sh_rest": make(self.lr_sh_rest),
+        }
+
+
+def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    return radius * np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """Permutation sorting points along a Z-order curve (neighbours close in memory)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    cells = ((points - lo) / np.maximum(hi - lo, 1e-12) * (2**bits - 1)).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for bit in range(bits):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator) -> Foam:
+    """SfM points when the dataset has them, else random points in the scene ball; plus
+    the bounding shell (last ``shell_points`` rows)."""
+    k = (config.sh_degree + 1) ** 2
+    if dataset.points is not None and len(dataset.points):
+        take = rng.choice(
+            len(dataset.points), min(config.init_points, len(dataset.points)), replace=False
+        )
+        inner = dataset.points[take] + rng.normal(0, 1e-3, (len(take), 3))
+        colours = dataset.point_colours[take]
+    else:
+        direction = rng.normal(size=(config.init_points, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        radius = config.init_radius * rng.uniform(0, 1, config.init_points) ** (1 / 3)
+        inner = direction * radius[:, None]
+        colours = np.full((len(inner), 3), 0.5)
+    shell = fibonacci_sphere(config.shell_points, config.shell_radius)
+    order = morton_order(inner)
+    # The mesh is built from exactly the float32 positions the kernels see.
+    points = np.concatenate([inner[order], shell]).astype(np.float32).astype(np.float64)
+    density = np.concatenate(
+        [np.full(len(inner), config.init_density), np.full(len(shell), config.init_density)]
+    )
+    sh = np.zeros((len(points), k, 3))
+    sh[: len(inner), 0] = (colours[order] - 0.5) / 0.28209479
+    sh[: len(inner), 0] += rng.normal(0, 0.1, (len(inner), 3))
+    mean_colour = np.mean([im.mean(axis=(0, 1)) for im in dataset.images], axis=0)
+    sh[len(inner) :, 0] = (mean_colour - 0.5) / 0.28209479
+    return Foam(points, density, sh)
+
+
+@dataclass
+class TrainState:
+    foam: Foam
+    n_shell: int
+    iteration: int
+    adam: Adam
+    rng: np.random.Generator
+    mesh_points: np.ndarray  # positions the current mesh was built from
+    log: list = field(default_factory=list)
+
+
+class Trainer:
+    def __init__(
+        self,
+        config: TrainConfig,
+        dataset: Dataset,
+        device: Device | None = None,
+        state: TrainState | None = None,
+    ):
+        import pyopencl as cl
+
+        self.config, self.dataset = config, dataset
+        self.device = device or get_device()
+        if len(dataset) == 0:
+            raise ValueError("the training split has no images")
+        if state is None:
+            rng = np.random.default_rng(config.seed)
+            foam = initial_foam(config, dataset, rng)
+            state = TrainState(
+                foam,
+                config.shell_points,
+                0,
+                Adam(self.device, eps=config.adam_eps),
+                rng,
+                foam.points.astype(np.float64),
+            )
+        self.state = state
+        self.schedules = config.schedules()
+        self.loss = PhotometricLoss(self.device, config.ssim_weight)
+        ctx, ro = self.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        self.targets = [
+            cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in dataset.images
+        ]
+        largest = max(c.n_pixels for c in dataset.cameras)
+        self.zero_depth = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * largest)
+        cl.enqueue_fill_buffer(
+            self.device.queue, self.zero_depth, np.float32(0), 0, self.zero_depth.size
+        )
+        self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
+        self.render_config = RenderConfig((0.0, 0.0, 0.0), config.transmittance_threshold)
+        self.timings: dict[str, float] = {}
+
+    # -- one iteration ---------------------------------------------------------------
+    def _window(self, camera):
+        size = self.config.crop_size
+        if size == 0 or (size >= camera.width and size >= camera.height):
+            return (0, 0, camera.width, camera.height)
+        w, h = min(size, camera.width), min(size, camera.height)
+        rng = self.state.rng
+        return (
+            int(rng.integers(0, camera.width - w + 1)),
+            int(rng.integers(0, camera.height - h + 1)),
+            w,
+            h,
+        )
+
+    def _param_groups(self):
+        foam, n_inner = self.state.foam, self.state.foam.n_points - self.state.n_shell
+        b, g = foam.device_buffers(self.device), foam.gradient_buffers(self.device)
+        k3 = foam.sh.shape[1] * 3
+        return {
+            # The shell stays put: only the inner points' rows are stepped.
+            "points": (b["points"], g["points"], 4 * n_inner, 4, 4, "positions", "positions"),
+            "density": (
+                b["density_raw"],
+                g["density_raw"],
+                foam.n_points,
+                1,
+                1,
+                "density",
+                "density",
+            ),
+            "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
+        }
+
+    def step(self) -> None:
+        state, device = self.state, self.device
+        index = int(state.rng.integers(len(self.dataset)))
+        camera = self.dataset.cameras[index]
+        window = self._window(camera)
+        x0, y0, w, h = window
+        foam = state.foam
+        origins, dirs, _ = camera_rays_on_device(camera, device, window)
+        start_tet = int(foam.mesh.locate(camera.centre[None])[0])
+        traced = _start_rays(
+            foam, device, origins, dirs, np.full(w * h, start_tet, np.int32), self.render_config
+        )
+        traced.forward()
+        grad = self.loss.compute(
+            traced.colour_buf, self.targets[index], w, h, camera.width, (x0, y0)
+        )
+        # Loss gradients are O(1 / pixels): scaling by the pixel count keeps the
+        # fixed-point sums in range without reading anything back.
+        traced.backward_device(grad, self.zero_depth, float(w * h), check=False)
+        rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
+        state.adam.step(self._param_groups(), rates)
+        state.iteration += 1
+
+    # -- checks and mesh maintenance ------------------------------------------------
+    def count_inverted(self) -> int:
+        import pyopencl as cl
+
+        foam = self.state.foam
+        cl.enqueue_fill_buffer(self.device.queue, self.inverted, np.int32(0), 0, 4)
+        b = foam.device_buffers(self.device)
+        self.device.launch(
+            self.device.kernel("mesh", "count_inverted_tets"),
+            foam.mesh.n_tets,
+            np.int32(foam.mesh.n_tets),
+            b["points"],
+            b["tets"],
+            np.float32(self.config.inverted_tolerance),
+            self.inverted,
+        )
+        count = np.zeros(1, dtype=np.int32)
+        cl.enqueue_copy(self.device.queue, count, self.inverted)
+        return int(count[0])
+
+    def rebuild_mesh(self) -> None:
+        """Re-tetrahedralize the current points (Morton-ordered, shell last) and move
+        every parameter and Adam moment with its point."""
+        state = self.state
+        foam = state.foam
+        foam.download(self.device)
+        n_inner = foam.n_points - state.n_shell
+        points = foam.points.astype(np.float64)
+        order = morton_order(points[:n_inner])
+        perm = np.concatenate([order, np.arange(n_inner, foam.n_points)])
+        # The mesh must be built from exactly the float32 positions the kernels see.
+        new_points = _separate_duplicates(points[perm].astype(np.float32).astype(np.float64))
+        new_foam = Foam(
+            new_points, foam.density_raw[perm], foam.sh[perm], mesh=build_mesh(new_points)
+        )
+        k3 = foam.sh.shape[1] * 3
+        state.adam.remap({"points": (order, 4), "density": (perm, 1), "sh": (perm, k3)})
+        state.foam = new_foam
+        state.mesh_points = new_points
+
+    def check(self) -> dict:
+        """Read back loss, gradient status and inversions; rebuild when needed."""
+        self.state.foam.check_gradient_status(self.device)
+        values = self.loss.values()
+        inverted = self.count_inverted()
+        rebuilt = False
+        due = self.state.iteration % self.config.rebuild_every == 0
+        if inverted or due:
+            self.rebuild_mesh()
+            rebuilt = True
+        record = {
+            "iteration": self.state.iteration,
+            "loss": values.loss,
+            "psnr": values.psnr,
+            "points": self.state.foam.n_points,
+            "inverted": inverted,
+            "rebuilt": rebuilt,
+        }
+        self.state.log.append(record)
+        return record
+
+    def train(
+        self, until: int | None = None, progress: bool = True, on_check=None, on_checkpoint=None
+    ) -> TrainState:
+        """Run to iteration ``until`` (default: config.iterations)."""
+        from tqdm import tqdm
+
+        until = self.config.iterations if until is None else min(until, self.config.iterations)
+        start = self.state.iteration
+        bar = tqdm(
+            total=until,
+            initial=start,
+            disable=not progress,
+            unit="it",
+            dynamic_ncols=True,
+            desc="train",
+        )
+        t0 = time.perf_counter()
+        while self.state.iteration < until:
+            self.step()
+            it = self.state.iteration
+            if it % self.config.check_every == 0 or it == until:
+                record = self.check()
+                bar.set_postfix(
+                    loss=f"{record['loss']:.4f}",
+                    psnr=f"{record['psnr']:.2f}",
+                    points=record["points"],
+                )
+                if on_check:
+                    on_check(record)
+            if (
+                on_checkpoint
+                and self.config.checkpoint_every
+                and (it % self.config.checkpoint_every == 0)
+                and it < until
+            ):
+                on_checkpoint(self.state)
+            bar.update(1)
+        bar.close()
+        self.device.queue.finish()
+        self.timings["train_seconds"] = time.perf_counter() - t0
+        self.state.foam.download(self.device)
+        return self.state
+
+
+def _separate_duplicates(points: np.ndarray) -> np.ndarray:
+    """Points the optimizer pushed onto each other get a tiny nudge (Delaunay needs
+    distinct points)."""
+    _, first, counts = np.unique(points, axis=0, return_index=True, return_counts=True)
+    if (counts == 1).all():
+        return points
+    points = points.copy()
+    seen = np.zeros(len(points), dtype=bool)
+    seen[first] = True
+    scale = 1e-6 * float(np.abs(points).max())
+    repeats = np.nonzero(~seen)[0]
+    rng = np.random.default_rng(len(repeats))
+    points[repeats] += rng.normal(0, scale, (len(repeats), 3))
+    return points
+
+
+def load_config(path: Path | None, overrides: dict) -> TrainConfig:
+    values = {}
+    if path is not None:
+        try:
+            values = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: cannot read config ({exc})") from exc
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: config must be a JSON object")
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return TrainConfig.from_dict(values)

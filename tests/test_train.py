@@ -1,0 +1,133 @@
+"""Training: PSNR rises, runs are reproducible and resumable, mesh rebuilds keep every
+parameter and moment with its point, checkpoints round-trip and fail clearly."""
+
+import h5py
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+from radfoam_cl.checkpoint import CheckpointError, load_foam, load_train_state, save_checkpoint
+from radfoam_cl.data.dataset import load_dataset
+from radfoam_cl.train import Trainer
+
+
+@pytest.fixture(scope="module")
+def dataset(tiny_scene):
+    return load_dataset(tiny_scene, "train")
+
+
+def test_training_raises_psnr(device, dataset):
+    trainer = Trainer(tiny_config(iterations=80), dataset, device)
+    state = trainer.train(progress=False)
+    psnrs = [record["psnr"] for record in state.log]
+    assert len(psnrs) == 8 and np.isfinite(psnrs).all()
+    assert np.mean(psnrs[-2:]) > psnrs[0] + 2.0, psnrs
+    assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
+
+
+def test_same_seed_same_run(device, dataset):
+    runs = [
+        Trainer(tiny_config(iterations=20), dataset, device).train(progress=False) for _ in range(2)
+    ]
+    np.testing.assert_array_equal(runs[0].foam.points, runs[1].foam.points)
+    np.testing.assert_array_equal(runs[0].foam.sh, runs[1].foam.sh)
+    other = Trainer(tiny_config(iterations=20, seed=1), dataset, device).train(progress=False)
+    assert not np.array_equal(other.foam.points, runs[0].foam.points)
+
+
+def test_resume_equals_uninterrupted(device, dataset, tmp_path):
+    """N + N iterations with a checkpoint and resume in between equal 2N without one.
+    Gradients are summed in fixed point, so the runs agree bit for bit."""
+    config = tiny_config(iterations=40)
+    straight = Trainer(config, dataset, device).train(progress=False)
+
+    first = Trainer(config, dataset, device)
+    first.train(until=20, progress=False)
+    save_checkpoint(tmp_path / "checkpoint.h5", first.state, config, dataset.normalization)
+    state, stored, _ = load_train_state(tmp_path / "checkpoint.h5", device)
+    assert stored == config and state.iteration == 20
+    resumed = Trainer(stored, dataset, device, state).train(progress=False)
+    for name in ("points", "density_raw", "sh"):
+        np.testing.assert_array_equal(
+            getattr(resumed.foam, name), getattr(straight.foam, name), err_msg=name
+        )
+
+
+def test_rebuild_moves_parameters_and_moments_with_points(device, dataset):
+    trainer = Trainer(tiny_config(iterations=10), dataset, device)
+    trainer.train(progress=False)
+    state = trainer.state
+    before = state.foam
+    before.download(device)
+    moments = state.adam.state().moments
+    n_inner = before.n_points - state.n_shell
+    trainer.rebuild_mesh()
+    after = state.foam
+    after.download(device)
+    new_moments = state.adam.state().moments
+    index = {tuple(p): i for i, p in enumerate(before.points)}
+    source = np.array([index[tuple(p)] for p in after.points])
+    np.testing.assert_array_equal(after.density_raw, before.density_raw[source])
+    np.testing.assert_array_equal(after.sh, before.sh[source])
+    k3 = before.sh.shape[1] * 3
+    np.testing.assert_array_equal(
+        new_moments["sh"][0].reshape(-1, k3), moments["sh"][0].reshape(-1, k3)[source]
+    )
+    inner_source = source[:n_inner]
+    np.testing.assert_array_equal(
+        new_moments["points"][1].reshape(-1, 4), moments["points"][1].reshape(-1, 4)[inner_source]
+    )
+    assert (source[n_inner:] == np.arange(n_inner, before.n_points)).all(), "shell stays last"
+    v = after.points[after.mesh.tets].astype(np.float64)
+    assert (np.linalg.det(v[:, 1:] - v[:, :1]) > 0).all()
+
+
+def test_checkpoint_round_trip_and_errors(device, dataset, tmp_path):
+    config = tiny_config(iterations=10)
+    trainer = Trainer(config, dataset, device)
+    trainer.train(progress=False)
+    path = save_checkpoint(
+        tmp_path / "run" / "checkpoint.h5", trainer.state, config, dataset.normalization
+    )
+    assert not list(path.parent.glob(".*tmp")), "no temporary file left behind"
+    foam, meta = load_foam(path)
+    np.testing.assert_array_equal(foam.points, trainer.state.foam.points)
+    np.testing.assert_array_equal(foam.mesh.tets, trainer.state.foam.mesh.tets)
+    assert meta["iteration"] == 10 and meta["field"] == "tet"
+    np.testing.assert_allclose(meta["normalization"].centre, dataset.normalization.centre)
+
+    with h5py.File(tmp_path / "future.h5", "w") as f:
+        f.attrs["radfoam_cl_format"] = 99
+    with pytest.raises(CheckpointError, match=r"future\.h5.*version 99"):
+        load_foam(tmp_path / "future.h5")
+    with h5py.File(tmp_path / "foreign.h5", "w") as f:
+        f["points"] = np.zeros((4, 3))
+    with pytest.raises(CheckpointError, match=r"foreign\.h5: not a radfoam_cl checkpoint"):
+        load_foam(tmp_path / "foreign.h5")
+    broken = tmp_path / "broken.h5"
+    broken.write_bytes(path.read_bytes())
+    with h5py.File(broken, "a") as f:
+        del f["sh"]
+    with pytest.raises(CheckpointError, match=r"broken\.h5: missing dataset\(s\) sh"):
+        load_foam(broken)
+    (tmp_path / "text.h5").write_text("hello")
+    with pytest.raises(CheckpointError, match=r"text\.h5: not an HDF5 file"):
+        load_foam(tmp_path / "text.h5")
+
+
+def test_interrupted_checkpoint_write_leaves_nothing(device, dataset, tmp_path, monkeypatch):
+    config = tiny_config(iterations=5)
+    trainer = Trainer(config, dataset, device)
+    trainer.train(progress=False)
+    target = tmp_path / "checkpoint.h5"
+    save_checkpoint(target, trainer.state, config, dataset.normalization)
+    good = target.read_bytes()
+
+    def fail(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer.state.adam, "state", fail)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(target, trainer.state, config, dataset.normalization)
+    assert target.read_bytes() == good, "the previous checkpoint must survive"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.h5"]
