@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import click
@@ -59,7 +60,7 @@ def evaluate_run(run: Path, data: Path | None, split: str, progress: bool = Fals
         length=len(dataset),
         label=f"evaluating {split}",
         hidden=not progress,
-        file=click.get_text_stream("stderr"),
+        file=sys.stderr,
     ) as bar:
         result = evaluate(foam, dataset, device, progress=lambda done, total: bar.update(1))
     result["split"] = split

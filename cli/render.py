@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import click
@@ -97,7 +98,7 @@ def render_run(run: Path, out_dir: Path, data, split, orbit, depth) -> list[Path
     with click.progressbar(
         list(zip(cameras, names, strict=True)),
         label="rendering",
-        file=click.get_text_stream("stderr"),
+        file=sys.stderr,
     ) as bar:
         for camera, name in bar:
             image = render(foam, camera, device=device)
