@@ -146,7 +146,7 @@ inline float one_minus_exp_neg(float f) {
  *   psi   = int_0^1 T,  one_minus_psi = int_0^1 (1 - T)   (kept separately: when the
  *           segment is nearly transparent 1 - psi must not come from a subtraction)
  *   zeta  = T(1)
- * and, for the backward pass, the moments m1 = int x T, m2 = int x^2 T.
+ * and, for the backward pass, the moments (segment_integral_moments below).
  *
  * Gauss-Legendre on [0, 1], node count by optical thickness (errors measured against
  * adaptive quadrature in float64):
@@ -232,34 +232,59 @@ inline SegmentIntegral segment_integral(float a, float b) {
     return s;
 }
 
-/* First and second moments m1 = int_0^1 x T, m2 = int_0^1 x^2 T, for the backward
- * pass (DESIGN.md 4.3), with the same node tiers as segment_integral. */
-inline float2 gauss_moments(__constant const float *nodes, __constant const float *weights,
-                            int n, float a, float half_delta, float x_max) {
-    float m1 = 0.0f, m2 = 0.0f;
+/* segment_integral plus the moments m1 = int x T, m2 = int x^2 T (DESIGN.md 4.3), in one
+ * pass over the same nodes, for the backward.
+ * psi, zeta and 1 - psi come out bit-identical to segment_integral's (the same
+ * operations in the same order), so forward and backward stop rays at the same step. */
+inline float4 gauss_all(__constant const float *nodes, __constant const float *weights, int n,
+                        float a, float half_delta) {
+    float acc = 0.0f, m1 = 0.0f, m2 = 0.0f;
     for (int i = 0; i < n; ++i) {
-        float x = nodes[i] * x_max;
-        float wt = weights[i] * exp_neg(-(a + half_delta * x) * x);
+        float x = nodes[i];
+        float omt = one_minus_exp_neg((a + half_delta * x) * x);
+        acc += weights[i] * omt;
+        float wt = weights[i] * (1.0f - omt);
         m1 += wt * x;
         m2 += wt * x * x;
     }
-    return (float2)(m1 * x_max, m2 * x_max);
+    return (float4)(acc, m1, m2, 0.0f);
 }
 
-inline float2 segment_moments(float a, float b) {
+inline SegmentIntegral segment_integral_moments(float a, float b, float2 *moments) {
+    SegmentIntegral s;
     float half_delta = 0.5f * (b - a);
     float thickness = 0.5f * (a + b);
+    s.one_minus_zeta = one_minus_exp_neg(thickness);
+    s.zeta = exp_neg(-thickness);
     if (thickness <= 4.0f) {
-        return (a <= 1.0f && b <= 1.0f) ? gauss_moments(GL4_X, GL4_W, 4, a, half_delta, 1.0f)
-                                        : gauss_moments(GL8_X, GL8_W, 8, a, half_delta, 1.0f);
+        float4 r = (a <= 1.0f && b <= 1.0f) ? gauss_all(GL4_X, GL4_W, 4, a, half_delta)
+                                            : gauss_all(GL8_X, GL8_W, 8, a, half_delta);
+        s.one_minus_psi = r.x;
+        s.psi = 1.0f - r.x;
+        s.psi_minus_zeta = s.one_minus_zeta - r.x;
+        *moments = (float2)(r.y, r.z);
+    } else {
+        float x_max = 1.0f;
+        if (thickness > 20.0f) {
+            float disc = clamp0(a * a + 80.0f * half_delta);
+            x_max = 40.0f / (a + sqrt(disc));
+            x_max = x_max < 1.0f ? x_max : 1.0f;
+        }
+        float acc = 0.0f, m1 = 0.0f, m2 = 0.0f;
+        for (int i = 0; i < 16; ++i) {
+            float x = GL16_X[i] * x_max;
+            float t = exp_neg(-(a + half_delta * x) * x);
+            acc += GL16_W[i] * t;
+            float wt = GL16_W[i] * t;
+            m1 += wt * x;
+            m2 += wt * x * x;
+        }
+        s.psi = acc * x_max;
+        s.one_minus_psi = 1.0f - s.psi;
+        s.psi_minus_zeta = s.psi - s.zeta;
+        *moments = (float2)(m1 * x_max, m2 * x_max);
     }
-    float x_max = 1.0f;
-    if (thickness > 20.0f) {
-        float disc = clamp0(a * a + 80.0f * half_delta);
-        x_max = 40.0f / (a + sqrt(disc));
-        x_max = x_max < 1.0f ? x_max : 1.0f;
-    }
-    return gauss_moments(GL16_X, GL16_W, 16, a, half_delta, x_max);
+    return s;
 }
 
 /* ---- Gradient accumulation -------------------------------------------------------

@@ -569,8 +569,8 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     float clipped = clip_to_origin(&t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
     float length = clamp0(t_out - t_in);
     float a = sigma_in * length, b = sigma_out * length;
-    SegmentIntegral s = segment_integral(a, b);
-    float2 m = segment_moments(a, b);
+    float2 m;
+    SegmentIntegral s = segment_integral_moments(a, b, &m);
 
     float transmittance = px->transmittance;
     float4 seg_colour = s.one_minus_psi * colour_in + s.psi_minus_zeta * colour_out;

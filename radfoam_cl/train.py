@@ -34,10 +34,13 @@ class TrainConfig:
     seed: int = 0
     sh_degree: int = 1
     init_points: int = 12000
-    init_radius: float = 0.8  # random points in this ball (normalized units)
+    init_radius: float = 0.5  # random points in a ball around the cameras' focus point,
+    # of this fraction of the median camera distance to it
     init_density: float = -1.0  # raw density of the initial points
+    outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
     shell_radius: float = 4.0
+    shell_density: float = 5.0  # raw; opaque, so the shell is the background from the start
     crop_size: int = 64  # square random crops; 0 = whole images
     ssim_weight: float = 0.2
     lr_positions: tuple[float, float] = (2e-3, 5e-5)
@@ -107,6 +110,22 @@ def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def focus_point(cameras) -> tuple[np.ndarray, float]:
+    """Least-squares intersection of the cameras' optical axes, and the median camera
+    distance to it (the centroid of the cameras when their axes are near parallel)."""
+    centres = np.array([c.centre for c in cameras])
+    axes = np.array([c.c2w[:3, 2] for c in cameras])
+    projectors = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
+    lhs = projectors.sum(axis=0)
+    rhs = np.einsum("nij,nj->i", projectors, centres)
+    if np.linalg.cond(lhs) > 1e6:
+        focus = centres.mean(axis=0)
+    else:
+        focus = np.linalg.solve(lhs, rhs)
+    distance = float(np.median(np.linalg.norm(centres - focus, axis=1)))
+    return focus, max(distance, 1e-6)
+
+
 def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator) -> Foam:
     """SfM points when the dataset has them, else random points in the scene ball; plus
     the bounding shell (last ``shell_points`` rows)."""
@@ -118,11 +137,20 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
         inner = dataset.points[take] + rng.normal(0, 1e-3, (len(take), 3))
         colours = dataset.point_colours[take]
     else:
+        focus, distance = focus_point(dataset.cameras)
         direction = rng.normal(size=(config.init_points, 3))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        radius = config.init_radius * rng.uniform(0, 1, config.init_points) ** (1 / 3)
-        inner = direction * radius[:, None]
+        radius = (config.init_radius * distance) * rng.uniform(0, 1, config.init_points) ** (1 / 3)
+        inner = focus + direction * radius[:, None]
         colours = np.full((len(inner), 3), 0.5)
+    if config.outer_points:
+        focus, distance = focus_point(dataset.cameras)
+        direction = rng.normal(size=(config.outer_points, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        low, high = np.log(config.init_radius * distance), np.log(0.9 * config.shell_radius)
+        radius = np.exp(rng.uniform(low, high, config.outer_points))
+        inner = np.concatenate([inner, focus + direction * radius[:, None]])
+        colours = np.concatenate([colours, np.full((config.outer_points, 3), 0.5)])
     shell = fibonacci_sphere(config.shell_points, config.shell_radius)
     order = morton_order(inner)
     # The mesh is built from exactly the float32 positions the kernels see.

@@ -16,8 +16,9 @@ def trained_run(tiny_scene, tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "run"
     config = tmp_path_factory.mktemp("cfg") / "config.json"
     config.write_text(tiny_config(iterations=20).to_json())
-    result = CliRunner().invoke(cli, ["train", str(tiny_scene), "--out", str(run), "--config",
-                                      str(config), "--quiet"])
+    result = CliRunner().invoke(
+        cli, ["train", str(tiny_scene), "--out", str(run), "--config", str(config), "--quiet"]
+    )
     assert result.exit_code == 0, result.output
     assert "training PSNR" in result.output
     return run
@@ -35,8 +36,19 @@ def test_train_refuses_to_overwrite_and_resume_extends(trained_run, tiny_scene):
     runner = CliRunner()
     result = runner.invoke(cli, ["train", str(tiny_scene), "--out", str(trained_run)])
     assert result.exit_code == 1 and "--resume" in result.output
-    result = runner.invoke(cli, ["train", str(tiny_scene), "--out", str(trained_run),
-                                 "--resume", "--iterations", "30", "--quiet"])
+    result = runner.invoke(
+        cli,
+        [
+            "train",
+            str(tiny_scene),
+            "--out",
+            str(trained_run),
+            "--resume",
+            "--iterations",
+            "30",
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "iteration 30/30" in result.output
 
@@ -45,8 +57,7 @@ def test_eval_json(trained_run):
     result = CliRunner().invoke(cli, ["eval", str(trained_run), "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert set(report) >= {"psnr", "ssim", "ssim_skimage", "fps", "n_images", "device",
-                           "per_image"}
+    assert set(report) >= {"psnr", "ssim", "ssim_skimage", "fps", "n_images", "device", "per_image"}
     assert report["n_images"] == 2 and len(report["per_image"]) == 2
     assert np.isfinite(report["psnr"]) and 0 < report["ssim"] <= 1
 
@@ -59,16 +70,19 @@ def test_eval_text(trained_run):
 
 def test_render_split_with_depth_and_orbit(trained_run, tmp_path):
     runner = CliRunner()
-    result = runner.invoke(cli, ["render", str(trained_run), "--split", "test", "--depth",
-                                 "--out", str(tmp_path / "test")])
+    result = runner.invoke(
+        cli,
+        ["render", str(trained_run), "--split", "test", "--depth", "--out", str(tmp_path / "test")],
+    )
     assert result.exit_code == 0, result.output
     names = sorted(p.name for p in (tmp_path / "test").iterdir())
     assert names == ["r_0.png", "r_0_depth.exr", "r_1.png", "r_1_depth.exr"]
     assert read_image(tmp_path / "test" / "r_0.png").shape == (32, 32, 3)
     depth = read_image(tmp_path / "test" / "r_0_depth.exr")
     assert depth.shape == (32, 32, 1) and np.isfinite(depth).all() and depth.max() > 0
-    result = runner.invoke(cli, ["render", str(trained_run), "--orbit", "3", "--out",
-                                 str(tmp_path / "orbit")])
+    result = runner.invoke(
+        cli, ["render", str(trained_run), "--orbit", "3", "--out", str(tmp_path / "orbit")]
+    )
     assert result.exit_code == 0, result.output
     assert len(list((tmp_path / "orbit").glob("orbit_*.png"))) == 3
 
@@ -79,20 +93,28 @@ def test_render_split_with_depth_and_orbit(trained_run, tmp_path):
         (["train", "{missing}", "--out", "{tmp}/r"], "no such folder"),
         (["train", "{tmp}", "--out", "{tmp}/r"], "unknown dataset format"),
         (["train", "{scene}", "--out", "{tmp}/r", "--iterations", "0"], "Invalid value"),
-        (["train", "{scene}", "--out", "{tmp}/r", "--config", "{tmp}/bad.json"],
-         "unknown config option(s): nope"),
+        (
+            ["train", "{scene}", "--out", "{tmp}/r", "--config", "{tmp}/bad.json"],
+            "unknown config option(s): nope",
+        ),
         (["eval", "{tmp}"], "checkpoint.h5: no checkpoint in this run"),
         (["render", "{tmp}", "--out", "{tmp}/o"], "exactly one of --split or --orbit"),
         (["train", "{tmp}/colmap", "--out", "{tmp}/r"], "COLMAP datasets are not supported"),
     ],
-    ids=["missing", "unknown-format", "bad-iterations", "bad-config", "not-a-run",
-         "render-needs-source", "colmap"],
+    ids=[
+        "missing",
+        "unknown-format",
+        "bad-iterations",
+        "bad-config",
+        "not-a-run",
+        "render-needs-source",
+        "colmap",
+    ],
 )
 def test_user_errors_are_one_line(args, message, tiny_scene, tmp_path):
     (tmp_path / "bad.json").write_text('{"nope": 1}')
     (tmp_path / "colmap" / "sparse").mkdir(parents=True)
-    args = [a.format(missing=tmp_path / "missing", tmp=tmp_path, scene=tiny_scene)
-            for a in args]
+    args = [a.format(missing=tmp_path / "missing", tmp=tmp_path, scene=tiny_scene) for a in args]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code in (1, 2), result.output
     assert message in result.output

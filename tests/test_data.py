@@ -22,7 +22,8 @@ def write_blender(root, images, angle=0.8):
         frames.append({"file_path": f"./r_{i}", "transform_matrix": c2w.tolist()})
     for split in ("train", "test"):
         (root / f"transforms_{split}.json").write_text(
-            json.dumps({"camera_angle_x": angle, "frames": frames}))
+            json.dumps({"camera_angle_x": angle, "frames": frames})
+        )
 
 
 def test_rgba_is_composited_on_the_background(tmp_path):
