@@ -301,15 +301,15 @@ inline void atomic_add_fixed(volatile __global long *target, float value,
                              __global int *status) {  // [2] non-finite, overflow
     if (value == 0.0f) return;
     float scaled = value * FIXED_POINT_SCALE;
-    if (!isfinite(scaled)) {
-        atomic_inc(&status[0]);
+    /* One comparison rejects NaN, infinities and out-of-range values alike. */
+    if (!(scaled > -FIXED_POINT_LIMIT && scaled < FIXED_POINT_LIMIT)) {
+        bool finite = scaled - scaled == 0.0f; /* NaN for NaN and for infinities */
+        atomic_inc(&status[finite ? 1 : 0]);
         return;
     }
-    if (scaled > FIXED_POINT_LIMIT || scaled < -FIXED_POINT_LIMIT) {
-        atomic_inc(&status[1]);
-        return;
-    }
-    atom_add(target, convert_long_rte(scaled));
+    /* Round half away from zero with a plain cast: convert_long_rte is a slow library
+     * call on PoCL, and was most of the backward pass's time. */
+    atom_add(target, (long)(scaled + (scaled >= 0.0f ? 0.5f : -0.5f)));
 }
 
 /* Softplus, the density activation: log(1 + e^x), linear past 20. */

@@ -269,6 +269,12 @@ typedef struct {
     int next;      /* next tet; -1 past the hull, -2 on a broken mesh */
 } Step;
 
+/* st->face[k] for a run-time k, by selects: indexing the private array with a run-time
+ * value would force the whole walk state out of registers. */
+inline RayVertex pick_vertex(const WalkState *st, int k) {
+    return k == 0 ? st->face[0] : (k == 1 ? st->face[1] : st->face[2]);
+}
+
 inline Step step_geometry(const WalkState *st, const Ray *ray,
                           __global const float4 *points, __global const float *sigma,
                           __global const float *sh, __global const int4 *tets,
@@ -295,17 +301,17 @@ inline Step step_geometry(const WalkState *st, const Ray *ray,
     s.drop = s_a ? (s_b ? 0 : 2) : (s_c ? 1 : 0);
     s.x = s.drop == 0 ? 1 : (s.drop == 1 ? 2 : 0);
     s.y = s.drop == 0 ? 2 : (s.drop == 1 ? 0 : 1);
-    const RayVertex *x = &st->face[s.x];
-    const RayVertex *y = &st->face[s.y];
-    s.exit = face_point(&s.n, x, y, vertex_cross(x, y), vertex_cross(y, &s.n),
-                        vertex_cross(&s.n, x));
+    RayVertex x = pick_vertex(st, s.x), y = pick_vertex(st, s.y);
+    s.exit = face_point(&s.n, &x, &y, vertex_cross(&x, &y), vertex_cross(&y, &s.n),
+                        vertex_cross(&s.n, &x));
     s.t_out = s.exit.t > st->entry.t ? s.exit.t : st->entry.t;
-    s.next = tet_vertex(neighbors[st->tet], slot_of(tv, st->face[s.drop].id));
+    int id_drop = s.drop == 0 ? id_a : (s.drop == 1 ? id_b : id_c);
+    s.next = tet_vertex(neighbors[st->tet], slot_of(tv, id_drop));
     return s;
 }
 
 inline void advance(WalkState *st, const Step *s) {
-    RayVertex x = st->face[s->x], y = st->face[s->y];
+    RayVertex x = pick_vertex(st, s->x), y = pick_vertex(st, s->y);
     st->face[0] = s->n;
     st->face[1] = x;
     st->face[2] = y;
@@ -474,6 +480,10 @@ typedef struct {
     float sigma;
     float4 colour;
 } VertexGrad;
+
+inline VertexGrad pick_grad(const VertexGrad *g, int k) {
+    return k == 0 ? g[0] : (k == 1 ? g[1] : g[2]);
+}
 
 inline VertexGrad zero_grad(void) {
     VertexGrad g;
@@ -747,14 +757,16 @@ __kernel void tet_trace_backward(const int n_rays,
         /* Exit point, on (N, X, Y): field gradients now, the point's own gradient once
          * the next segment has added its share. */
         VertexGrad n_grad = zero_grad();
+        VertexGrad gx = pick_grad(face_grad, s.x), gy = pick_grad(face_grad, s.y);
         add_field_grad(&n_grad, s.exit.lam[0], g.sigma_out, g.colour_out);
-        add_field_grad(&face_grad[s.x], s.exit.lam[1], g.sigma_out, g.colour_out);
-        add_field_grad(&face_grad[s.y], s.exit.lam[2], g.sigma_out, g.colour_out);
-        grad_lam_of(&s.n, &st.face[s.x], &st.face[s.y], g.sigma_out, g.colour_out,
-                    pending_lam);
+        add_field_grad(&gx, s.exit.lam[1], g.sigma_out, g.colour_out);
+        add_field_grad(&gy, s.exit.lam[2], g.sigma_out, g.colour_out);
+        RayVertex vx = pick_vertex(&st, s.x), vy = pick_vertex(&st, s.y);
+        grad_lam_of(&s.n, &vx, &vy, g.sigma_out, g.colour_out, pending_lam);
         pending_t = g.t_out;
-        flush_vertex(&out, &st.face[s.drop], &face_grad[s.drop], &ray);
-        VertexGrad gx = face_grad[s.x], gy = face_grad[s.y];
+        RayVertex v_drop = pick_vertex(&st, s.drop);
+        VertexGrad g_drop = pick_grad(face_grad, s.drop);
+        flush_vertex(&out, &v_drop, &g_drop, &ray);
         face_grad[0] = n_grad;
         face_grad[1] = gx;
         face_grad[2] = gy;
