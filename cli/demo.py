@@ -10,7 +10,7 @@ import click
 
 from .common import user_errors
 
-DEMO_ITERATIONS = 4000
+DEMO_ITERATIONS = 6000
 
 
 @click.command()
@@ -35,9 +35,9 @@ DEMO_ITERATIONS = 4000
 @click.option(
     "--views",
     type=click.IntRange(min=2),
-    default=48,
+    default=100,
     show_default=True,
-    help="Training views (plus 8 test views).",
+    help="Training views (plus 8 test views); with few views the foam overfits.",
 )
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):

@@ -44,22 +44,28 @@ def render_command(run, out_dir, data, split, orbit, depth):
 
 
 def orbit_cameras(cameras, n_views: int):
-    """N cameras on a circle at the training cameras' mean height and distance, with
-    the first camera's intrinsics, looking at the origin of the normalized frame."""
+    """N cameras on a circle around the training cameras' focus point (where their
+    optical axes meet), at their mean distance and height, with the first camera's
+    intrinsics."""
     import numpy as np
 
     from radfoam_cl.camera import Camera, look_at
+    from radfoam_cl.train import focus_point
 
-    centres = np.array([c.centre for c in cameras])
-    radius = float(np.linalg.norm(centres[:, :2], axis=1).mean())
-    height = float(centres[:, 2].mean())
+    focus, _ = focus_point(cameras)
     # The scene's up: opposite the mean image-down axis of the training cameras.
     up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
     up /= np.linalg.norm(up)
+    offsets = np.array([c.centre for c in cameras]) - focus
+    height = float((offsets @ up).mean())
+    radius = float(np.linalg.norm(offsets - np.outer(offsets @ up, up), axis=1).mean())
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
     first = cameras[0]
     out = []
     for angle in np.linspace(0.0, 2.0 * np.pi, n_views, endpoint=False):
-        eye = np.array([radius * np.cos(angle), radius * np.sin(angle), height])
+        eye = focus + radius * (np.cos(angle) * e1 + np.sin(angle) * e2) + height * up
         out.append(
             Camera.pinhole(
                 first.width,
@@ -68,7 +74,7 @@ def orbit_cameras(cameras, n_views: int):
                 first.fy,
                 first.cx,
                 first.cy,
-                look_at(eye, [0.0, 0.0, 0.0], up),
+                look_at(eye, focus, up),
             )
         )
     return out

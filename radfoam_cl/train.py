@@ -33,17 +33,17 @@ class TrainConfig:
     iterations: int = 3000
     seed: int = 0
     sh_degree: int = 1
-    init_points: int = 12000
-    init_radius: float = 0.5  # random points in a ball around the cameras' focus point,
+    init_points: int = 8000
+    init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it
-    init_density: float = -1.0  # raw density of the initial points
+    init_density: float = -3.0  # raw density of the initial points (nearly transparent)
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
     shell_radius: float = 4.0
     shell_density: float = 5.0  # raw; opaque, so the shell is the background from the start
     crop_size: int = 64  # square random crops; 0 = whole images
     ssim_weight: float = 0.2
-    lr_positions: tuple[float, float] = (2e-3, 5e-5)
+    lr_positions: tuple[float, float] = (2e-4, 1e-5)
     lr_density: tuple[float, float] = (5e-2, 5e-3)
     lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
     lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
@@ -51,11 +51,13 @@ class TrainConfig:
     warmup: int = 50
     adam_eps: float = 1e-15
     rebuild_every: int = 100
+    rebuild_on_inversion: bool = True  # also rebuild as soon as a check finds one
     check_every: int = 10
     checkpoint_every: int = 0  # 0: only at the end
     transmittance_threshold: float = 1e-4
+    max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted tet
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
-    inverted_tolerance: float = 1e-6
+    inverted_tolerance: float = 1e-3  # a tet counts as inverted below -tol * edge^3
 
     def __post_init__(self):
         for name in ("iterations", "init_points", "shell_points", "rebuild_every", "check_every"):
@@ -215,7 +217,9 @@ class Trainer:
             self.device.queue, self.zero_depth, np.float32(0), 0, self.zero_depth.size
         )
         self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
-        self.render_config = RenderConfig((0.0, 0.0, 0.0), config.transmittance_threshold)
+        self.render_config = RenderConfig(
+            (0.0, 0.0, 0.0), config.transmittance_threshold, config.max_steps
+        )
         self.timings: dict[str, float] = {}
 
     # -- one iteration ---------------------------------------------------------------
@@ -321,7 +325,7 @@ class Trainer:
         inverted = self.count_inverted()
         rebuilt = False
         due = self.state.iteration % self.config.rebuild_every == 0
-        if inverted or due:
+        if due or (inverted and self.config.rebuild_on_inversion):
             self.rebuild_mesh()
             rebuilt = True
         record = {

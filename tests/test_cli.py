@@ -25,14 +25,31 @@ def test_bad_device_spec_is_one_line_error():
     assert "Traceback" not in result.output
 
 
-def test_demo_writes_images(tmp_path):
+def test_demo_runs_the_whole_pipeline(tmp_path):
     out = tmp_path / "demo"
     result = CliRunner().invoke(
-        cli, ["demo", "--out", str(out), "--points", "2000", "--views", "2", "--size", "32"]
+        cli,
+        [
+            "demo",
+            "--out",
+            str(out),
+            "--iterations",
+            "20",
+            "--size",
+            "16",
+            "--views",
+            "6",
+            "--quiet",
+        ],
     )
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in out.iterdir()) == ["view_000.png", "view_001.png"]
-    assert "tet-steps/s" in result.output
+    assert "test PSNR" in result.output
+    assert (out / "run" / "checkpoint.h5").is_file()
+    assert sorted(p.name for p in (out / "orbit").iterdir())[:2] == [
+        "orbit_000.png",
+        "orbit_001.png",
+    ]
+    assert len(list((out / "orbit").iterdir())) == 8
 
 
 def test_demo_rejects_bad_options():
