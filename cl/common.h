@@ -189,53 +189,9 @@ typedef struct {
     float psi_minus_zeta; /* psi - zeta, from whichever pair does not cancel */
 } SegmentIntegral;
 
-/* sum_i w_i (1 - T(x_i)) over a node table: int_0^1 (1 - T) without cancellation. */
-inline float gauss_one_minus_t(__constant const float *nodes, __constant const float *weights,
-                               int n, float a, float half_delta) {
-    float acc = 0.0f;
-    for (int i = 0; i < n; ++i) {
-        float x = nodes[i];
-        acc += weights[i] * one_minus_exp_neg((a + half_delta * x) * x);
-    }
-    return acc;
-}
-
-inline SegmentIntegral segment_integral(float a, float b) {
-    SegmentIntegral s;
-    float half_delta = 0.5f * (b - a);
-    float thickness = 0.5f * (a + b);
-    s.one_minus_zeta = one_minus_exp_neg(thickness);
-    s.zeta = exp_neg(-thickness);
-    if (thickness <= 4.0f) {
-        float acc = (a <= 1.0f && b <= 1.0f)
-                        ? gauss_one_minus_t(GL4_X, GL4_W, 4, a, half_delta)
-                        : gauss_one_minus_t(GL8_X, GL8_W, 8, a, half_delta);
-        s.one_minus_psi = acc;
-        s.psi = 1.0f - acc;
-        s.psi_minus_zeta = s.one_minus_zeta - acc;
-    } else {
-        float x_max = 1.0f;
-        if (thickness > 20.0f) {
-            float disc = clamp0(a * a + 80.0f * half_delta);
-            x_max = 40.0f / (a + sqrt(disc));
-            x_max = x_max < 1.0f ? x_max : 1.0f;
-        }
-        float acc = 0.0f;
-        for (int i = 0; i < 16; ++i) {
-            float x = GL16_X[i] * x_max;
-            acc += GL16_W[i] * exp_neg(-(a + half_delta * x) * x);
-        }
-        s.psi = acc * x_max;
-        s.one_minus_psi = 1.0f - s.psi;
-        s.psi_minus_zeta = s.psi - s.zeta;
-    }
-    return s;
-}
-
-/* segment_integral plus the moments m1 = int x T, m2 = int x^2 T (DESIGN.md 4.3), in one
- * pass over the same nodes, for the backward.
- * psi, zeta and 1 - psi come out bit-identical to segment_integral's (the same
- * operations in the same order), so forward and backward stop rays at the same step. */
+/* The segment integral plus the moments m1 = int x T, m2 = int x^2 T (DESIGN.md 4.3),
+ * in one pass over the nodes.
+ * Forward and backward both go through it, so they stop rays at the same step. */
 inline float4 gauss_all(__constant const float *nodes, __constant const float *weights, int n,
                         float a, float half_delta) {
     float acc = 0.0f, m1 = 0.0f, m2 = 0.0f;
@@ -285,6 +241,13 @@ inline SegmentIntegral segment_integral_moments(float a, float b, float2 *moment
         *moments = (float2)(m1 * x_max, m2 * x_max);
     }
     return s;
+}
+
+/* The forward's segment integral: the same code path as the backward's (so the two
+ * agree bit for bit); the unused moments are dead code the compiler removes. */
+inline SegmentIntegral segment_integral(float a, float b) {
+    float2 unused;
+    return segment_integral_moments(a, b, &unused);
 }
 
 /* ---- Gradient accumulation -------------------------------------------------------
