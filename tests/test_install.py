@@ -85,14 +85,9 @@ def test_installed_package_renders_from_another_directory(installed):
 
 def test_installed_devices_command(installed):
     work, target, env = installed
-    result = subprocess.run(
-        [sys.executable, "-m", "radfoam_cl.cli.main", "devices"],
-        cwd=work,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert "* = chosen" in result.stdout
     script = target / "bin" / "radfoam"
     assert script.is_file(), "the console script must be installed"
+    result = subprocess.run(
+        [str(script), "devices"], cwd=work, env=env, capture_output=True, text=True, check=True
+    )
+    assert "* = chosen" in result.stdout
