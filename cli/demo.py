@@ -35,7 +35,7 @@ DEMO_ITERATIONS = 6000
 @click.option(
     "--views",
     type=click.IntRange(min=2),
-    default=100,
+    default=150,
     show_default=True,
     help="Training views (plus 8 test views); with few views the foam overfits.",
 )
