@@ -20,7 +20,6 @@ import numpy as np
 from radfoam_cl import get_device
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.data.synthetic import SceneSpec, write_scene
-from radfoam_cl.render import _start_rays, camera_rays_on_device
 from radfoam_cl.train import TrainConfig, Trainer
 
 
@@ -38,19 +37,9 @@ def instrumented_step(trainer: Trainer) -> dict:
     index = int(state.rng.integers(len(trainer.dataset)))
     camera = trainer.dataset.cameras[index]
     x0, y0, w, h = trainer._window(camera)
-    foam = state.foam
     times = {}
 
-    def forward():
-        origins, dirs, _ = camera_rays_on_device(camera, device, (x0, y0, w, h))
-        start = int(foam.mesh.locate(camera.centre[None])[0])
-        traced = _start_rays(
-            foam, device, origins, dirs, np.full(w * h, start, np.int32), trainer.render_config
-        )
-        traced.forward()
-        return traced
-
-    traced, times["forward"] = timed(device, forward)
+    traced, times["forward"] = timed(device, lambda: trainer.trace_window(camera, (x0, y0, w, h)))
     grad, times["loss"] = timed(
         device,
         lambda: trainer.loss.compute(

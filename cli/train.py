@@ -77,8 +77,8 @@ def run_training(
     state = None
     if resume:
         state, stored, normalization = load_train_state(checkpoint_path(run), device)
-        extend = {"iterations": (overrides or {}).get("iterations")}
-        config = dataclasses.replace(stored, **{k: v for k, v in extend.items() if v})
+        extend_to = (overrides or {}).get("iterations")  # the only option a resume changes
+        config = dataclasses.replace(stored, iterations=extend_to) if extend_to else stored
         dataset = load_dataset(data, "train", config.background, normalization)
     else:
         if (run / "checkpoint.h5").exists():

@@ -23,7 +23,7 @@ from .foam import Foam
 from .loss import PhotometricLoss
 from .mesh import build_mesh
 from .optim import Adam, Schedule
-from .render import RenderConfig, _start_rays, camera_rays_on_device
+from .render import RenderConfig, trace_camera
 
 
 @dataclass
@@ -132,6 +132,15 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
     """SfM points when the dataset has them, else random points in the scene ball; plus
     the bounding shell (last ``shell_points`` rows)."""
     k = (config.sh_degree + 1) ** 2
+    focus, distance = focus_point(dataset.cameras)
+
+    def around_focus(n: int, draw_radius) -> np.ndarray:
+        """n points at random directions from the focus; radii drawn after the
+        directions (the order seeded runs depend on)."""
+        direction = rng.normal(size=(n, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        return focus + direction * draw_radius()[:, None]
+
     if dataset.points is not None and len(dataset.points):
         take = rng.choice(
             len(dataset.points), min(config.init_points, len(dataset.points)), replace=False
@@ -139,20 +148,16 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
         inner = dataset.points[take] + rng.normal(0, 1e-3, (len(take), 3))
         colours = dataset.point_colours[take]
     else:
-        focus, distance = focus_point(dataset.cameras)
-        direction = rng.normal(size=(config.init_points, 3))
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        radius = (config.init_radius * distance) * rng.uniform(0, 1, config.init_points) ** (1 / 3)
-        inner = focus + direction * radius[:, None]
+        n = config.init_points
+        inner = around_focus(
+            n, lambda: (config.init_radius * distance) * rng.uniform(0, 1, n) ** (1 / 3)
+        )
         colours = np.full((len(inner), 3), 0.5)
     if config.outer_points:
-        focus, distance = focus_point(dataset.cameras)
-        direction = rng.normal(size=(config.outer_points, 3))
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        n = config.outer_points
         low, high = np.log(config.init_radius * distance), np.log(0.9 * config.shell_radius)
-        radius = np.exp(rng.uniform(low, high, config.outer_points))
-        inner = np.concatenate([inner, focus + direction * radius[:, None]])
-        colours = np.concatenate([colours, np.full((config.outer_points, 3), 0.5)])
+        inner = np.concatenate([inner, around_focus(n, lambda: np.exp(rng.uniform(low, high, n)))])
+        colours = np.concatenate([colours, np.full((n, 3), 0.5)])
     shell = fibonacci_sphere(config.shell_points, config.shell_radius)
     order = morton_order(inner)
     # The mesh is built from exactly the float32 positions the kernels see.
@@ -255,19 +260,25 @@ class Trainer:
             "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
         }
 
+    def trace_window(self, camera, window):
+        cfg = self.render_config
+        return trace_camera(
+            self.state.foam,
+            camera,
+            cfg.background,
+            cfg.transmittance_threshold,
+            cfg.max_steps,
+            self.device,
+            window,
+        )
+
     def step(self) -> None:
-        state, device = self.state, self.device
+        state = self.state
         index = int(state.rng.integers(len(self.dataset)))
         camera = self.dataset.cameras[index]
         window = self._window(camera)
         x0, y0, w, h = window
-        foam = state.foam
-        origins, dirs, _ = camera_rays_on_device(camera, device, window)
-        start_tet = int(foam.mesh.locate(camera.centre[None])[0])
-        traced = _start_rays(
-            foam, device, origins, dirs, np.full(w * h, start_tet, np.int32), self.render_config
-        )
-        traced.forward()
+        traced = self.trace_window(camera, window)
         grad = self.loss.compute(
             traced.colour_buf, self.targets[index], w, h, camera.width, (x0, y0)
         )

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import quad
 
-from .tet_render import ray_tet_intervals, sh_basis, softplus
+from .tet_render import raw_vertex_colours, ray_tet_intervals, softplus
 
 
 def segment_terms(a: float, b: float) -> dict:
@@ -101,10 +101,7 @@ def ray_gradients(
     origin = np.asarray(origin, np.float64)
     direction = np.asarray(direction, np.float64)
     direction = direction / np.linalg.norm(direction)
-    sh = np.asarray(sh, np.float64)
-    degree = int(round(np.sqrt(sh.shape[1]))) - 1
-    basis = sh_basis(direction, degree)
-    raw_colour = 0.5 + np.einsum("k,nkc->nc", basis, sh)
+    basis, raw_colour = raw_vertex_colours(sh, direction)
     colour = np.maximum(raw_colour, 0.0)
     sigma = softplus(density_raw)
     grad_rgb = np.asarray(grad_rgb, np.float64)

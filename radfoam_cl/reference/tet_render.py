@@ -53,11 +53,17 @@ def sh_basis(direction: np.ndarray, degree: int) -> np.ndarray:
     return np.array(basis)
 
 
-def vertex_colours(sh: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """Clamped colour of every vertex seen along ``direction``, (N, 3)."""
+def raw_vertex_colours(sh: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(SH basis (K,), unclamped colour 0.5 + sum_k Y_k sh_k of every vertex (N, 3))."""
+    sh = np.asarray(sh, np.float64)
     degree = int(round(np.sqrt(sh.shape[1]))) - 1
     basis = sh_basis(direction, degree)
-    return np.maximum(0.0, 0.5 + np.einsum("k,nkc->nc", basis, sh))
+    return basis, 0.5 + np.einsum("k,nkc->nc", basis, sh)
+
+
+def vertex_colours(sh: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Clamped colour of every vertex seen along ``direction``, (N, 3)."""
+    return np.maximum(0.0, raw_vertex_colours(sh, direction)[1])
 
 
 def segment_psi(a: float, b: float) -> tuple[float, float, float]:
