@@ -21,3 +21,25 @@ __kernel void pinhole_rays(const int width, const int height,  /* of the window 
     ray_origins[gid] = (float4)(c2w[3], c2w[7], c2w[11], 0.0f);
     ray_dirs[gid] = (float4)(dx * inv_norm, dy * inv_norm, dz * inv_norm, 0.0f);
 }
+
+/* Cameras with distortion: camera-frame rays per pixel, precomputed on the host from
+ * the model's exact unprojection, rotated into the world here. */
+__kernel void table_rays(const int width, const int height,  /* of the window */
+                         const int2 offset,                  /* window origin in pixels */
+                         const int image_width,
+                         __global const float *c2w,          // [4, 4] row-major camera-to-world
+                         __global const float4 *ray_table,   // [H*W] camera frame, unit
+                         __global float4 *ray_origins,       // [h*w]
+                         __global float4 *ray_dirs) {        // [h*w]
+    int gid = get_global_id(0);
+    if (gid >= width * height) return;
+    int col = gid % width + offset.x;
+    int row = gid / width + offset.y;
+    float4 d = ray_table[row * image_width + col];
+    float dx = c2w[0] * d.x + c2w[1] * d.y + c2w[2] * d.z;
+    float dy = c2w[4] * d.x + c2w[5] * d.y + c2w[6] * d.z;
+    float dz = c2w[8] * d.x + c2w[9] * d.y + c2w[10] * d.z;
+    float inv_norm = rsqrt(dx * dx + dy * dy + dz * dz);
+    ray_origins[gid] = (float4)(c2w[3], c2w[7], c2w[11], 0.0f);
+    ray_dirs[gid] = (float4)(dx * inv_norm, dy * inv_norm, dz * inv_norm, 0.0f);
+}

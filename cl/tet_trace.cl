@@ -479,6 +479,7 @@ typedef struct {
     float4 position;
     float sigma;
     float4 colour;
+    float weight; /* compositing weight received (densification statistics) */
 } VertexGrad;
 
 inline VertexGrad pick_grad(const VertexGrad *g, int k) {
@@ -490,11 +491,12 @@ inline VertexGrad zero_grad(void) {
     g.position = (float4)(0.0f);
     g.sigma = 0.0f;
     g.colour = (float4)(0.0f);
+    g.weight = 0.0f;
     return g;
 }
 
 typedef struct {
-    __global long *points;  // [N, 4] fixed point
+    __global long *points;  // [N, 4] fixed point; w: compositing weight received
     __global long *sigma;   // [N]
     __global long *sh;      // [N, SH_K, 3]
     __global int *status;   // [2]
@@ -506,6 +508,7 @@ inline void flush_vertex(const GradTargets *out, const RayVertex *v, const Verte
     atomic_add_fixed(&out->points[4 * id + 0], g->position.x, out->status);
     atomic_add_fixed(&out->points[4 * id + 1], g->position.y, out->status);
     atomic_add_fixed(&out->points[4 * id + 2], g->position.z, out->status);
+    atomic_add_fixed(&out->points[4 * id + 3], g->weight, out->status);
     atomic_add_fixed(&out->sigma[id], g->sigma, out->status);
     /* Colour = max(0, 0.5 + sum_k Y_k sh_k): where the clamp bit, nothing flows. */
     float gr = (v->unclamped & 1) ? g->colour.x : 0.0f;
@@ -568,6 +571,7 @@ typedef struct {
 typedef struct {
     float sigma_in, sigma_out, t_in, t_out;
     float4 colour_in, colour_out;
+    float half_weight; /* half the segment's compositing weight T (1 - zeta), per end */
 } SegmentGrad;
 
 inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, float sigma_in,
@@ -575,6 +579,7 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     SegmentGrad g;
     g.sigma_in = g.sigma_out = g.t_in = g.t_out = 0.0f;
     g.colour_in = g.colour_out = (float4)(0.0f);
+    g.half_weight = 0.0f;
     if (t_out <= 0.0f) return g;
     float clipped = clip_to_origin(&t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
     float length = clamp0(t_out - t_in);
@@ -583,6 +588,7 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     SegmentIntegral s = segment_integral_moments(a, b, &m);
 
     float transmittance = px->transmittance;
+    g.half_weight = 0.5f * transmittance * s.one_minus_zeta;
     float4 seg_colour = s.one_minus_psi * colour_in + s.psi_minus_zeta * colour_out;
     float seg_depth = t_in * s.one_minus_zeta + length * s.psi_minus_zeta;
     px->colour += transmittance * seg_colour;
@@ -628,9 +634,13 @@ inline void grad_lam_of(const RayVertex *v0, const RayVertex *v1, const RayVerte
     out[2] = grad_sigma * v2->sigma + dot3(grad_colour, v2->colour);
 }
 
-inline void add_field_grad(VertexGrad *g, float lam, float grad_sigma, float4 grad_colour) {
+/* The segment's weight goes to the vertices by their barycentrics, half at each end:
+ * summed over the vertices it is the pixel's alpha. */
+inline void add_field_grad(VertexGrad *g, float lam, float grad_sigma, float4 grad_colour,
+                           float half_weight) {
     g->sigma += lam * grad_sigma;
     g->colour += lam * grad_colour;
+    g->weight += lam * half_weight;
 }
 
 /* The first segment of a ray starting inside: from the origin (barycentrics from
@@ -648,7 +658,7 @@ inline void start_inside_backward(BackPixel *px, const StartInside *s, const Ray
     float grad_lam[4];
     float mean = 0.0f;
     for (int k = 0; k < 4; ++k) {
-        add_field_grad(&vg[k], s->lam[k], g.sigma_in, g.colour_in);
+        add_field_grad(&vg[k], s->lam[k], g.sigma_in, g.colour_in, g.half_weight);
         grad_lam[k] = g.sigma_in * s->v[k].sigma + dot3(g.colour_in, s->v[k].colour);
         mean += s->lam[k] * grad_lam[k];
     }
@@ -674,7 +684,8 @@ inline void start_inside_backward(BackPixel *px, const StartInside *s, const Ray
     const RayVertex *e1 = &s->v[FACE_VERTS[f][1]];
     const RayVertex *e2 = &s->v[FACE_VERTS[f][2]];
     for (int k = 0; k < 3; ++k)
-        add_field_grad(&vg[FACE_VERTS[f][k]], s->exit.lam[k], g.sigma_out, g.colour_out);
+        add_field_grad(&vg[FACE_VERTS[f][k]], s->exit.lam[k], g.sigma_out, g.colour_out,
+                       g.half_weight);
     grad_lam_of(e0, e1, e2, g.sigma_out, g.colour_out, pending_lam);
     *pending_t = g.t_out;
     flush_vertex(out, &s->v[f], &vg[f], ray); /* vertex f is opposite the exit face */
@@ -748,7 +759,7 @@ __kernel void tet_trace_backward(const int n_rays,
         float lam_in[3];
         grad_lam_of(&st.face[0], &st.face[1], &st.face[2], g.sigma_in, g.colour_in, lam_in);
         for (int k = 0; k < 3; ++k) {
-            add_field_grad(&face_grad[k], st.entry.lam[k], g.sigma_in, g.colour_in);
+            add_field_grad(&face_grad[k], st.entry.lam[k], g.sigma_in, g.colour_in, g.half_weight);
             pending_lam[k] += lam_in[k];
         }
         face_point_backward(&st.entry, &st.face[0], &st.face[1], &st.face[2], pending_lam,
@@ -758,9 +769,9 @@ __kernel void tet_trace_backward(const int n_rays,
          * the next segment has added its share. */
         VertexGrad n_grad = zero_grad();
         VertexGrad gx = pick_grad(face_grad, s.x), gy = pick_grad(face_grad, s.y);
-        add_field_grad(&n_grad, s.exit.lam[0], g.sigma_out, g.colour_out);
-        add_field_grad(&gx, s.exit.lam[1], g.sigma_out, g.colour_out);
-        add_field_grad(&gy, s.exit.lam[2], g.sigma_out, g.colour_out);
+        add_field_grad(&n_grad, s.exit.lam[0], g.sigma_out, g.colour_out, g.half_weight);
+        add_field_grad(&gx, s.exit.lam[1], g.sigma_out, g.colour_out, g.half_weight);
+        add_field_grad(&gy, s.exit.lam[2], g.sigma_out, g.colour_out, g.half_weight);
         RayVertex vx = pick_vertex(&st, s.x), vy = pick_vertex(&st, s.y);
         grad_lam_of(&s.n, &vx, &vy, g.sigma_out, g.colour_out, pending_lam);
         pending_t = g.t_out;
@@ -788,10 +799,12 @@ __kernel void finalize_gradients(const int n_points,
                                  const float unscale,  // 1 / (grad_scale * 2^30)
                                  __global float4 *grad_points,        // [N]
                                  __global float *grad_density_raw,    // [N]
-                                 __global float *grad_sh) {           // [N, SH_K, 3]
+                                 __global float *grad_sh,             // [N, SH_K, 3]
+                                 __global float *contribution) {      // [N] sum of weights
     int gid = get_global_id(0);
     if (gid >= n_points) return;
     size_t i = (size_t)gid;
+    contribution[i] = (float)grad_points_fx[4 * i + 3] * (1.0f / FIXED_POINT_SCALE);
     grad_points[i] = (float4)((float)grad_points_fx[4 * i + 0] * unscale,
                               (float)grad_points_fx[4 * i + 1] * unscale,
                               (float)grad_points_fx[4 * i + 2] * unscale, 0.0f);
@@ -800,6 +813,24 @@ __kernel void finalize_gradients(const int n_points,
     grad_density_raw[i] = (float)grad_sigma_fx[i] * unscale * dsigma_drho;
     for (int k = 0; k < SH_K * 3; ++k)
         grad_sh[i * (SH_K * 3) + k] = (float)grad_sh_fx[i * (SH_K * 3) + k] * unscale;
+}
+
+/* Densification statistics, summed over iterations: per point, the norm of its
+ * position gradient (where the model is wrong), the compositing weight it received and
+ * the number of iterations in which it received any (where it is seen). */
+__kernel void accumulate_point_stats(const int n_points,
+                                     __global const float4 *grad_points,  // [N]
+                                     __global const float *contribution,  // [N]
+                                     __global float4 *stats) {  // [N] error, weight, seen, 0
+    int gid = get_global_id(0);
+    if (gid >= n_points) return;
+    float4 g = grad_points[gid];
+    float weight = contribution[gid];
+    float4 s = stats[gid];
+    s.x += sqrt(g.x * g.x + g.y * g.y + g.z * g.z);
+    s.y += weight;
+    s.z += weight > 0.0f ? 1.0f : 0.0f;
+    stats[gid] = s;
 }
 
 /* Segment integral alone, for tests against quadrature. */

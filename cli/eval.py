@@ -54,7 +54,9 @@ def evaluate_run(run: Path, data: Path | None, split: str, progress: bool = Fals
 
     foam, meta = load_foam(checkpoint_path(run))
     config = TrainConfig.from_dict(json.loads(meta["config"]))
-    dataset = load_dataset(data_path(run, data), split, config.background, meta["normalization"])
+    dataset = load_dataset(
+        data_path(run, data), split, config.background, meta["normalization"], config.downsample
+    )
     device = get_device()
     with click.progressbar(
         length=len(dataset),

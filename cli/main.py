@@ -9,6 +9,7 @@ from radfoam_cl import __version__
 from .demo import demo
 from .devices import devices
 from .eval import eval_command
+from .ingest import ingest
 from .render import render_command
 from .train import train
 
@@ -24,6 +25,7 @@ def cli():
 
 
 cli.add_command(devices)
+cli.add_command(ingest)
 cli.add_command(train)
 cli.add_command(eval_command)
 cli.add_command(render_command, name="render")

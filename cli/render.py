@@ -91,7 +91,9 @@ def render_run(run: Path, out_dir: Path, data, split, orbit, depth) -> list[Path
     foam, meta = load_foam(checkpoint_path(run))
     config = TrainConfig.from_dict(json.loads(meta["config"]))
     normalization = meta["normalization"]
-    dataset = load_dataset(data_path(run, data), split or "train", config.background, normalization)
+    dataset = load_dataset(
+        data_path(run, data), split or "train", config.background, normalization, config.downsample
+    )
     if orbit:
         cameras = orbit_cameras(dataset.cameras, orbit)
         names = [f"orbit_{i:03d}" for i in range(orbit)]

@@ -28,6 +28,12 @@ from .common import user_errors
 )
 @click.option("--points", "init_points", type=click.IntRange(min=1), help="Initial point count.")
 @click.option("--sh-degree", type=click.IntRange(0, 3))
+@click.option(
+    "--downsample",
+    type=click.Choice(["1", "2", "4", "8"]),
+    help="COLMAP data: train on images at 1/K resolution (images_K/, built when missing).",
+)
+@click.option("--no-densify", is_flag=True, help="Keep the point count fixed.")
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.h5.")
 @click.option(
     "--stop-after",
@@ -36,9 +42,20 @@ from .common import user_errors
 )
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train(
-    data, run, iterations, seed, config_file, init_points, sh_degree, resume, stop_after, quiet
+    data,
+    run,
+    iterations,
+    seed,
+    config_file,
+    init_points,
+    sh_degree,
+    downsample,
+    no_densify,
+    resume,
+    stop_after,
+    quiet,
 ):
-    """Train a foam on DATA (a NeRF-synthetic folder) into the run folder RUN.
+    """Train a foam on DATA (a NeRF-synthetic or COLMAP folder) into the run folder RUN.
 
     Example: radfoam train scene/ --out runs/scene --iterations 3000"""
     with user_errors():
@@ -49,6 +66,8 @@ def train(
             "seed": seed,
             "init_points": init_points,
             "sh_degree": sh_degree,
+            "downsample": int(downsample) if downsample else None,
+            "densify": False if no_densify else None,
         }
         config = load_config(config_file, overrides)
         run_training(data, run, config, resume, stop_after, quiet, overrides)
@@ -79,13 +98,15 @@ def run_training(
         state, stored, normalization = load_train_state(checkpoint_path(run), device)
         extend_to = (overrides or {}).get("iterations")  # the only option a resume changes
         config = dataclasses.replace(stored, iterations=extend_to) if extend_to else stored
-        dataset = load_dataset(data, "train", config.background, normalization)
+        dataset = load_dataset(
+            data, "train", config.background, normalization, config.downsample, not quiet
+        )
     else:
         if (run / "checkpoint.h5").exists():
             raise click.ClickException(
                 f"{run} already holds a run: use --resume to continue it, or choose another --out"
             )
-        dataset = load_dataset(data, "train", config.background)
+        dataset = load_dataset(data, "train", config.background, None, config.downsample, not quiet)
     run.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run / "config.json", json.loads(config.to_json()))
     write_json_atomic(run / "run.json", {"data": str(Path(data).resolve())})

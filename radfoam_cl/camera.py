@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -20,6 +20,9 @@ class Camera:
     cy: float
     c2w: np.ndarray  # (4, 4) camera-to-world, OpenCV convention
     model: str = "pinhole"
+    # Distorted models: (H*W, 3) unit camera-frame rays through the pixel centres,
+    # row-major (fx..cy then only describe the camera roughly, e.g. for orbits).
+    ray_table: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def pinhole(cls, width, height, fx, fy, cx, cy, c2w) -> Camera:
@@ -34,6 +37,14 @@ class Camera:
             raise ValueError(f"focal lengths must be positive, got fx={fx}, fy={fy}")
         return cls(int(width), int(height), float(fx), float(fy), float(cx), float(cy), c2w)
 
+    @classmethod
+    def with_ray_table(cls, width, height, fx, fy, cx, cy, c2w, model: str, table) -> Camera:
+        base = cls.pinhole(width, height, fx, fy, cx, cy, c2w)
+        table = np.ascontiguousarray(table, dtype=np.float64)
+        if table.shape != (base.n_pixels, 3) or not np.isfinite(table).all():
+            raise ValueError(f"ray table must be finite, shaped ({base.n_pixels}, 3)")
+        return cls(base.width, base.height, fx, fy, cx, cy, base.c2w, model, table)
+
     @property
     def centre(self) -> np.ndarray:
         return self.c2w[:3, 3].copy()
@@ -44,10 +55,13 @@ class Camera:
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
         """Host (float64) rays, (H*W, 3) origins and unit directions, row-major pixels."""
-        cols, rows = np.meshgrid(np.arange(self.width), np.arange(self.height))
-        x = (cols.reshape(-1) + 0.5 - self.cx) / self.fx
-        y = (rows.reshape(-1) + 0.5 - self.cy) / self.fy
-        d_cam = np.stack([x, y, np.ones_like(x)], axis=1)
+        if self.ray_table is not None:
+            d_cam = self.ray_table
+        else:
+            cols, rows = np.meshgrid(np.arange(self.width), np.arange(self.height))
+            x = (cols.reshape(-1) + 0.5 - self.cx) / self.fx
+            y = (rows.reshape(-1) + 0.5 - self.cy) / self.fy
+            d_cam = np.stack([x, y, np.ones_like(x)], axis=1)
         d = d_cam @ self.c2w[:3, :3].T
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         o = np.broadcast_to(self.centre, d.shape).copy()

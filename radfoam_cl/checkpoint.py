@@ -5,7 +5,8 @@ Layout (format version 1): attributes ``radfoam_cl_format``, ``package_version``
 ``adam_step``; datasets ``points``, ``density_raw``, ``sh``, ``tets``, ``neighbors``,
 ``mesh_points`` (the positions the mesh was built from, so a resumed run locates
 cameras exactly as the uninterrupted one would), ``normalization`` (4x4, dataset ->
-normalized frame) and ``adam/<group>/m``, ``adam/<group>/v``.
+normalized frame), ``adam/<group>/m``, ``adam/<group>/v`` and, optional,
+``point_stats`` (N x 4, the densification statistics since the last densification).
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ def save_checkpoint(path, state, config, normalization: Normalization) -> Path:
             f["neighbors"] = foam.mesh.neighbors
             f["mesh_points"] = state.mesh_points
             f["normalization"] = normalization.as_matrix()
+            if state.point_stats is not None:
+                f["point_stats"] = state.point_stats
             group = f.create_group("adam")
             for name, (m, v) in adam_state.moments.items():
                 group[f"{name}/m"] = m
@@ -104,6 +107,8 @@ def load_foam(path) -> tuple[Foam, dict]:
         meta = {key: f.attrs[key] for key in f.attrs}
         meta["normalization"] = Normalization.from_matrix(f["normalization"][()])
         tets = f["tets"][()]
+        if "point_stats" in f:
+            meta["point_stats"] = f["point_stats"][()]
         meta["adam"] = {
             name: (f[f"adam/{name}/m"][()], f[f"adam/{name}/v"][()]) for name in f.get("adam", {})
         }
@@ -128,6 +133,12 @@ def load_train_state(path, device):
     adam = Adam(device, eps=config.adam_eps)
     adam.load_state(AdamState(int(meta["adam_step"]), meta["adam"]))
     state = TrainState(
-        foam, int(meta["n_shell"]), int(meta["iteration"]), adam, rng, meta["mesh_points"]
+        foam,
+        int(meta["n_shell"]),
+        int(meta["iteration"]),
+        adam,
+        rng,
+        meta["mesh_points"],
+        point_stats=meta.get("point_stats"),
     )
     return state, config, meta["normalization"]

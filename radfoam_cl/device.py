@@ -176,6 +176,7 @@ class Device:
         )
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
+        self.ray_tables: dict[int, tuple] = {}  # id(table) -> (table, buffer), render.py
 
     @property
     def name(self) -> str:

@@ -16,16 +16,23 @@ FIXED_POINT_SCALE = 2.0**30
 
 @dataclass
 class Gradients:
-    """dL/d(parameter), shaped like the foam's arrays."""
+    """dL/d(parameter), shaped like the foam's arrays; and, per point, the compositing
+    weight it received (each segment's weight T(1 - zeta) split over its tet's vertices
+    by barycentrics, half at each end; summed over the points it is the sum of the rays'
+    alphas)."""
 
     points: np.ndarray  # (N, 3)
     density_raw: np.ndarray  # (N,)
     sh: np.ndarray  # (N, K, 3)
+    contribution: np.ndarray  # (N,)
 
     @classmethod
     def zeros_like(cls, foam) -> Gradients:
         return cls(
-            np.zeros_like(foam.points), np.zeros_like(foam.density_raw), np.zeros_like(foam.sh)
+            np.zeros_like(foam.points),
+            np.zeros_like(foam.density_raw),
+            np.zeros_like(foam.sh),
+            np.zeros_like(foam.density_raw),
         )
 
 
@@ -129,6 +136,7 @@ class Foam:
                 "points": cl.Buffer(ctx, rw, size=16 * n),
                 "density_raw": cl.Buffer(ctx, rw, size=4 * n),
                 "sh": cl.Buffer(ctx, rw, size=4 * k3 * n),
+                "contribution": cl.Buffer(ctx, rw, size=4 * n),
             }
             cl.enqueue_fill_buffer(device.queue, grads["status"], np.int32(0), 0, 8)
             state["grads"] = grads
@@ -166,12 +174,14 @@ class Foam:
         points = np.empty((self.n_points, 4), dtype=np.float32)
         density = np.empty(self.n_points, dtype=np.float32)
         sh = np.empty(self.sh.shape, dtype=np.float32)
+        contribution = np.empty(self.n_points, dtype=np.float32)
         cl.enqueue_copy(device.queue, points, grads["points"])
         cl.enqueue_copy(device.queue, density, grads["density_raw"])
         cl.enqueue_copy(device.queue, sh, grads["sh"])
+        cl.enqueue_copy(device.queue, contribution, grads["contribution"])
         device.queue.finish()
-        result = Gradients(points[:, :3].copy(), density, sh)
-        for name in ("points", "density_raw", "sh"):
+        result = Gradients(points[:, :3].copy(), density, sh, contribution)
+        for name in ("points", "density_raw", "sh", "contribution"):
             if not np.isfinite(getattr(result, name)).all():
                 raise FloatingPointError(f"non-finite gradient of {name}")
         return result

@@ -175,6 +175,7 @@ class TracedRays:
             grads["points"],
             grads["density_raw"],
             grads["sh"],
+            grads["contribution"],
         )
         self.kernel_seconds["finalize_gradients"] = _event_seconds(ev)
         if check:
@@ -353,13 +354,32 @@ def render_rays(
     return out
 
 
+def _ray_table_buffer(camera: Camera, device: Device):
+    """The camera's ray table on the device, uploaded once per table and context
+    (cameras sharing intrinsics share the table array)."""
+    import pyopencl as cl
+
+    from .device import as_float4
+
+    cache = device.ray_tables
+    key = id(camera.ray_table)
+    entry = cache.get(key)
+    if entry is None or entry[0] is not camera.ray_table:
+        buf = cl.Buffer(
+            device.context,
+            cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+            hostbuf=as_float4(camera.ray_table),
+        )
+        entry = (camera.ray_table, buf)  # holding the array keeps its id unique
+        cache[key] = entry
+    return entry[1]
+
+
 def camera_rays_on_device(camera: Camera, device: Device, window=None):
     """Device buffers of the camera's rays (origins, unit directions), one per pixel of
     ``window`` = (x, y, width, height) (default: the whole image), row-major."""
     import pyopencl as cl
 
-    if camera.model != "pinhole":
-        raise ValueError(f"camera model {camera.model!r} has no ray kernel")
     x0, y0, width, height = window or (0, 0, camera.width, camera.height)
     mf = cl.mem_flags
     n = width * height
@@ -370,18 +390,35 @@ def camera_rays_on_device(camera: Camera, device: Device, window=None):
         mf.READ_ONLY | mf.COPY_HOST_PTR,
         hostbuf=np.ascontiguousarray(camera.c2w, dtype=np.float32),
     )
-    intrinsics = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=np.float32)
-    ev = device.launch(
-        device.kernel("camera", "pinhole_rays"),
-        n,
-        np.int32(width),
-        np.int32(height),
-        np.array([x0, y0], dtype=np.int32),
-        intrinsics,
-        c2w,
-        origins_buf,
-        dirs_buf,
-    )
+    offset = np.array([x0, y0], dtype=np.int32)
+    if camera.ray_table is not None:
+        ev = device.launch(
+            device.kernel("camera", "table_rays"),
+            n,
+            np.int32(width),
+            np.int32(height),
+            offset,
+            np.int32(camera.width),
+            c2w,
+            _ray_table_buffer(camera, device),
+            origins_buf,
+            dirs_buf,
+        )
+    elif camera.model == "pinhole":
+        intrinsics = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=np.float32)
+        ev = device.launch(
+            device.kernel("camera", "pinhole_rays"),
+            n,
+            np.int32(width),
+            np.int32(height),
+            offset,
+            intrinsics,
+            c2w,
+            origins_buf,
+            dirs_buf,
+        )
+    else:
+        raise ValueError(f"camera model {camera.model!r} has neither a ray kernel nor a table")
     return origins_buf, dirs_buf, _event_seconds(ev)
 
 

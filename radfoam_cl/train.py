@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .data.dataset import Dataset
+from .densify import PointStats, contribution_share, count_to_add, prune_mask, split_points
 from .device import Device, as_float4, get_device
 from .foam import Foam
 from .loss import PhotometricLoss
@@ -57,7 +58,17 @@ class TrainConfig:
     transmittance_threshold: float = 1e-4
     max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted tet
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
+    downsample: int = 1  # COLMAP datasets: train on images at 1/K resolution (1, 2, 4, 8)
     inverted_tolerance: float = 1e-3  # a tet counts as inverted below -tol * edge^3
+    # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
+    # from densify_from through densify_until, prune negligible points and split where
+    # the position gradients are large, growing the inner count linearly to target_points.
+    densify: bool = True
+    densify_from: int = 500
+    densify_until: int = 2000
+    densify_every: int = 250
+    target_points: int = 16000
+    prune_threshold: float = 0.02  # of the mean weight an inner point receives
 
     def __post_init__(self):
         for name in ("iterations", "init_points", "shell_points", "rebuild_every", "check_every"):
@@ -65,8 +76,14 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError("sh_degree must be 0..3")
+        if self.downsample not in (1, 2, 4, 8):
+            raise ValueError("downsample must be 1, 2, 4 or 8")
         if self.crop_size < 0:
             raise ValueError("crop_size must be >= 0")
+        if self.densify_every < 1 or self.densify_from < 1:
+            raise ValueError("densify_every and densify_from must be >= 1")
+        if self.target_points < 1 or self.prune_threshold < 0:
+            raise ValueError("target_points must be >= 1 and prune_threshold >= 0")
         for name in ("lr_positions", "lr_density", "lr_sh_dc", "lr_sh_rest", "background"):
             setattr(self, name, tuple(float(v) for v in getattr(self, name)))
 
@@ -80,6 +97,13 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config option(s): {', '.join(sorted(unknown))}")
         return cls(**values)
+
+    def densify_steps(self) -> list[int]:
+        """The iterations after which the foam is split and pruned."""
+        if not self.densify:
+            return []
+        last = min(self.densify_until, self.iterations - 1)
+        return list(range(self.densify_from, last + 1, self.densify_every))
 
     def schedules(self) -> dict[str, Schedule]:
         def make(pair):
@@ -182,6 +206,7 @@ class TrainState:
     rng: np.random.Generator
     mesh_points: np.ndarray  # positions the current mesh was built from
     log: list = field(default_factory=list)
+    point_stats: np.ndarray | None = None  # (N, 4) densification statistics, host copy
 
 
 class Trainer:
@@ -210,6 +235,8 @@ class Trainer:
                 foam.points.astype(np.float64),
             )
         self.state = state
+        self.stats = PointStats(self.device, state.foam.n_points, state.point_stats)
+        self.densify_steps = config.densify_steps()
         self.schedules = config.schedules()
         self.loss = PhotometricLoss(self.device, config.ssim_weight)
         ctx, ro = self.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
@@ -285,6 +312,7 @@ class Trainer:
         # Loss gradients are O(1 / pixels): scaling by the pixel count keeps the
         # fixed-point sums in range without reading anything back.
         traced.backward_device(grad, self.zero_depth, float(w * h), check=False)
+        self.stats.accumulate(state.foam)
         rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
         state.adam.step(self._param_groups(), rates)
         state.iteration += 1
@@ -311,23 +339,70 @@ class Trainer:
 
     def rebuild_mesh(self) -> None:
         """Re-tetrahedralize the current points (Morton-ordered, shell last) and move
-        every parameter and Adam moment with its point."""
+        every parameter, Adam moment and statistic with its point."""
+        foam = self.state.foam
+        foam.download(self.device)
+        n_inner = foam.n_points - self.state.n_shell
+        self._replace_inner(
+            foam.points[:n_inner],
+            foam.density_raw[:n_inner],
+            foam.sh[:n_inner],
+            np.arange(n_inner),
+            keep_stats=True,
+        )
+
+    def _replace_inner(self, points, density_raw, sh, source, keep_stats: bool) -> None:
+        """New inner points (``source[i]``: the old row of point i, -1 for a new point
+        with zero moments), Morton-ordered, the shell unchanged after them; a new mesh."""
         state = self.state
+        foam = state.foam
+        n_old_inner = foam.n_points - state.n_shell
+        order = morton_order(np.asarray(points, np.float64))
+        inner_source = np.asarray(source)[order]
+        shell = np.arange(n_old_inner, foam.n_points)
+        perm = np.concatenate([inner_source, shell])
+        all_points = np.concatenate([np.asarray(points)[order], foam.points[n_old_inner:]])
+        # The mesh must be built from exactly the float32 positions the kernels see.
+        new_points = _separate_duplicates(all_points.astype(np.float32).astype(np.float64))
+        new_foam = Foam(
+            new_points,
+            np.concatenate([np.asarray(density_raw)[order], foam.density_raw[n_old_inner:]]),
+            np.concatenate([np.asarray(sh)[order], foam.sh[n_old_inner:]]),
+            mesh=build_mesh(new_points),
+        )
+        k3 = foam.sh.shape[1] * 3
+        state.adam.remap({"points": (inner_source, 4), "density": (perm, 1), "sh": (perm, k3)})
+        if keep_stats:
+            self.stats.remap(perm)
+        else:
+            self.stats.reset(new_foam.n_points)
+        state.foam = new_foam
+        state.mesh_points = new_points
+
+    def densify(self) -> dict:
+        """Prune negligible points, split where the error is, rebuild; reset statistics."""
+        state, config = self.state, self.config
         foam = state.foam
         foam.download(self.device)
         n_inner = foam.n_points - state.n_shell
-        points = foam.points.astype(np.float64)
-        order = morton_order(points[:n_inner])
-        perm = np.concatenate([order, np.arange(n_inner, foam.n_points)])
-        # The mesh must be built from exactly the float32 positions the kernels see.
-        new_points = _separate_duplicates(points[perm].astype(np.float32).astype(np.float64))
-        new_foam = Foam(
-            new_points, foam.density_raw[perm], foam.sh[perm], mesh=build_mesh(new_points)
+        stats = self.stats.read()
+        share = contribution_share(stats, n_inner)
+        keep = prune_mask(share, foam.mesh.tets, n_inner, config.prune_threshold)
+        kept = np.nonzero(keep[:n_inner])[0]
+        remaining = sum(1 for it in self.densify_steps if it >= state.iteration)
+        n_add = count_to_add(len(kept), config.target_points, remaining)
+        error = stats[:, 0] / np.maximum(stats[:, 2], 1.0)
+        new_points, new_density, new_sh = split_points(
+            foam.points, foam.density_raw, foam.sh, foam.mesh.tets, error, n_inner, n_add, state.rng
         )
-        k3 = foam.sh.shape[1] * 3
-        state.adam.remap({"points": (order, 4), "density": (perm, 1), "sh": (perm, k3)})
-        state.foam = new_foam
-        state.mesh_points = new_points
+        self._replace_inner(
+            np.concatenate([foam.points[kept], new_points]),
+            np.concatenate([foam.density_raw[kept], new_density]),
+            np.concatenate([foam.sh[kept], new_sh]),
+            np.concatenate([kept, np.full(len(new_points), -1)]),
+            keep_stats=False,
+        )
+        return {"pruned": int(n_inner - len(kept)), "added": len(new_points)}
 
     def check(self) -> dict:
         """Read back loss, gradient status and inversions; rebuild when needed."""
@@ -335,8 +410,13 @@ class Trainer:
         values = self.loss.values()
         inverted = self.count_inverted()
         rebuilt = False
-        due = self.state.iteration % self.config.rebuild_every == 0
-        if due or (inverted and self.config.rebuild_on_inversion):
+        changes = {"pruned": 0, "added": 0}
+        if self.state.iteration in self.densify_steps:
+            changes = self.densify()
+            rebuilt = True
+        elif self.state.iteration % self.config.rebuild_every == 0 or (
+            inverted and self.config.rebuild_on_inversion
+        ):
             self.rebuild_mesh()
             rebuilt = True
         record = {
@@ -346,6 +426,7 @@ class Trainer:
             "points": self.state.foam.n_points,
             "inverted": inverted,
             "rebuilt": rebuilt,
+            **changes,
         }
         self.state.log.append(record)
         return record
@@ -367,15 +448,20 @@ class Trainer:
             desc="train",
         )
         t0 = time.perf_counter()
+        splits = prunes = 0
         while self.state.iteration < until:
             self.step()
             it = self.state.iteration
-            if it % self.config.check_every == 0 or it == until:
+            if it % self.config.check_every == 0 or it == until or it in self.densify_steps:
                 record = self.check()
+                splits += record["added"]
+                prunes += record["pruned"]
                 bar.set_postfix(
                     loss=f"{record['loss']:.4f}",
                     psnr=f"{record['psnr']:.2f}",
                     points=record["points"],
+                    split=splits,
+                    pruned=prunes,
                 )
                 if on_check:
                     on_check(record)
@@ -385,12 +471,14 @@ class Trainer:
                 and (it % self.config.checkpoint_every == 0)
                 and it < until
             ):
+                self.state.point_stats = self.stats.read()
                 on_checkpoint(self.state)
             bar.update(1)
         bar.close()
         self.device.queue.finish()
         self.timings["train_seconds"] = time.perf_counter() - t0
         self.state.foam.download(self.device)
+        self.state.point_stats = self.stats.read()
         return self.state
 
 

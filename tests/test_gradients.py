@@ -99,6 +99,23 @@ def test_kernel_backward_matches_reference(device, sh_degree, density_mean):
         assert error.max() < 2e-3, f"{name}: worst relative error {error.max():.2e}"
 
 
+@pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])
+def test_contribution_matches_reference(device, density_mean):
+    rng = np.random.default_rng(7)
+    foam = random_foam(rng, n_points=150, sh_degree=1, density_mean=density_mean)
+    origins, directions = mixed_rays(rng, 20, 20)
+    traced = rf.trace(foam, origins, directions, transmittance_threshold=0.0, device=device)
+    alpha = traced.output().alpha
+    grads = traced.backward(*cotangent(rng, len(origins)))
+    want = tet_render.point_contributions(
+        foam.mesh.delaunay.points, foam.density_raw, foam.mesh.tets, origins, directions
+    )
+    assert np.isfinite(grads.contribution).all() and (grads.contribution >= 0).all()
+    # Barycentrics sum to one, so the weights the points receive add up to the alphas.
+    np.testing.assert_allclose(grads.contribution.sum(), alpha.sum(), rtol=1e-4)
+    np.testing.assert_allclose(grads.contribution, want, rtol=1e-3, atol=1e-5 * want.max())
+
+
 def test_backward_is_deterministic_and_linear(device, rng):
     foam = random_foam(rng, n_points=200, sh_degree=1)
     origins, directions = mixed_rays(rng, 64, 64)

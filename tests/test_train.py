@@ -36,16 +36,21 @@ def test_same_seed_same_run(device, dataset):
 
 
 def test_resume_equals_uninterrupted(device, dataset, tmp_path):
-    """N + N iterations with a checkpoint and resume in between equal 2N without one.
+    """N + N iterations with a checkpoint and resume in between equal 2N without one,
+    with densification before and after the resume (its statistics are checkpointed).
     Gradients are summed in fixed point, so the runs agree bit for bit."""
-    config = tiny_config(iterations=40)
+    config = tiny_config(
+        iterations=40, densify_from=10, densify_every=20, densify_until=30, target_points=2000
+    )
     straight = Trainer(config, dataset, device).train(progress=False)
+    assert [r["iteration"] for r in straight.log if r["added"]] == [10, 30]
 
     first = Trainer(config, dataset, device)
     first.train(until=20, progress=False)
     save_checkpoint(tmp_path / "checkpoint.h5", first.state, config, dataset.normalization)
     state, stored, _ = load_train_state(tmp_path / "checkpoint.h5", device)
     assert stored == config and state.iteration == 20
+    assert state.point_stats is not None and state.point_stats[:, 1].any()
     resumed = Trainer(stored, dataset, device, state).train(progress=False)
     for name in ("points", "density_raw", "sh"):
         np.testing.assert_array_equal(

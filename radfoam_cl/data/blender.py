@@ -9,7 +9,7 @@ import numpy as np
 
 from ..camera import GL_TO_CV, Camera
 from .dataset import Dataset, DatasetError, Normalization, camera_normalization
-from .images import read_image
+from .images import read_image, to_rgb
 
 IMAGE_SUFFIXES = ("", ".png", ".jpg", ".jpeg", ".exr")
 
@@ -21,21 +21,6 @@ def _image_path(root: Path, file_path: str) -> Path:
         if candidate.is_file():
             return candidate
     raise DatasetError(f"{base}: image listed in the transforms file is missing")
-
-
-def _to_rgb(pixels: np.ndarray, background, path: Path) -> np.ndarray:
-    channels = pixels.shape[2]
-    if channels == 1:
-        return np.repeat(pixels, 3, axis=2)
-    if channels == 2:  # grey + alpha
-        grey, alpha = pixels[:, :, :1], pixels[:, :, 1:2]
-        return np.repeat(grey, 3, axis=2) * alpha + (1 - alpha) * np.asarray(background)
-    if channels == 3:
-        return pixels
-    if channels == 4:
-        alpha = pixels[:, :, 3:4]
-        return pixels[:, :, :3] * alpha + (1 - alpha) * np.asarray(background)
-    raise DatasetError(f"{path}: unsupported channel count {channels}")
 
 
 def read_transforms(root: Path, split: str) -> dict:
@@ -71,7 +56,7 @@ def load_blender(
             pixels = read_image(path)
         except OSError as exc:
             raise DatasetError(str(exc)) from exc
-        rgb = _to_rgb(pixels, background, path).astype(np.float32)
+        rgb = to_rgb(pixels, background, path).astype(np.float32)
         height, width = rgb.shape[:2]
         if "fl_x" in meta or "fl_x" in frame:
             fx = float(frame.get("fl_x", meta.get("fl_x")))

@@ -87,12 +87,19 @@ def load_dataset(
     split: str = "train",
     background=(1.0, 1.0, 1.0),
     normalization: Normalization | None = None,
+    downsample: int = 1,
+    progress: bool = False,
 ) -> Dataset:
-    """Load one split of the dataset at ``root`` (format detected)."""
+    """Load one split of the dataset at ``root`` (format detected). ``downsample``
+    (COLMAP only): use images at 1/K resolution."""
     root = Path(root)
     fmt = detect_format(root)
     if fmt == "blender":
+        if downsample != 1:
+            raise DatasetError(f"{root}: --downsample applies to COLMAP datasets only")
         from .blender import load_blender
 
         return load_blender(root, split, background, normalization)
-    raise DatasetError(f"{root}: COLMAP datasets are not supported yet")
+    from .colmap import load_colmap
+
+    return load_colmap(root, split, background, normalization, downsample, progress)

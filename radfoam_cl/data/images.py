@@ -10,7 +10,8 @@ import numpy as np
 
 
 def write_image(path, pixels: np.ndarray) -> None:
-    """Write float pixels in [0, 1] (H, W, C) as PNG (8-bit) or EXR (float), atomically."""
+    """Write float pixels in [0, 1] (H, W, C; alpha not premultiplied) as PNG (8-bit) or
+    EXR (float), atomically."""
     import OpenImageIO as oiio
 
     path = Path(path)
@@ -28,6 +29,7 @@ def write_image(path, pixels: np.ndarray) -> None:
         if out is None:
             raise OSError(f"cannot write {path}: {oiio.geterror()}")
         spec = oiio.ImageSpec(width, height, channels, fmt)
+        spec.attribute("oiio:UnassociatedAlpha", 1)  # pixels are straight alpha
         if not out.open(tmp, spec) or not out.write_image(data):
             message = out.geterror()
             out.close()
@@ -41,10 +43,14 @@ def write_image(path, pixels: np.ndarray) -> None:
 
 
 def read_image(path) -> np.ndarray:
-    """Float32 pixels (H, W, C) in [0, 1] for integer formats."""
+    """Float32 pixels (H, W, C) in [0, 1] for integer formats; alpha not premultiplied."""
     import OpenImageIO as oiio
 
-    image = oiio.ImageInput.open(str(path))
+    # Straight (unassociated) alpha, as PNG stores it: OIIO would premultiply by
+    # default, and compositing on the background would then apply alpha twice.
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    image = oiio.ImageInput.open(str(path), config)
     if image is None:
         raise OSError(f"cannot read {path}: {oiio.geterror()}")
     try:
@@ -54,3 +60,19 @@ def read_image(path) -> np.ndarray:
     if pixels is None:
         raise OSError(f"cannot read {path}: not a readable image")
     return np.asarray(pixels, dtype=np.float32)
+
+
+def to_rgb(pixels: np.ndarray, background, path: Path) -> np.ndarray:
+    """RGB from grey, grey + alpha, RGB or RGBA pixels; alpha composited on ``background``."""
+    channels = pixels.shape[2]
+    if channels == 1:
+        return np.repeat(pixels, 3, axis=2)
+    if channels == 2:  # grey + alpha
+        grey, alpha = pixels[:, :, :1], pixels[:, :, 1:2]
+        return np.repeat(grey, 3, axis=2) * alpha + (1 - alpha) * np.asarray(background)
+    if channels == 3:
+        return pixels
+    if channels == 4:
+        alpha = pixels[:, :, 3:4]
+        return pixels[:, :, :3] * alpha + (1 - alpha) * np.asarray(background)
+    raise ValueError(f"{path}: unsupported channel count {channels}")

@@ -229,3 +229,25 @@ def render_rays(
     alpha = np.array([r[1] for r in results])
     depth = np.array([r[2] for r in results])
     return rgb, alpha, depth
+
+
+def point_contributions(points, density_raw, tets, origins, directions) -> np.ndarray:
+    """Per point, the compositing weight it receives (no transmittance cut-off): each
+    segment's weight T (1 - zeta) goes half to its entry point's and half to its exit
+    point's barycentrics. The kernel's backward pass reports the same sums."""
+    points = np.asarray(points, np.float64)
+    sigma = softplus(np.asarray(density_raw, np.float64))
+    contribution = np.zeros(len(points))
+    for origin, direction in zip(origins, directions, strict=True):
+        origin = np.asarray(origin, np.float64)
+        direction = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+        transmittance = 1.0
+        for seg in ray_segments(points, tets, origin, direction):
+            ids = tets[seg.tet]
+            lam_in = barycentric(points[ids], origin + seg.t_in * direction)
+            lam_out = barycentric(points[ids], origin + seg.t_out * direction)
+            length = seg.t_out - seg.t_in
+            zeta = np.exp(-0.5 * length * (lam_in + lam_out) @ sigma[ids])
+            contribution[ids] += 0.5 * transmittance * (1.0 - zeta) * (lam_in + lam_out)
+            transmittance *= zeta
+    return contribution

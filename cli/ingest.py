@@ -1,0 +1,91 @@
+"""`radfoam ingest`: a folder of photos -> a COLMAP dataset (SfM with pycolmap)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from .common import user_errors
+
+
+@click.command()
+@click.argument("photos", type=click.Path(path_type=Path))
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Dataset folder to create (must not exist): images/, sparse/0, images_{2,4,8}/.",
+)
+@click.option(
+    "--matcher",
+    type=click.Choice(["exhaustive", "sequential"]),
+    default="exhaustive",
+    show_default=True,
+    help="Exhaustive for unordered photos; sequential for video frames.",
+)
+@click.option(
+    "--camera-model",
+    type=click.Choice(
+        [
+            "SIMPLE_PINHOLE",
+            "PINHOLE",
+            "SIMPLE_RADIAL",
+            "RADIAL",
+            "OPENCV",
+            "OPENCV_FISHEYE",
+            "FULL_OPENCV",
+            "SIMPLE_RADIAL_FISHEYE",
+            "RADIAL_FISHEYE",
+        ],
+        case_sensitive=False,
+    ),
+    default="SIMPLE_RADIAL",
+    show_default=True,
+    help="COLMAP camera model to estimate (distorted models are traced exactly).",
+)
+@click.option(
+    "--per-image-camera",
+    is_flag=True,
+    help="Estimate intrinsics per image (default: one camera shared by all photos).",
+)
+@click.option(
+    "--sift-threshold",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.0067,
+    show_default=True,
+    help="SIFT peak threshold; lower finds more features on weak texture.",
+)
+@click.option("--quiet", is_flag=True, help="No progress output.")
+def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold, quiet):
+    """Run structure from motion on the photos in PHOTOS and write a COLMAP dataset
+    that `radfoam train` reads.
+
+    Example: radfoam ingest my_photos/ --out data/garden && radfoam train data/garden
+    --out runs/garden --downsample 4"""
+    from radfoam_cl.ingest import ingest as run_ingest
+
+    t0 = time.perf_counter()
+
+    def stage(message):
+        if not quiet:
+            click.echo(f"[{time.perf_counter() - t0:6.1f} s] {message} ...", err=True)
+
+    with user_errors():
+        result = run_ingest(
+            photos,
+            out,
+            matcher=matcher,
+            camera_model=camera_model.upper(),
+            single_camera=not per_image_camera,
+            peak_threshold=sift_threshold,
+            stage=stage,
+            progress=not quiet,
+        )
+    click.echo(
+        f"registered {result.n_registered} of {result.n_photos} images, "
+        f"{result.n_points} SfM points; dataset in {result.root} "
+        f"({time.perf_counter() - t0:.0f} s)"
+    )

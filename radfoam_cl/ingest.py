@@ -1,0 +1,184 @@
+"""A folder of photos -> a COLMAP dataset, by pycolmap's SfM on the CPU: feature
+extraction, matching (exhaustive or sequential), incremental mapping; the largest model
+is kept. Everything is built in a temporary folder beside the destination and renamed
+at the end, so a failure leaves nothing under the destination's name.
+
+Layout written: ``images/`` (copies), ``sparse/0/`` (binary model), ``images_{2,4,8}/``,
+``database.db``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .data.colmap import image_folder
+from .data.images import read_image
+
+PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+MATCHERS = ("exhaustive", "sequential")
+CAMERA_MODELS = (
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "FULL_OPENCV",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+)
+
+log = logging.getLogger(__name__)
+
+
+class IngestError(ValueError):
+    """SfM cannot turn the photos into a dataset; the message says why, in one line."""
+
+
+@dataclass
+class IngestResult:
+    root: Path
+    n_photos: int
+    n_registered: int
+    n_points: int
+    seconds: dict
+
+
+def list_photos(photos: Path) -> list[str]:
+    photos = Path(photos)
+    if not photos.is_dir():
+        raise IngestError(f"{photos}: no such folder")
+    names = sorted(
+        p.name for p in photos.iterdir() if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES
+    )
+    if not names:
+        raise IngestError(
+            f"{photos}: no photos (expected files ending in {', '.join(PHOTO_SUFFIXES)})"
+        )
+    return names
+
+
+def _check_readable(photos: Path, names: list[str]) -> None:
+    for name in names:
+        try:
+            read_image(photos / name)
+        except OSError as exc:
+            raise IngestError(f"{photos / name}: corrupt or not an image") from exc
+
+
+def ingest(
+    photos,
+    out,
+    matcher: str = "exhaustive",
+    camera_model: str = "SIMPLE_RADIAL",
+    single_camera: bool = True,
+    pyramid: tuple[int, ...] = (2, 4, 8),
+    peak_threshold: float = 0.0067,
+    stage: Callable[[str], None] | None = None,
+    progress: bool = True,
+) -> IngestResult:
+    """Run SfM on the photos in ``photos`` and write the dataset to ``out``.
+    ``stage(message)`` is told when each stage starts."""
+    import pycolmap
+
+    photos, out = Path(photos), Path(out)
+    if matcher not in MATCHERS:
+        raise IngestError(f"unknown matcher {matcher!r}; choose from {', '.join(MATCHERS)}")
+    if camera_model not in CAMERA_MODELS:
+        raise IngestError(
+            f"unknown camera model {camera_model!r}; choose from {', '.join(CAMERA_MODELS)}"
+        )
+    if out.exists():
+        raise IngestError(f"{out}: already exists (choose a new --out)")
+    names = list_photos(photos)
+    tell = stage or (lambda message: None)
+    tell(f"checking {len(names)} photos")
+    _check_readable(photos, names)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.ingest.", dir=out.parent))
+    seconds = {}
+    try:
+        images = work / "images"
+        images.mkdir()
+        for name in names:
+            shutil.copy2(photos / name, images / name)
+        database = work / "database.db"
+
+        t0 = time.perf_counter()
+        tell("extracting SIFT features")
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = camera_model
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.peak_threshold = peak_threshold
+        pycolmap.extract_features(
+            database,
+            images,
+            camera_mode=pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+        seconds["features"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        tell(f"matching features ({matcher})")
+        match = pycolmap.match_exhaustive if matcher == "exhaustive" else pycolmap.match_sequential
+        match(database, device=pycolmap.Device.cpu)
+        seconds["matching"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        tell("incremental mapping")
+        models = _map(database, images, work / "models", len(names), progress)
+        seconds["mapping"] = time.perf_counter() - t0
+        if not models:
+            raise IngestError(
+                f"{photos}: SfM registered no images (too few feature matches between "
+                "the photos: they need overlap and texture)"
+            )
+        model = max(models.values(), key=lambda m: m.num_reg_images())
+        sparse = work / "sparse" / "0"
+        sparse.mkdir(parents=True)
+        model.write_binary(str(sparse))
+        shutil.rmtree(work / "models", ignore_errors=True)
+
+        t0 = time.perf_counter()
+        registered = sorted(image.name for image in model.images.values() if image.has_pose)
+        for factor in pyramid:
+            tell(f"building images_{factor}")
+            image_folder(work, factor, registered)
+        seconds["pyramid"] = time.perf_counter() - t0
+        result = IngestResult(
+            out, len(names), model.num_reg_images(), model.num_points3D(), seconds
+        )
+        os.replace(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return result
+
+
+def _map(database: Path, images: Path, output: Path, n_photos: int, progress: bool) -> dict:
+    import pycolmap
+    from tqdm import tqdm
+
+    output.mkdir()
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = 0
+    bar = tqdm(total=n_photos, desc="registering", unit="img", disable=not progress)
+
+    def next_image():
+        bar.update(1)
+
+    try:
+        return pycolmap.incremental_mapping(
+            database, images, output, options=options, next_image_callback=next_image
+        )
+    finally:
+        bar.close()

@@ -1,0 +1,143 @@
+"""Adaptive density control: pruning and splitting decisions, the trainer keeping every
+parameter and moment with its point through them, the count schedule, and the gain."""
+
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+from radfoam_cl.data.dataset import load_dataset
+from radfoam_cl.densify import contribution_share, count_to_add, prune_mask, split_points
+from radfoam_cl.mesh import build_mesh
+from radfoam_cl.train import Trainer
+
+
+@pytest.fixture(scope="module")
+def dataset(tiny_scene):
+    return load_dataset(tiny_scene, "train")
+
+
+def neighbours_of(mesh, i):
+    return set(np.unique(mesh.tets[(mesh.tets == i).any(axis=1)])) - {i}
+
+
+def test_prune_mask_needs_negligible_neighbours(rng):
+    points = rng.uniform(-1, 1, (60, 3))
+    mesh = build_mesh(points)
+    share = rng.uniform(0, 1, 60)
+    share[points[:, 0] > 0.0] = 0.001  # a negligible half-space
+    n_inner = 55  # the last 5 rows play the shell
+    keep = prune_mask(share, mesh.tets, n_inner, threshold=0.01)
+    for i in range(60):
+        negligible = share[i] < 0.01 and all(share[j] < 0.01 for j in neighbours_of(mesh, i))
+        assert keep[i] == (not negligible or i >= n_inner), i
+    assert (~keep).sum() >= 3, "the case must prune something"
+
+
+def test_split_goes_where_the_error_is(rng):
+    points = rng.uniform(-1, 1, (80, 3))
+    mesh = build_mesh(points)
+    density = rng.normal(size=80)
+    sh = rng.normal(size=(80, 4, 3))
+    error = np.zeros(80)
+    hot = 7
+    error[hot] = 1.0
+    incident = mesh.tets[(mesh.tets == hot).any(axis=1)]
+    new_points, new_density, new_sh = split_points(
+        points, density, sh, mesh.tets, error, 80, 5, rng
+    )
+    assert len(new_points) == 5 and new_sh.shape == (5, 4, 3)
+    for p, d, s in zip(new_points, new_density, new_sh, strict=True):
+        found = False
+        for tet in incident:
+            corners = points[tet]
+            lam = np.linalg.solve(np.vstack([corners.T, np.ones(4)]), np.append(p, 1.0))
+            if (lam >= -1e-9).all():
+                np.testing.assert_allclose(d, lam @ density[tet])
+                np.testing.assert_allclose(s, np.einsum("k,kcd->cd", lam, sh[tet]))
+                found = True
+        assert found, "new points lie in tets around the point with the error"
+    # No error anywhere: nothing to split.
+    assert len(split_points(points, density, sh, mesh.tets, np.zeros(80), 80, 5, rng)[0]) == 0
+
+
+def test_count_to_add_is_linear():
+    counts, current = [], 100
+    for remaining in range(4, 0, -1):
+        current += count_to_add(current, 500, remaining)
+        counts.append(current)
+    assert counts == [200, 300, 400, 500]
+
+
+def test_densify_keeps_parameters_and_moments_with_points(device, dataset):
+    config = tiny_config(iterations=30, densify=False, target_points=2000)
+    trainer = Trainer(config, dataset, device)
+    trainer.train(progress=False)
+    state = trainer.state
+    before = state.foam
+    n_inner = before.n_points - state.n_shell
+    moments = state.adam.state().moments
+    # Known statistics: nothing seen beyond x > 0 (pruned unless next to a visible
+    # point), the error all at one point (every new point goes next to it).
+    stats = np.zeros((before.n_points, 4), np.float32)
+    stats[:, 1] = np.where(before.points[:, 0] > 0.0, 0.0, 1.0)
+    stats[:, 2] = 1.0
+    hot = int(np.argmin(np.linalg.norm(before.points[:n_inner] + [0.2, 0.0, 0.0], axis=1)))
+    stats[hot, 0] = 1.0
+    trainer.stats.load(stats)
+    trainer.densify_steps = [state.iteration]
+    share = contribution_share(stats, n_inner)
+    expected_keep = prune_mask(share, before.mesh.tets, n_inner, config.prune_threshold)
+    changes = trainer.densify()
+
+    after = state.foam
+    after.download(device)
+    new_moments = state.adam.state().moments
+    assert changes["pruned"] == (~expected_keep).sum() > 0
+    assert after.n_points == before.n_points - changes["pruned"] + changes["added"]
+    index = {tuple(p): i for i, p in enumerate(before.points)}
+    source = np.array([index.get(tuple(p), -1) for p in after.points])
+    kept = source >= 0
+    assert set(source[kept]) == set(np.nonzero(expected_keep)[0])
+    np.testing.assert_array_equal(after.density_raw[kept], before.density_raw[source[kept]])
+    np.testing.assert_array_equal(after.sh[kept], before.sh[source[kept]])
+    k3 = before.sh.shape[1] * 3
+    sh_m = moments["sh"][0].reshape(-1, k3)
+    np.testing.assert_array_equal(new_moments["sh"][0].reshape(-1, k3)[kept], sh_m[source[kept]])
+    new_inner = after.n_points - state.n_shell
+    points_v = moments["points"][1].reshape(-1, 4)
+    inner_kept = kept[:new_inner]
+    np.testing.assert_array_equal(
+        new_moments["points"][1].reshape(-1, 4)[:new_inner][inner_kept],
+        points_v[source[:new_inner][inner_kept]],
+    )
+    # New points: zero moments, close to the hot point, attributes finite.
+    new = ~kept
+    assert new.sum() == changes["added"] > 0
+    assert not new_moments["sh"][0].reshape(-1, k3)[new].any()
+    assert not new_moments["density"][1][new].any()
+    hot_neighbours = neighbours_of(before.mesh, hot) | {hot}
+    reach = max(np.linalg.norm(before.points[j] - before.points[hot]) for j in hot_neighbours)
+    assert (np.linalg.norm(after.points[new] - before.points[hot], axis=1) <= reach).all()
+    # Shell unchanged and last, mesh valid, statistics reset.
+    np.testing.assert_array_equal(after.points[new_inner:], before.points[n_inner:])
+    v = after.points[after.mesh.tets].astype(np.float64)
+    assert (np.linalg.det(v[:, 1:] - v[:, :1]) > 0).all()
+    assert not trainer.stats.read().any() and len(trainer.stats.read()) == after.n_points
+
+
+def test_point_count_follows_the_schedule(device, dataset):
+    config = tiny_config(
+        iterations=60,
+        init_points=500,
+        densify_from=10,
+        densify_every=10,
+        densify_until=40,
+        target_points=1300,
+        prune_threshold=0.0,
+    )
+    state = Trainer(config, dataset, device).train(progress=False)
+    counts = {
+        r["iteration"]: r["points"] - state.n_shell for r in state.log if r["added"] or r["pruned"]
+    }
+    assert counts == {10: 700, 20: 900, 30: 1100, 40: 1300}
+    assert all(r["pruned"] == 0 for r in state.log)

@@ -1,0 +1,116 @@
+"""`radfoam ingest`: SfM on renders of the built-in scene recovers the cameras; bad
+photo folders fail in one line and leave nothing behind."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import tiny_config
+from radfoam_cl.cli.main import cli
+
+from radfoam_cl.data.dataset import load_dataset
+from radfoam_cl.data.images import write_image
+from radfoam_cl.ingest import IngestError, ingest
+from radfoam_cl.train import Trainer
+
+N_VIEWS = 24
+SIZE = 256
+CAMERA_RADIUS = 3.6  # SceneSpec.radius: the scene's camera sphere
+
+
+@pytest.fixture(scope="module")
+def renders(tmp_path_factory):
+    from radfoam_cl.data.synthetic import SceneSpec, write_scene
+
+    return write_scene(
+        tmp_path_factory.mktemp("sfm") / "scene",
+        SceneSpec(n_train=N_VIEWS, n_test=1, width=SIZE, height=SIZE, radius=CAMERA_RADIUS),
+    )
+
+
+@pytest.fixture(scope="module")
+def ingested(renders, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ingested") / "data"
+    result = CliRunner().invoke(
+        cli, ["ingest", str(renders / "train"), "--out", str(out), "--sift-threshold", "0.001"]
+    )
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def similarity_align(source, target):
+    """Umeyama: scale, rotation, translation taking source points onto target."""
+    ms, mt = source.mean(axis=0), target.mean(axis=0)
+    a, b = source - ms, target - mt
+    u, s, vt = np.linalg.svd(b.T @ a / len(source))
+    d = np.eye(3)
+    d[2, 2] = np.sign(np.linalg.det(u @ vt))
+    rotation = u @ d @ vt
+    scale = np.trace(np.diag(s) @ d) / a.var(axis=0).sum()
+    return scale, rotation, mt - scale * rotation @ ms
+
+
+def test_ingest_recovers_the_cameras(renders, ingested):
+    import pycolmap
+
+    out, output = ingested
+    assert "registered" in output
+    assert {"images", "sparse", "images_2", "images_4", "images_8"} <= {
+        p.name for p in out.iterdir()
+    }
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    frames = json.loads((renders / "transforms_train.json").read_text())["frames"]
+    truth = {
+        f["file_path"].split("/")[-1] + ".png": np.asarray(f["transform_matrix"])[:3, 3]
+        for f in frames
+    }
+    names = [im.name for im in model.images.values() if im.has_pose]
+    assert len(names) >= 0.9 * N_VIEWS, f"only {len(names)} of {N_VIEWS} registered"
+    estimated = np.array([model.find_image_with_name(n).projection_center() for n in names])
+    true = np.array([truth[n] for n in names])
+    scale, rotation, shift = similarity_align(estimated, true)
+    error = np.linalg.norm(scale * estimated @ rotation.T + shift - true, axis=1)
+    assert error.max() < 0.02 * CAMERA_RADIUS, f"worst camera error {error.max():.4f}"
+
+
+def test_training_on_the_ingested_dataset(device, ingested):
+    out, _ = ingested
+    data = load_dataset(out, "train", downsample=4)
+    assert data.points is not None and len(data.points) > 100
+    assert data.cameras[0].model == "simple_radial" and data.cameras[0].width == SIZE // 4
+    config = tiny_config(iterations=60, crop_size=32, init_points=1000, densify=False)
+    state = Trainer(config, data, device).train(progress=False)
+    psnrs = [record["psnr"] for record in state.log]
+    assert np.isfinite(psnrs).all() and np.mean(psnrs[-2:]) > psnrs[0] + 1.0, psnrs
+
+
+def test_bad_photo_folders(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(IngestError, match=r"empty: no photos"):
+        ingest(empty, tmp_path / "out")
+    with pytest.raises(IngestError, match=r"missing: no such folder"):
+        ingest(tmp_path / "missing", tmp_path / "out")
+
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    write_image(corrupt / "a.png", np.zeros((32, 32, 3)))
+    (corrupt / "b.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    with pytest.raises(IngestError, match=r"b\.jpg: corrupt or not an image"):
+        ingest(corrupt, tmp_path / "out")
+
+    # Unrelated noise images: nothing matches, nothing registers, nothing is written.
+    noise = tmp_path / "noise"
+    noise.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        write_image(noise / f"{i}.png", rng.uniform(0, 1, (64, 64, 3)))
+    result = CliRunner().invoke(cli, ["ingest", str(noise), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert "SfM registered no images" in result.output and "Traceback" not in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["corrupt", "empty", "noise"]
+
+    existing = tmp_path / "noise"
+    with pytest.raises(IngestError, match=r"noise: already exists"):
+        ingest(corrupt, existing)
