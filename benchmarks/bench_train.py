@@ -46,9 +46,12 @@ def instrumented_step(trainer: Trainer) -> dict:
             traced.colour_buf, trainer.targets[index], w, h, camera.width, (x0, y0)
         ),
     )
-    _, times["backward"] = timed(
-        device, lambda: traced.backward_device(grad, trainer.zero_depth, float(w * h), check=False)
-    )
+
+    def backward():
+        traced.backward_device(grad, trainer.zero_depth, float(w * h), check=False)
+        trainer.stats.accumulate(state.foam)  # densification statistics, as in step()
+
+    _, times["backward"] = timed(device, backward)
     rates = {name: s(state.iteration) for name, s in trainer.schedules.items()}
     _, times["adam"] = timed(device, lambda: state.adam.step(trainer._param_groups(), rates))
     state.iteration += 1

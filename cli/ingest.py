@@ -58,8 +58,9 @@ from .common import user_errors
     show_default=True,
     help="SIFT peak threshold; lower finds more features on weak texture.",
 )
+@click.option("--colmap-log", is_flag=True, help="Show COLMAP's own log (verbose).")
 @click.option("--quiet", is_flag=True, help="No progress output.")
-def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold, quiet):
+def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold, colmap_log, quiet):
     """Run structure from motion on the photos in PHOTOS and write a COLMAP dataset
     that `radfoam train` reads.
 
@@ -83,6 +84,7 @@ def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold,
             peak_threshold=sift_threshold,
             stage=stage,
             progress=not quiet,
+            colmap_log=colmap_log,
         )
     click.echo(
         f"registered {result.n_registered} of {result.n_photos} images, "

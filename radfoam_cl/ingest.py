@@ -83,9 +83,34 @@ def ingest(
     peak_threshold: float = 0.0067,
     stage: Callable[[str], None] | None = None,
     progress: bool = True,
+    colmap_log: bool = False,
 ) -> IngestResult:
     """Run SfM on the photos in ``photos`` and write the dataset to ``out``.
-    ``stage(message)`` is told when each stage starts."""
+    ``stage(message)`` is told when each stage starts; ``colmap_log`` keeps COLMAP's
+    own (verbose) log on stderr, else only its errors show."""
+    import pycolmap
+
+    previous_level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if colmap_log else 2
+    try:
+        return _ingest(
+            photos,
+            out,
+            matcher,
+            camera_model,
+            single_camera,
+            pyramid,
+            peak_threshold,
+            stage,
+            progress,
+        )
+    finally:
+        pycolmap.logging.minloglevel = previous_level
+
+
+def _ingest(
+    photos, out, matcher, camera_model, single_camera, pyramid, peak_threshold, stage, progress
+) -> IngestResult:
     import pycolmap
 
     photos, out = Path(photos), Path(out)

@@ -34,7 +34,8 @@ class TrainConfig:
     iterations: int = 3000
     seed: int = 0
     sh_degree: int = 1
-    init_points: int = 8000
+    init_points: int = 8000  # SfM points sampled when the dataset has them, else random
+    init_random_points: int = 1000  # added to SfM points, in the same ball as random init
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it
     init_density: float = -3.0  # raw density of the initial points (nearly transparent)
@@ -153,8 +154,9 @@ def focus_point(cameras) -> tuple[np.ndarray, float]:
 
 
 def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator) -> Foam:
-    """SfM points when the dataset has them, else random points in the scene ball; plus
-    the bounding shell (last ``shell_points`` rows)."""
+    """SfM points (their colours as the SH DC) plus ``init_random_points`` random ones
+    when the dataset has SfM points, else ``init_points`` random points in a ball around
+    the cameras' focus; then the bounding shell (last ``shell_points`` rows)."""
     k = (config.sh_degree + 1) ** 2
     focus, distance = focus_point(dataset.cameras)
 
@@ -166,11 +168,18 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
         return focus + direction * draw_radius()[:, None]
 
     if dataset.points is not None and len(dataset.points):
-        take = rng.choice(
-            len(dataset.points), min(config.init_points, len(dataset.points)), replace=False
-        )
+        # SfM points beyond the shell would be outside the background.
+        usable = np.nonzero(np.linalg.norm(dataset.points, axis=1) < 0.9 * config.shell_radius)[0]
+        take = usable[rng.choice(len(usable), min(config.init_points, len(usable)), replace=False)]
         inner = dataset.points[take] + rng.normal(0, 1e-3, (len(take), 3))
         colours = dataset.point_colours[take]
+        n = config.init_random_points
+        if n:
+            extra = around_focus(
+                n, lambda: (config.init_radius * distance) * rng.uniform(0, 1, n) ** (1 / 3)
+            )
+            inner = np.concatenate([inner, extra])
+            colours = np.concatenate([colours, np.full((n, 3), 0.5)])
     else:
         n = config.init_points
         inner = around_focus(
@@ -187,7 +196,7 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
     # The mesh is built from exactly the float32 positions the kernels see.
     points = np.concatenate([inner[order], shell]).astype(np.float32).astype(np.float64)
     density = np.concatenate(
-        [np.full(len(inner), config.init_density), np.full(len(shell), config.init_density)]
+        [np.full(len(inner), config.init_density), np.full(len(shell), config.shell_density)]
     )
     sh = np.zeros((len(points), k, 3))
     sh[: len(inner), 0] = (colours[order] - 0.5) / 0.28209479

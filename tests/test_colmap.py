@@ -163,3 +163,35 @@ def test_bad_inputs_are_one_clear_error(tmp_path):
     (tmp_path / "e" / "sparse").mkdir(parents=True)
     with pytest.raises(DatasetError, match=r"sparse: no COLMAP model"):
         load_dataset(tmp_path / "e", "train")
+
+
+def test_sfm_points_initialize_the_foam(tmp_path):
+    from radfoam_cl.train import TrainConfig, initial_foam
+
+    write_colmap(tmp_path, n_images=6)
+    data = load_colmap(tmp_path, "train")
+    config = TrainConfig(init_points=30, init_random_points=20, shell_points=100)
+    foam = initial_foam(config, data, np.random.default_rng(0))
+    assert foam.n_points == 30 + 20 + 100
+    inner = foam.points[:50].astype(np.float64)
+    distance = np.linalg.norm(inner[:, None] - data.points[None], axis=2)
+    nearest = distance.argmin(axis=1)
+    from_sfm = distance.min(axis=1) < 1e-2
+    assert from_sfm.sum() == 30
+    colour = 0.5 + 0.28209479 * foam.sh[:50, 0]
+    error = np.abs(colour[from_sfm] - data.point_colours[nearest[from_sfm]])
+    assert error.mean() < 0.05  # the colours, with the init's small SH noise
+
+
+def test_train_command_reports_bad_colmap_data_in_one_line(tmp_path):
+    from click.testing import CliRunner
+    from radfoam_cl.cli.main import cli
+
+    write_colmap(tmp_path / "data", n_images=3)
+    (tmp_path / "data" / "images" / "img_003.png").unlink()
+    run = tmp_path / "run"
+    result = CliRunner().invoke(cli, ["train", str(tmp_path / "data"), "--out", str(run)])
+    assert result.exit_code == 1
+    lines = result.output.strip().splitlines()
+    assert lines[-1].startswith("Error: ") and "img_003.png" in lines[-1]
+    assert "Traceback" not in result.output and not run.exists()

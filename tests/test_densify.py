@@ -1,6 +1,8 @@
 """Adaptive density control: pruning and splitting decisions, the trainer keeping every
 parameter and moment with its point through them, the count schedule, and the gain."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import tiny_config
@@ -141,3 +143,20 @@ def test_point_count_follows_the_schedule(device, dataset):
     }
     assert counts == {10: 700, 20: 900, 30: 1100, 40: 1300}
     assert all(r["pruned"] == 0 for r in state.log)
+
+
+def test_densification_raises_psnr_over_the_same_budget(device, dataset):
+    """A foam that starts too coarse for the scene: growing it where the error is beats
+    keeping its point count, at the same number of iterations (training views)."""
+    from radfoam_cl.evaluate import evaluate
+
+    schedule = dict(densify_from=30, densify_every=30, densify_until=150, target_points=1200)
+    results = {}
+    for densify in (False, True):
+        config = tiny_config(iterations=300, init_points=200, crop_size=32, densify=densify)
+        config = dataclasses.replace(config, **schedule)
+        state = Trainer(config, dataset, device).train(progress=False)
+        results[densify] = (evaluate(state.foam, dataset, device)["psnr"], state.foam.n_points)
+    (fixed, n_fixed), (grown, n_grown) = results[False], results[True]
+    assert n_fixed == 200 + 200 and n_grown == 1200 + 200
+    assert grown > fixed + 1.0, results
