@@ -4,14 +4,18 @@ Trains (a) the full model, (b) without adaptive density control, (c) with SH deg
 (d) with twice the initial points (no densification), each from the same seed, and
 prints one table of test PSNR, SSIM, rendering FPS, final point count and training time.
 
-    python benchmarks/ablation.py [--iterations 3000] [--views 150] [--size 64]
-        [--only full no_densify]
+    python benchmarks/ablation.py [--iterations 4000] [--views 150] [--size 64]
+        [--only full no_densify] [--set init_points=8000 target_points=16000]
+
+``--set`` changes the base config (values are JSON) before the variants derive from it:
+this is how the tuning runs recorded in benchmarks/README.md were made.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -36,14 +40,16 @@ def variants(base: TrainConfig) -> dict[str, TrainConfig]:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--iterations", type=int, default=3000)
+    parser.add_argument("--iterations", type=int, default=4000)
     parser.add_argument("--views", type=int, default=150)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--only", nargs="+", help="run only these variants")
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=JSON")
     args = parser.parse_args()
     device = get_device()
     print(f"device: {device.name}")
-    base = TrainConfig(iterations=args.iterations, seed=0)
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    base = TrainConfig(**{"iterations": args.iterations, "seed": 0, **overrides})
     runs = variants(base)
     if args.only:
         runs = {name: runs[name] for name in args.only}
@@ -64,7 +70,7 @@ def main():
             print(f"{name}: test PSNR {result['psnr']:.2f} dB, {state.foam.n_points} points")
     print(
         f"\n{args.iterations} iterations, built-in scene {args.size}x{args.size}, "
-        f"{args.views} training views, 8 test views"
+        f"{args.views} training views, 8 test views; base config changes: {overrides or 'none'}"
     )
     print("| variant | test PSNR | SSIM | FPS | points | train time |")
     print("|---|---|---|---|---|---|")

@@ -10,7 +10,7 @@ import click
 
 from .common import user_errors
 
-DEMO_ITERATIONS = 6000
+DEMO_ITERATIONS = 4000
 
 
 @click.command()

@@ -66,7 +66,7 @@ def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold,
 
     Example: radfoam ingest my_photos/ --out data/garden && radfoam train data/garden
     --out runs/garden --downsample 4"""
-    from radfoam_cl.ingest import ingest as run_ingest
+    from radfoam_cl.data.ingest import ingest as run_ingest
 
     t0 = time.perf_counter()
 

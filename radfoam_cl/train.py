@@ -31,10 +31,10 @@ from .render import RenderConfig, trace_camera
 class TrainConfig:
     """Everything that defines a run (saved as config.json beside the checkpoint)."""
 
-    iterations: int = 3000
+    iterations: int = 4000
     seed: int = 0
     sh_degree: int = 1
-    init_points: int = 8000  # SfM points sampled when the dataset has them, else random
+    init_points: int = 4000  # SfM points sampled when the dataset has them, else random
     init_random_points: int = 1000  # added to SfM points, in the same ball as random init
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it
@@ -42,7 +42,10 @@ class TrainConfig:
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
     shell_radius: float = 4.0
-    shell_density: float = 5.0  # raw; opaque, so the shell is the background from the start
+    # Raw density of the shell at init. Transparent like the inner points: an opaque
+    # shell's density is interpolated into the long tets between it and the scene (fog);
+    # measured 3.4 dB worse on the built-in scene (benchmarks/README.md).
+    shell_density: float = -3.0
     crop_size: int = 64  # square random crops; 0 = whole images
     ssim_weight: float = 0.2
     lr_positions: tuple[float, float] = (2e-4, 1e-5)
@@ -66,9 +69,9 @@ class TrainConfig:
     # the position gradients are large, growing the inner count linearly to target_points.
     densify: bool = True
     densify_from: int = 500
-    densify_until: int = 2000
+    densify_until: int = 2500
     densify_every: int = 250
-    target_points: int = 16000
+    target_points: int = 12000
     prune_threshold: float = 0.02  # of the mean weight an inner point receives
 
     def __post_init__(self):

@@ -99,7 +99,9 @@ def test_render_split_with_depth_and_orbit(trained_run, tmp_path):
         ),
         (["eval", "{tmp}"], "checkpoint.h5: no checkpoint in this run"),
         (["render", "{tmp}", "--out", "{tmp}/o"], "exactly one of --split or --orbit"),
-        (["train", "{tmp}/colmap", "--out", "{tmp}/r"], "COLMAP datasets are not supported"),
+        (["train", "{tmp}/colmap", "--out", "{tmp}/r"], "sparse: no COLMAP model"),
+        (["train", "{scene}", "--out", "{tmp}/r", "--downsample", "2"], "COLMAP datasets only"),
+        (["ingest", "{tmp}/colmap", "--out", "{tmp}/d"], "colmap: no photos"),
     ],
     ids=[
         "missing",
@@ -108,7 +110,9 @@ def test_render_split_with_depth_and_orbit(trained_run, tmp_path):
         "bad-config",
         "not-a-run",
         "render-needs-source",
-        "colmap",
+        "colmap-without-model",
+        "downsample-blender",
+        "ingest-empty",
     ],
 )
 def test_user_errors_are_one_line(args, message, tiny_scene, tmp_path):

@@ -11,7 +11,7 @@ from radfoam_cl.cli.main import cli
 
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.data.images import write_image
-from radfoam_cl.ingest import IngestError, ingest
+from radfoam_cl.data.ingest import IngestError, ingest
 from radfoam_cl.train import Trainer
 
 N_VIEWS = 24

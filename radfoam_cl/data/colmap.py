@@ -58,8 +58,9 @@ def _resize_image(source: Path, target: Path, factor: int) -> None:
     spec = buf.spec()
     width, height = max(1, round(spec.width / factor)), max(1, round(spec.height / factor))
     roi = oiio.ROI(0, width, 0, height, 0, 1, 0, spec.nchannels)
-    # A proper reconstruction filter (not nearest / box sampling of every k-th pixel).
-    small = oiio.ImageBufAlgo.resize(buf, filtername="lanczos3", roi=roi)
+    # Box filter: for these integer factors, the mean of each K x K block (an area
+    # filter, no aliasing from point sampling), and ~10x faster than Lanczos.
+    small = oiio.ImageBufAlgo.resize(buf, filtername="box", roi=roi)
     if small.has_error:
         raise DatasetError(f"{source}: cannot resize image ({small.geterror()})")
     # OIIO filters premultiplied colour (right for alpha edges); files store it straight.

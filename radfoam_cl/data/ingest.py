@@ -18,8 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .data.colmap import image_folder
-from .data.images import read_image
+from .colmap import image_folder
+from .images import read_image
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 MATCHERS = ("exhaustive", "sequential")
