@@ -194,9 +194,10 @@ class TracedRays:
         depth = np.zeros(n, dtype=np.float32)
         if grad_depth is not None:
             depth[:] = _as_ray_array(grad_depth, (n,), "grad_depth")
-        largest = float(max(np.abs(grad_colour).max(initial=0.0), np.abs(depth).max(initial=0.0)))
-        if largest == 0.0:
+        if n == 0:
             return Gradients.zeros_like(self.foam)
+        largest = float(max(np.abs(grad_colour).max(initial=0.0), np.abs(depth).max(initial=0.0)))
+        largest = largest or 1.0  # zero cotangent: zero gradients, contributions still count
         mf = cl.mem_flags
         ctx = self.device.context
         colour_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=grad_colour)

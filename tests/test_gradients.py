@@ -130,6 +130,7 @@ def test_backward_is_deterministic_and_linear(device, rng):
     np.testing.assert_allclose(doubled.density_raw, 2 * first.density_raw, rtol=1e-5, atol=1e-9)
     zero = traced.backward(np.zeros_like(grad_rgb))
     assert not zero.points.any() and not zero.sh.any()
+    np.testing.assert_array_equal(zero.contribution, first.contribution)
 
 
 def test_non_finite_cotangent_is_rejected(device, rng):

@@ -1,6 +1,7 @@
 """`radfoam ingest`: SfM on renders of the built-in scene recovers the cameras; bad
 photo folders fail in one line and leave nothing behind."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -12,6 +13,7 @@ from radfoam_cl.cli.main import cli
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.data.images import write_image
 from radfoam_cl.data.ingest import IngestError, ingest
+from radfoam_cl.evaluate import evaluate
 from radfoam_cl.train import Trainer
 
 N_VIEWS = 24
@@ -79,10 +81,26 @@ def test_training_on_the_ingested_dataset(device, ingested):
     data = load_dataset(out, "train", downsample=4)
     assert data.points is not None and len(data.points) > 100
     assert data.cameras[0].model == "simple_radial" and data.cameras[0].width == SIZE // 4
-    config = tiny_config(iterations=60, crop_size=32, init_points=1000, densify=False)
-    state = Trainer(config, data, device).train(progress=False)
-    psnrs = [record["psnr"] for record in state.log]
-    assert np.isfinite(psnrs).all() and np.mean(psnrs[-2:]) > psnrs[0] + 1.0, psnrs
+    # SfM-point initialization, distorted (ray-table) cameras and densification together;
+    # PSNR of whole renders of four training views (single-crop PSNRs are too noisy).
+    config = tiny_config(
+        iterations=120,
+        crop_size=32,
+        init_points=1000,
+        densify_from=20,
+        densify_every=20,
+        densify_until=40,
+        target_points=2600,  # from ~900 SfM + 1000 random points
+    )
+    views = dataclasses.replace(
+        data, cameras=data.cameras[:4], images=data.images[:4], image_names=data.image_names[:4]
+    )
+    trainer = Trainer(config, data, device)
+    before = evaluate(trainer.state.foam, views, device)["psnr"]
+    state = trainer.train(progress=False)
+    after = evaluate(state.foam, views, device)["psnr"]
+    assert np.isfinite(after) and after > before + 1.0, (before, after)
+    assert sum(record["added"] for record in state.log) > 0
 
 
 def test_bad_photo_folders(tmp_path):
