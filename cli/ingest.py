@@ -64,8 +64,10 @@ def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold,
     """Run structure from motion on the photos in PHOTOS and write a COLMAP dataset
     that `radfoam train` reads.
 
-    Example: radfoam ingest my_photos/ --out data/garden && radfoam train data/garden
-    --out runs/garden --downsample 4"""
+    \b
+    Example:
+      radfoam ingest my_photos/ --out data/garden
+      radfoam train data/garden --out runs/garden --downsample 4"""
     from radfoam_cl.data.ingest import ingest as run_ingest
 
     t0 = time.perf_counter()

@@ -26,7 +26,17 @@ from .common import user_errors
     type=click.Path(dir_okay=False, path_type=Path),
     help="JSON file of TrainConfig options.",
 )
-@click.option("--points", "init_points", type=click.IntRange(min=1), help="Initial point count.")
+@click.option(
+    "--points",
+    "init_points",
+    type=click.IntRange(min=1),
+    help="Initial points: SfM points sampled when the dataset has them, else random.",
+)
+@click.option(
+    "--target-points",
+    type=click.IntRange(min=1),
+    help="Inner point count that densification grows to.",
+)
 @click.option("--sh-degree", type=click.IntRange(0, 3))
 @click.option(
     "--downsample",
@@ -48,6 +58,7 @@ def train(
     seed,
     config_file,
     init_points,
+    target_points,
     sh_degree,
     downsample,
     no_densify,
@@ -65,6 +76,7 @@ def train(
             "iterations": iterations,
             "seed": seed,
             "init_points": init_points,
+            "target_points": target_points,
             "sh_degree": sh_degree,
             "downsample": int(downsample) if downsample else None,
             "densify": False if no_densify else None,
