@@ -7,6 +7,9 @@ from pathlib import Path
 
 import click
 
+from radfoam_cl.data.ingest import CAMERA_MODELS, MATCHERS
+from radfoam_cl.data.ingest import ingest as run_ingest
+
 from .common import user_errors
 
 
@@ -21,7 +24,7 @@ from .common import user_errors
 )
 @click.option(
     "--matcher",
-    type=click.Choice(["exhaustive", "sequential"]),
+    type=click.Choice(MATCHERS),
     default="exhaustive",
     show_default=True,
     help="Exhaustive for unordered photos; sequential for video frames.",
@@ -29,17 +32,7 @@ from .common import user_errors
 @click.option(
     "--camera-model",
     type=click.Choice(
-        [
-            "SIMPLE_PINHOLE",
-            "PINHOLE",
-            "SIMPLE_RADIAL",
-            "RADIAL",
-            "OPENCV",
-            "OPENCV_FISHEYE",
-            "FULL_OPENCV",
-            "SIMPLE_RADIAL_FISHEYE",
-            "RADIAL_FISHEYE",
-        ],
+        CAMERA_MODELS,
         case_sensitive=False,
     ),
     default="SIMPLE_RADIAL",
@@ -68,8 +61,6 @@ def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold,
     Example:
       radfoam ingest my_photos/ --out data/garden
       radfoam train data/garden --out runs/garden --downsample 4"""
-    from radfoam_cl.data.ingest import ingest as run_ingest
-
     t0 = time.perf_counter()
 
     def stage(message):

@@ -391,35 +391,19 @@ def camera_rays_on_device(camera: Camera, device: Device, window=None):
         mf.READ_ONLY | mf.COPY_HOST_PTR,
         hostbuf=np.ascontiguousarray(camera.c2w, dtype=np.float32),
     )
-    offset = np.array([x0, y0], dtype=np.int32)
     if camera.ray_table is not None:
-        ev = device.launch(
-            device.kernel("camera", "table_rays"),
-            n,
-            np.int32(width),
-            np.int32(height),
-            offset,
-            np.int32(camera.width),
-            c2w,
-            _ray_table_buffer(camera, device),
-            origins_buf,
-            dirs_buf,
-        )
+        kernel = device.kernel("camera", "table_rays")
+        model_args = [np.int32(camera.width), c2w, _ray_table_buffer(camera, device)]
     elif camera.model == "pinhole":
+        kernel = device.kernel("camera", "pinhole_rays")
         intrinsics = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=np.float32)
-        ev = device.launch(
-            device.kernel("camera", "pinhole_rays"),
-            n,
-            np.int32(width),
-            np.int32(height),
-            offset,
-            intrinsics,
-            c2w,
-            origins_buf,
-            dirs_buf,
-        )
+        model_args = [intrinsics, c2w]
     else:
         raise ValueError(f"camera model {camera.model!r} has neither a ray kernel nor a table")
+    offset = np.array([x0, y0], dtype=np.int32)
+    ev = device.launch(
+        kernel, n, np.int32(width), np.int32(height), offset, *model_args, origins_buf, dirs_buf
+    )
     return origins_buf, dirs_buf, _event_seconds(ev)
 
 
