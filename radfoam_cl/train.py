@@ -483,15 +483,20 @@ class Trainer:
                 and (it % self.config.checkpoint_every == 0)
                 and it < until
             ):
-                self.state.point_stats = self.stats.read()
+                self.sync_host()
                 on_checkpoint(self.state)
             bar.update(1)
         bar.close()
         self.device.queue.finish()
         self.timings["train_seconds"] = time.perf_counter() - t0
+        self.sync_host()
+        return self.state
+
+    def sync_host(self) -> None:
+        """Bring the state's host copies (parameters, statistics) up to date with the
+        device, as checkpoints read them."""
         self.state.foam.download(self.device)
         self.state.point_stats = self.stats.read()
-        return self.state
 
 
 def _separate_duplicates(points: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@ parameter and moment with its point, checkpoints round-trip and fail clearly."""
 
 import h5py
 import numpy as np
+import pyopencl as cl
 import pytest
 from conftest import tiny_config
 
@@ -56,6 +57,25 @@ def test_resume_equals_uninterrupted(device, dataset, tmp_path):
         np.testing.assert_array_equal(
             getattr(resumed.foam, name), getattr(straight.foam, name), err_msg=name
         )
+
+
+def test_periodic_checkpoints_see_current_parameters(device, dataset):
+    """Between rebuilds the parameters change only on the device: a checkpoint taken
+    mid-run must read them back first."""
+    config = tiny_config(
+        iterations=20, checkpoint_every=10, rebuild_every=1000, rebuild_on_inversion=False
+    )
+    trainer = Trainer(config, dataset, device)
+    seen = []
+
+    def on_checkpoint(state):
+        on_device = np.empty((state.foam.n_points, 4), np.float32)
+        cl.enqueue_copy(device.queue, on_device, state.foam.device_buffers(device)["points"])
+        np.testing.assert_array_equal(state.foam.points, on_device[:, :3])
+        seen.append(state.iteration)
+
+    trainer.train(progress=False, on_checkpoint=on_checkpoint)
+    assert seen == [10]
 
 
 def test_rebuild_moves_parameters_and_moments_with_points(device, dataset):
