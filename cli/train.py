@@ -39,6 +39,15 @@ from .common import user_errors
 )
 @click.option("--sh-degree", type=click.IntRange(0, 3))
 @click.option(
+    "--preset",
+    type=click.Choice(["quick", "default", "high"]),
+    default="default",
+    show_default=True,
+    help="Training budget derived from the data: iterations ~ epochs x training pixels, "
+    "target points ~ training pixels (quick ~1/3 of default's time, high ~3x). "
+    "--config and the options above override it.",
+)
+@click.option(
     "--downsample",
     type=click.Choice(["1", "2", "4", "8"]),
     help="COLMAP data: train on images at 1/K resolution (images_K/, built when missing).",
@@ -60,6 +69,7 @@ def train(
     init_points,
     target_points,
     sh_degree,
+    preset,
     downsample,
     no_densify,
     resume,
@@ -70,7 +80,7 @@ def train(
 
     Example: radfoam train scene/ --out runs/scene --iterations 3000"""
     with user_errors():
-        from radfoam_cl.train import load_config
+        from radfoam_cl.train import load_config_values
 
         overrides = {
             "iterations": iterations,
@@ -81,8 +91,8 @@ def train(
             "downsample": int(downsample) if downsample else None,
             "densify": False if no_densify else None,
         }
-        config = load_config(config_file, overrides)
-        run_training(data, run, config, resume, stop_after, quiet, overrides)
+        values = load_config_values(config_file, overrides)
+        run_training(data, run, values, resume, stop_after, quiet, overrides, preset)
 
 
 def run_training(
@@ -93,8 +103,11 @@ def run_training(
     stop_after,
     quiet: bool,
     overrides: dict | None = None,
+    preset: str = "default",
 ) -> dict:
-    """The train command's work (also used by the demo): returns the last log record."""
+    """The train command's work (also used by the demo): returns the last log record.
+    ``config`` is a TrainConfig, or a dict of TrainConfig values to put on top of the
+    preset's values for this dataset."""
     import dataclasses
     import json
 
@@ -102,7 +115,7 @@ def run_training(
     from radfoam_cl.checkpoint import load_train_state, save_checkpoint
     from radfoam_cl.data.dataset import load_dataset
     from radfoam_cl.run import checkpoint_path, write_json_atomic
-    from radfoam_cl.train import Trainer
+    from radfoam_cl.train import TrainConfig, Trainer
 
     device = get_device()
     state = None
@@ -118,7 +131,18 @@ def run_training(
             raise click.ClickException(
                 f"{run} already holds a run: use --resume to continue it, or choose another --out"
             )
-        dataset = load_dataset(data, "train", config.background, None, config.downsample, not quiet)
+        if isinstance(config, dict):
+            from radfoam_cl.presets import config_for_dataset
+
+            values = config
+            downsample = values.get("downsample", TrainConfig.downsample)
+            background = values.get("background", TrainConfig.background)
+            dataset = load_dataset(data, "train", background, None, downsample, not quiet)
+            config = config_for_dataset(dataset, preset, values)
+        else:
+            dataset = load_dataset(
+                data, "train", config.background, None, config.downsample, not quiet
+            )
     run.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run / "config.json", json.loads(config.to_json()))
     write_json_atomic(run / "run.json", {"data": str(Path(data).resolve())})

@@ -35,12 +35,23 @@ class TrainConfig:
     seed: int = 0
     sh_degree: int = 1
     init_points: int = 4000  # SfM points sampled when the dataset has them, else random
-    init_random_points: int = 1000  # added to SfM points, in the same ball as random init
+    # Added to SfM points (at least this many; more when there are fewer SfM points than
+    # init_points, to make up the count), placed as random init is.
+    init_random_points: int = 1000
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
-    # of this fraction of the median camera distance to it
+    # of this fraction of the median camera distance to it ...
+    # ... except this share of them, which lie on the rays of random training pixels
+    # (what the cameras see), log-uniform in distance from init_near (a fraction of the
+    # median camera distance to the focus) to where the ray leaves 0.9 x shell_radius:
+    # a floor or a background that reaches far beyond the focus gets points too.
+    init_frustum_share: float = 0.5
+    init_near: float = 0.05
     init_density: float = -3.0  # raw density of the initial points (nearly transparent)
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
+    # In units of the scene's extent (scene_extent: the cameras' bounding radius, 1 after
+    # normalization, or farther when the cameras look at something farther away, as
+    # forward-facing ones do).
     shell_radius: float = 4.0
     # Raw density of the shell at init. Transparent like the inner points: an opaque
     # shell's density is interpolated into the long tets between it and the scene (fog);
@@ -49,7 +60,11 @@ class TrainConfig:
     crop_size: int = 64  # square random crops; 0 = whole images
     ssim_weight: float = 0.2
     lr_positions: tuple[float, float] = (2e-4, 1e-5)
-    lr_density: tuple[float, float] = (5e-2, 5e-3)
+    # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
+    # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
+    # radius is 1). Adam moves a parameter by about lr per step it is seen in, and a
+    # point is seen in a fraction of the steps, so 5e-2 could not get there in a run.
+    lr_density: tuple[float, float] = (0.3, 0.03)
     lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
     lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
     lr_decay: str = "cosine"
@@ -64,13 +79,18 @@ class TrainConfig:
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
     downsample: int = 1  # COLMAP datasets: train on images at 1/K resolution (1, 2, 4, 8)
     inverted_tolerance: float = 1e-3  # a tet counts as inverted below -tol * edge^3
+    # Opaque datasets (no alpha in any image) are trained on a random background colour
+    # per iteration: any transparency left in the foam then costs loss, so it cannot
+    # stand in for a darker colour (with a fixed black background it can: fog).
+    random_background: bool = True
     # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
     # from densify_from through densify_until, prune negligible points and split where
     # the position gradients are large, growing the inner count linearly to target_points.
+    # The three are fractions of `iterations`, so the schedule stretches with the run.
     densify: bool = True
-    densify_from: int = 500
-    densify_until: int = 2500
-    densify_every: int = 250
+    densify_from: float = 0.125
+    densify_until: float = 0.625
+    densify_every: float = 0.0625
     target_points: int = 12000
     prune_threshold: float = 0.02  # of the mean weight an inner point receives
 
@@ -84,8 +104,12 @@ class TrainConfig:
             raise ValueError("downsample must be 1, 2, 4 or 8")
         if self.crop_size < 0:
             raise ValueError("crop_size must be >= 0")
-        if self.densify_every < 1 or self.densify_from < 1:
-            raise ValueError("densify_every and densify_from must be >= 1")
+        for name in ("densify_from", "densify_until", "densify_every"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be a fraction of the iterations in (0, 1]")
+        for name in ("init_frustum_share", "init_near"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]")
         if self.target_points < 1 or self.prune_threshold < 0:
             raise ValueError("target_points must be >= 1 and prune_threshold >= 0")
         for name in ("lr_positions", "lr_density", "lr_sh_dc", "lr_sh_rest", "background"):
@@ -106,8 +130,10 @@ class TrainConfig:
         """The iterations after which the foam is split and pruned."""
         if not self.densify:
             return []
-        last = min(self.densify_until, self.iterations - 1)
-        return list(range(self.densify_from, last + 1, self.densify_every))
+        first = max(1, round(self.densify_from * self.iterations))
+        every = max(1, round(self.densify_every * self.iterations))
+        last = min(round(self.densify_until * self.iterations), self.iterations - 1)
+        return list(range(first, last + 1, every))
 
     def schedules(self) -> dict[str, Schedule]:
         def make(pair):
@@ -156,12 +182,48 @@ def focus_point(cameras) -> tuple[np.ndarray, float]:
     return focus, max(distance, 1e-6)
 
 
+def scene_extent(dataset: Dataset) -> float:
+    """Radius (normalized frame) of what the cameras look at: at least their bounding
+    radius (1), the median distance from the focus of their optical axes to the origin
+    plus the cameras' distance to it, and, with SfM points, the 90th percentile of the
+    points' distances from the origin."""
+    focus, distance = focus_point(dataset.cameras)
+    extent = max(1.0, float(np.linalg.norm(focus)) + distance)
+    if dataset.points is not None and len(dataset.points) >= 10:
+        extent = max(extent, float(np.percentile(np.linalg.norm(dataset.points, axis=1), 90)))
+    return extent
+
+
+def on_training_rays(
+    cameras, n: int, near: float, far_radius: float, rng: np.random.Generator
+) -> np.ndarray:
+    """n points on the rays of random pixels of random cameras, at distances log-uniform
+    from ``near`` to where each ray leaves the ball of radius ``far_radius`` (the point
+    density then falls with distance as the pixels' footprint grows)."""
+    which = rng.integers(len(cameras), size=n)
+    out = np.empty((n, 3))
+    for index in np.unique(which):
+        rows = np.nonzero(which == index)[0]
+        origins, directions = cameras[index].rays()
+        pick = rng.integers(len(directions), size=len(rows))
+        o, d = origins[pick], directions[pick]
+        # Far end: |o + t d| = far_radius (cameras are inside that ball).
+        od = np.einsum("ij,ij->i", o, d)
+        far = -od + np.sqrt(np.maximum(od * od - np.einsum("ij,ij->i", o, o) + far_radius**2, 0))
+        far = np.maximum(far, 2.0 * near)
+        t = near * (far / near) ** rng.uniform(0, 1, len(rows))
+        out[rows] = o + t[:, None] * d
+    return out
+
+
 def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator) -> Foam:
     """SfM points (their colours as the SH DC) plus ``init_random_points`` random ones
-    when the dataset has SfM points, else ``init_points`` random points in a ball around
-    the cameras' focus; then the bounding shell (last ``shell_points`` rows)."""
+    when the dataset has SfM points, else ``init_points`` random points (a share in a
+    ball around the cameras' focus, the rest on training rays); then the bounding shell
+    (last ``shell_points`` rows)."""
     k = (config.sh_degree + 1) ** 2
     focus, distance = focus_point(dataset.cameras)
+    shell_radius = config.shell_radius * scene_extent(dataset)
 
     def around_focus(n: int, draw_radius) -> np.ndarray:
         """n points at random directions from the focus; radii drawn after the
@@ -170,31 +232,36 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
         return focus + direction * draw_radius()[:, None]
 
+    def random_points(n: int) -> np.ndarray:
+        n_rays = int(round(n * config.init_frustum_share))
+        ball = around_focus(
+            n - n_rays,
+            lambda: (config.init_radius * distance) * rng.uniform(0, 1, n - n_rays) ** (1 / 3),
+        )
+        rays = on_training_rays(
+            dataset.cameras, n_rays, config.init_near * distance, 0.9 * shell_radius, rng
+        )
+        return np.concatenate([ball, rays])
+
     if dataset.points is not None and len(dataset.points):
         # SfM points beyond the shell would be outside the background.
-        usable = np.nonzero(np.linalg.norm(dataset.points, axis=1) < 0.9 * config.shell_radius)[0]
+        usable = np.nonzero(np.linalg.norm(dataset.points, axis=1) < 0.9 * shell_radius)[0]
         take = usable[rng.choice(len(usable), min(config.init_points, len(usable)), replace=False)]
         inner = dataset.points[take] + rng.normal(0, 1e-3, (len(take), 3))
         colours = dataset.point_colours[take]
-        n = config.init_random_points
+        n = max(config.init_random_points, config.init_points - len(take))
         if n:
-            extra = around_focus(
-                n, lambda: (config.init_radius * distance) * rng.uniform(0, 1, n) ** (1 / 3)
-            )
-            inner = np.concatenate([inner, extra])
+            inner = np.concatenate([inner, random_points(n)])
             colours = np.concatenate([colours, np.full((n, 3), 0.5)])
     else:
-        n = config.init_points
-        inner = around_focus(
-            n, lambda: (config.init_radius * distance) * rng.uniform(0, 1, n) ** (1 / 3)
-        )
+        inner = random_points(config.init_points)
         colours = np.full((len(inner), 3), 0.5)
     if config.outer_points:
         n = config.outer_points
-        low, high = np.log(config.init_radius * distance), np.log(0.9 * config.shell_radius)
+        low, high = np.log(config.init_radius * distance), np.log(0.9 * shell_radius)
         inner = np.concatenate([inner, around_focus(n, lambda: np.exp(rng.uniform(low, high, n)))])
         colours = np.concatenate([colours, np.full((n, 3), 0.5)])
-    shell = fibonacci_sphere(config.shell_points, config.shell_radius)
+    shell = fibonacci_sphere(config.shell_points, shell_radius)
     order = morton_order(inner)
     # The mesh is built from exactly the float32 positions the kernels see.
     points = np.concatenate([inner[order], shell]).astype(np.float32).astype(np.float64)
@@ -299,12 +366,12 @@ class Trainer:
             "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
         }
 
-    def trace_window(self, camera, window):
+    def trace_window(self, camera, window, background=None):
         cfg = self.render_config
         return trace_camera(
             self.state.foam,
             camera,
-            cfg.background,
+            cfg.background if background is None else background,
             cfg.transmittance_threshold,
             cfg.max_steps,
             self.device,
@@ -317,7 +384,10 @@ class Trainer:
         camera = self.dataset.cameras[index]
         window = self._window(camera)
         x0, y0, w, h = window
-        traced = self.trace_window(camera, window)
+        background = None
+        if self.config.random_background and self.dataset.opaque:
+            background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
+        traced = self.trace_window(camera, window, background)
         grad = self.loss.compute(
             traced.colour_buf, self.targets[index], w, h, camera.width, (x0, y0)
         )
@@ -516,6 +586,12 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
 
 
 def load_config(path: Path | None, overrides: dict) -> TrainConfig:
+    return TrainConfig.from_dict(load_config_values(path, overrides))
+
+
+def load_config_values(path: Path | None, overrides: dict) -> dict:
+    """The JSON object in ``path`` with ``overrides`` (None values ignored) on top,
+    checked against TrainConfig (so a bad value fails before anything is loaded)."""
     values = {}
     if path is not None:
         try:
@@ -525,4 +601,5 @@ def load_config(path: Path | None, overrides: dict) -> TrainConfig:
         if not isinstance(values, dict):
             raise ValueError(f"{path}: config must be a JSON object")
     values.update({k: v for k, v in overrides.items() if v is not None})
-    return TrainConfig.from_dict(values)
+    TrainConfig.from_dict(values)
+    return values

@@ -15,7 +15,7 @@ from radfoam_cl.data.images import read_image
 def trained_run(tiny_scene, tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "run"
     config = tmp_path_factory.mktemp("cfg") / "config.json"
-    config.write_text(tiny_config(iterations=20).to_json())
+    config.write_text(tiny_config(iterations=20, densify=False).to_json())
     result = CliRunner().invoke(
         cli, ["train", str(tiny_scene), "--out", str(run), "--config", str(config), "--quiet"]
     )

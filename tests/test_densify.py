@@ -131,9 +131,9 @@ def test_point_count_follows_the_schedule(device, dataset):
     config = tiny_config(
         iterations=60,
         init_points=500,
-        densify_from=10,
-        densify_every=10,
-        densify_until=40,
+        densify_from=10 / 60,
+        densify_every=10 / 60,
+        densify_until=40 / 60,
         target_points=1300,
         prune_threshold=0.0,
     )
@@ -150,7 +150,7 @@ def test_densification_raises_psnr_over_the_same_budget(device, dataset):
     keeping its point count, at the same number of iterations (training views)."""
     from radfoam_cl.evaluate import evaluate
 
-    schedule = dict(densify_from=30, densify_every=30, densify_until=150, target_points=1200)
+    schedule = dict(densify_from=0.1, densify_every=0.1, densify_until=0.5, target_points=1200)
     results = {}
     for densify in (False, True):
         config = tiny_config(iterations=300, init_points=200, crop_size=32, densify=densify)

@@ -87,9 +87,9 @@ def test_training_on_the_ingested_dataset(device, ingested):
         iterations=120,
         crop_size=32,
         init_points=1000,
-        densify_from=20,
-        densify_every=20,
-        densify_until=40,
+        densify_from=20 / 120,
+        densify_every=20 / 120,
+        densify_until=40 / 120,
         target_points=2600,  # from ~900 SfM + 1000 random points
     )
     views = dataclasses.replace(

@@ -18,7 +18,7 @@ def dataset(tiny_scene):
 
 
 def test_training_raises_psnr(device, dataset):
-    trainer = Trainer(tiny_config(iterations=80), dataset, device)
+    trainer = Trainer(tiny_config(iterations=80, densify=False), dataset, device)
     state = trainer.train(progress=False)
     psnrs = [record["psnr"] for record in state.log]
     assert len(psnrs) == 8 and np.isfinite(psnrs).all()
@@ -41,7 +41,7 @@ def test_resume_equals_uninterrupted(device, dataset, tmp_path):
     with densification before and after the resume (its statistics are checkpointed).
     Gradients are summed in fixed point, so the runs agree bit for bit."""
     config = tiny_config(
-        iterations=40, densify_from=10, densify_every=20, densify_until=30, target_points=2000
+        iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.75, target_points=2000
     )
     straight = Trainer(config, dataset, device).train(progress=False)
     assert [r["iteration"] for r in straight.log if r["added"]] == [10, 30]

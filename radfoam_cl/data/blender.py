@@ -9,7 +9,7 @@ import numpy as np
 
 from ..camera import GL_TO_CV, Camera
 from .dataset import Dataset, DatasetError, Normalization, camera_normalization
-from .images import read_image, to_rgb
+from .images import has_transparency, read_image, to_rgb
 
 IMAGE_SUFFIXES = ("", ".png", ".jpg", ".jpeg", ".exr")
 
@@ -50,12 +50,14 @@ def load_blender(
         c2ws = [np.asarray(f["transform_matrix"], float) @ GL_TO_CV for f in train["frames"]]
         normalization = camera_normalization(c2ws)
     cameras, images, names = [], [], []
+    opaque = True
     for frame in meta["frames"]:
         path = _image_path(root, frame["file_path"])
         try:
             pixels = read_image(path)
         except OSError as exc:
             raise DatasetError(str(exc)) from exc
+        opaque = opaque and not has_transparency(pixels)
         rgb = to_rgb(pixels, background, path).astype(np.float32)
         height, width = rgb.shape[:2]
         if "fl_x" in meta or "fl_x" in frame:
@@ -77,4 +79,5 @@ def load_blender(
         image_names=names,
         normalization=normalization,
         background=tuple(float(b) for b in background),
+        opaque=opaque,
     )

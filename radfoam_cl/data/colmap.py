@@ -20,7 +20,7 @@ import numpy as np
 
 from ..camera import Camera
 from .dataset import Dataset, DatasetError, Normalization, camera_normalization
-from .images import read_image, to_rgb, write_image
+from .images import has_transparency, read_image, to_rgb, write_image
 
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 DOWNSAMPLE_FACTORS = (1, 2, 4, 8)
@@ -195,6 +195,7 @@ def load_colmap(
         normalization = camera_normalization(train_c2w or [_c2w(im) for im in registered])
 
     cameras, pixels_list, table_cache = [], [], {}
+    opaque = True
     for image in chosen:
         path = _find_image(images_dir, image.name)
         try:
@@ -212,6 +213,7 @@ def load_colmap(
             )
         c2w = normalization.apply_c2w(_c2w(image))
         cameras.append(camera_for(model_camera, width, height, c2w, table_cache))
+        opaque = opaque and not has_transparency(pixels)
         pixels_list.append(to_rgb(pixels, background, path).astype(np.float32))
 
     points = colours = None
@@ -230,4 +232,5 @@ def load_colmap(
         background=tuple(float(b) for b in background),
         points=points,
         point_colours=colours,
+        opaque=opaque,
     )

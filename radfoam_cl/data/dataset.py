@@ -53,6 +53,9 @@ class Dataset:
     background: tuple[float, float, float]
     points: np.ndarray | None = None  # (P, 3) SfM points, normalized frame
     point_colours: np.ndarray | None = None  # (P, 3) in [0, 1]
+    # No image had transparent pixels: the foam must be opaque everywhere, and the
+    # trainer may composite on any background (it draws a random one per iteration).
+    opaque: bool = True
 
     def __len__(self) -> int:
         return len(self.cameras)

@@ -62,6 +62,11 @@ def read_image(path) -> np.ndarray:
     return np.asarray(pixels, dtype=np.float32)
 
 
+def has_transparency(pixels: np.ndarray) -> bool:
+    """Whether an image has an alpha channel that is not everywhere 1."""
+    return pixels.shape[2] in (2, 4) and bool((pixels[:, :, -1] < 1.0).any())
+
+
 def to_rgb(pixels: np.ndarray, background, path: Path) -> np.ndarray:
     """RGB from grey, grey + alpha, RGB or RGBA pixels; alpha composited on ``background``."""
     channels = pixels.shape[2]

@@ -1,0 +1,169 @@
+"""Train every scene of the independent validation suite (benchmarks/scenes/, rendered
+by Mitsuba 3) at default settings and report test-view quality against each scene's
+render-noise ceiling (a benchmark, not a test).
+
+    pip install '.[bench]'
+    python benchmarks/fidelity.py [--scenes checker360,text] [--layout blender|colmap|sfm|both]
+        [--preset quick|default|high] [--set key=json ...] [--tag NAME]
+
+Per scene and layout: test PSNR, SSIM (3DGS definition), the noise ceiling, wall time of
+training, final point count, render FPS of the test views, and the fog diagnostics (mean
+rendered alpha over the test views and the share of pixels below alpha 0.99; the images
+are opaque, so a faithful foam has alpha 1 everywhere). Layout ``sfm``: the scene's
+images go through ``radfoam ingest`` (SIFT + incremental SfM, cached beside the scene)
+and training uses the recovered poses and points; the test views keep their split
+(their poses come from the same SfM, so they are in its frame). Results are appended to
+``benchmarks/out/fidelity/TAG.json``; a Markdown table is printed. ``--set`` overrides
+TrainConfig fields after the preset (for experiments; the table of defaults is run
+without it). Test views are never used for any choice made in training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE / "scenes"))
+
+from render_scenes import ensure_scenes  # noqa: E402
+
+from radfoam_cl import get_device  # noqa: E402
+from radfoam_cl.data.dataset import load_dataset  # noqa: E402
+from radfoam_cl.data.images import write_image  # noqa: E402
+from radfoam_cl.evaluate import evaluate  # noqa: E402
+from radfoam_cl.presets import config_for_dataset  # noqa: E402
+from radfoam_cl.render import render  # noqa: E402
+from radfoam_cl.train import Trainer  # noqa: E402
+
+
+def alpha_statistics(foam, dataset, device) -> dict:
+    alphas = np.concatenate(
+        [render(foam, camera, device=device).alpha.reshape(-1) for camera in dataset.cameras]
+    )
+    return {"alpha_mean": float(alphas.mean()), "alpha_below_099": float((alphas < 0.99).mean())}
+
+
+def save_previews(foam, dataset, device, folder: Path, count: int = 3) -> None:
+    """Render | truth for the first ``count`` test views, to look at."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for camera, target, name in list(
+        zip(dataset.cameras, dataset.images, dataset.image_names, strict=True)
+    )[:count]:
+        out = render(foam, camera, device=device)
+        write_image(folder / name, np.concatenate([np.clip(out.rgb, 0, 1), target], axis=1))
+
+
+def sfm_dataset(folder: Path) -> tuple[Path, dict]:
+    """The scene's images through SfM (cached in folder/sfm), and what registered."""
+    import shutil
+
+    from radfoam_cl.data.ingest import ingest
+
+    out = folder / "sfm"
+    info_file = folder / "sfm.json"
+    if not (out / "sparse").is_dir():
+        t0 = time.perf_counter()
+        result = ingest(folder / "colmap" / "images", out, pyramid=(), progress=False)
+        shutil.copy(folder / "colmap" / "test_list.txt", out / "test_list.txt")
+        info = {
+            "registered": result.n_registered,
+            "photos": result.n_photos,
+            "seconds": time.perf_counter() - t0,
+        }
+        info_file.write_text(json.dumps(info))
+    return out, json.loads(info_file.read_text())
+
+
+def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag) -> dict:
+    meta = json.loads((folder / "scene.json").read_text())
+    extra = {}
+    if layout == "sfm":
+        data, extra = sfm_dataset(folder)
+        extra = {"sfm_" + k: v for k, v in extra.items()}
+    else:
+        data = folder / layout
+    train = load_dataset(data, "train")
+    test = load_dataset(data, "test", normalization=train.normalization)
+    config = config_for_dataset(train, preset, overrides)
+    t0 = time.perf_counter()
+    trainer = Trainer(config, train, device)
+    state = trainer.train(progress=True)
+    seconds = time.perf_counter() - t0
+    result = evaluate(state.foam, test, device)
+    alpha = alpha_statistics(state.foam, test, device)
+    save_previews(state.foam, test, device, out_dir / f"{tag}_previews" / f"{name}_{layout}")
+    last = state.log[-1] if state.log else {}
+    return {
+        "scene": name,
+        "layout": layout,
+        "preset": preset,
+        "overrides": overrides,
+        "psnr": result["psnr"],
+        "ssim": result["ssim"],
+        "noise_ceiling": meta["noise_ceiling_psnr"],
+        "train_seconds": seconds,
+        "points": state.foam.n_points,
+        "fps": result["fps"],
+        "train_psnr_last": last.get("psnr"),
+        "iterations": config.iterations,
+        "size": meta["size"],
+        "train_views": len(train),
+        **alpha,
+        **extra,
+    }
+
+
+def table(rows) -> str:
+    lines = [
+        "| scene | layout | test PSNR | ceiling | SSIM | alpha mean | alpha<0.99 | train time "
+        "| points | FPS |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['scene']} | {r['layout']} | {r['psnr']:.2f} | {r['noise_ceiling']:.1f} "
+            f"| {r['ssim']:.3f} | {r['alpha_mean']:.3f} | {100 * r['alpha_below_099']:.0f}% "
+            f"| {r['train_seconds'] / 60:.1f} min | {r['points']} | {r['fps']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", default="", help="comma-separated (default: all)")
+    parser.add_argument("--layout", choices=["blender", "colmap", "sfm", "both"], default="blender")
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
+    parser.add_argument("--tag", default="latest", help="results file name")
+    args = parser.parse_args()
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    folders = ensure_scenes([s for s in args.scenes.split(",") if s])
+    layouts = ["blender", "colmap"] if args.layout == "both" else [args.layout]
+    device = get_device()
+    out_dir = HERE / "out" / "fidelity"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results_file = out_dir / f"{args.tag}.json"
+    rows = json.loads(results_file.read_text()) if results_file.exists() else []
+    print(f"device: {device.name}", file=sys.stderr)
+    for name, folder in folders.items():
+        for layout in layouts:
+            row = run_scene(name, folder, layout, args.preset, overrides, device, out_dir, args.tag)
+            rows.append(row)
+            results_file.write_text(json.dumps(rows, indent=1))
+            print(
+                f"{name}/{layout}: {row['psnr']:.2f} dB (ceiling {row['noise_ceiling']:.1f}), "
+                f"SSIM {row['ssim']:.3f}, alpha {row['alpha_mean']:.3f}, "
+                f"{row['train_seconds'] / 60:.1f} min, {row['points']} points",
+                file=sys.stderr,
+            )
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()

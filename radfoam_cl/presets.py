@@ -1,0 +1,67 @@
+"""Training presets: how long to train and how many points to grow, derived from the
+dataset rather than fixed, so a 200x200 scene of 80 views and a Mip-NeRF 360 scene at
+1/4 resolution both get a budget that fits them.
+
+Two quantities set the budget:
+- iterations = epochs x (training pixels / pixels per crop), at least ``min_iterations``
+  (each iteration traces one crop: rays traced ~ epochs x training pixels);
+- target_points = training pixels / ``pixels_per_point``, within [2,000, 1,000,000]
+  (the foam's resolution follows the images'), starting from a quarter of it.
+Everything else (learning-rate and densification schedules) is a fraction of the run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .train import TrainConfig
+
+
+@dataclass(frozen=True)
+class Preset:
+    epochs: float
+    min_iterations: int
+    max_iterations: int
+    pixels_per_point: float
+
+
+PRESETS = {
+    "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=80),
+    "default": Preset(epochs=8.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=40),
+    "high": Preset(epochs=20.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=20),
+}
+
+
+def training_pixels(dataset) -> int:
+    return int(sum(camera.n_pixels for camera in dataset.cameras))
+
+
+def preset_values(dataset, preset: str, crop_size: int) -> dict:
+    """The TrainConfig fields a preset sets for this dataset."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    spec = PRESETS[preset]
+    pixels = training_pixels(dataset)
+    largest = max(camera.n_pixels for camera in dataset.cameras)
+    crop = largest if crop_size == 0 else min(crop_size * crop_size, largest)
+    iterations = int(
+        np.clip(round(spec.epochs * pixels / crop), spec.min_iterations, spec.max_iterations)
+    )
+    target = int(np.clip(round(pixels / spec.pixels_per_point), 2000, 1_000_000))
+    return {
+        "iterations": iterations,
+        "target_points": target,
+        "init_points": max(1000, target // 4),
+    }
+
+
+def config_for_dataset(dataset, preset: str = "default", overrides: dict | None = None):
+    """TrainConfig for ``dataset``: the preset's derived values, then ``overrides``
+    (e.g. a --config file and command-line options) on top."""
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    crop_size = overrides.get("crop_size", TrainConfig.crop_size)
+    values = preset_values(dataset, preset, crop_size)
+    values.update(overrides)
+    return TrainConfig.from_dict(values)
