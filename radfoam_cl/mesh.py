@@ -10,7 +10,7 @@ segments and never inverts their matrices.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
@@ -22,6 +22,13 @@ FACE_VERTS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int
 # |det| below this fraction of (longest edge)^3 counts as zero volume.
 FLAT_TOLERANCE = 1e-9
 
+# Up to this many distinct positions are located by a bounding-box search over our own
+# tets; more go through scipy's walk. scipy's first find_simplex after a rebuild
+# computes a barycentric transform for every simplex, seconds at 100k points (it was
+# most of a training step's time: each step locates one camera centre in a mesh that
+# is rebuilt every few steps); the box search costs ~1 ms per position.
+BOX_SEARCH_MAX = 64
+
 
 @dataclass
 class TetMesh:
@@ -30,6 +37,7 @@ class TetMesh:
     hull_faces: np.ndarray  # [H, 4] int32: outward-ordered vertex ids, tet*4 + face
     delaunay: Delaunay  # for point location on the host
     scipy_to_tet: np.ndarray  # [S] int32, scipy simplex -> tet index, -1 if dropped
+    _boxes: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_tets(self) -> int:
@@ -41,9 +49,45 @@ class TetMesh:
         if len(positions) == 0:
             return np.zeros(0, dtype=np.int32)
         unique, inverse = np.unique(positions, axis=0, return_inverse=True)
-        simplex = self.delaunay.find_simplex(unique)
-        found = np.where(simplex >= 0, self.scipy_to_tet[np.maximum(simplex, 0)], -1)
+        if len(unique) <= BOX_SEARCH_MAX:
+            found = np.array([self._locate_one(p) for p in unique], dtype=np.int64)
+        else:
+            simplex = self.delaunay.find_simplex(unique)
+            found = np.where(simplex >= 0, self.scipy_to_tet[np.maximum(simplex, 0)], -1)
         return found[inverse.reshape(-1)].astype(np.int32)
+
+    def _locate_one(self, position: np.ndarray) -> int:
+        """The tet whose bounding box holds ``position`` and whose smallest barycentric
+        coordinate there is largest (>= 0 within rounding), else -1. Flat tets never
+        contain a point in their interior and are skipped."""
+        points = self.delaunay.points
+        if self._boxes is None:
+            corners = points[self.tets]
+            self._boxes = (corners.min(axis=1), corners.max(axis=1))
+        low, high = self._boxes
+        candidates = np.nonzero(((low <= position) & (position <= high)).all(axis=1))[0]
+        if len(candidates) == 0:
+            return -1
+        v = points[self.tets[candidates]]  # [K, 4, 3]
+        volume = _det3(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], v[:, 3] - v[:, 0])
+        lam = np.empty((len(candidates), 4))
+        for k in range(4):
+            w = v.copy()
+            w[:, k] = position
+            lam[:, k] = _det3(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0], w[:, 3] - w[:, 0])
+        usable = volume > 0
+        lam = np.where(usable[:, None], lam / np.where(usable, volume, 1.0)[:, None], -np.inf)
+        best = int(np.argmax(lam.min(axis=1)))
+        return int(candidates[best]) if lam[best].min() >= -1e-9 else -1
+
+
+def _det3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Row-wise det[a, b, c] of (K, 3) arrays."""
+    return (
+        a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
+        - a[:, 1] * (b[:, 0] * c[:, 2] - b[:, 2] * c[:, 0])
+        + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
+    )
 
 
 def validate_points(points: np.ndarray) -> np.ndarray:

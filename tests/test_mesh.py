@@ -53,10 +53,11 @@ def test_box_corners_drop_flat_hull_tets():
     assert on_box.all(axis=1).any(axis=1).all()
 
 
-def test_locate_finds_the_containing_tet(rng):
+@pytest.mark.parametrize("n_queries", [5, 200])  # the box search and scipy's walk
+def test_locate_finds_the_containing_tet(rng, n_queries):
     points = rng.uniform(-1, 1, (200, 3))
     mesh = build_mesh(points)
-    queries = rng.uniform(-0.5, 0.5, (50, 3))
+    queries = rng.uniform(-0.5, 0.5, (n_queries, 3))
     located = mesh.locate(queries)
     assert (located >= 0).all()
     for q, t in zip(queries, located, strict=True):
@@ -64,6 +65,8 @@ def test_locate_finds_the_containing_tet(rng):
         lam = np.linalg.solve((v[1:] - v[0]).T, q - v[0])
         assert (lam >= -1e-9).all() and lam.sum() <= 1 + 1e-9
     assert (mesh.locate(np.array([[5.0, 5.0, 5.0]])) == -1).all()
+    # A mesh vertex lies in several tets; any of them will do, but one must be found.
+    assert mesh.locate(points[:3]).min() >= 0
 
 
 @pytest.mark.parametrize(
