@@ -71,7 +71,13 @@ class TrainConfig:
     warmup: int = 50
     adam_eps: float = 1e-15
     rebuild_every: int = 100
-    rebuild_on_inversion: bool = True  # also rebuild as soon as a check finds one
+    rebuild_on_inversion: bool = True  # also rebuild when a check finds inverted tets ...
+    # ... more than this share of all tets. A few slivers invert under the smallest moves
+    # at nearly every check; a rebuild each time (scipy Delaunay on the host while the
+    # device idles) took over half of the training time at 10k-40k points. A ray crossing
+    # a barely inverted sliver sees a segment of almost zero length; until the next
+    # rebuild (at most rebuild_every iterations) those few stay in the mesh.
+    inverted_rebuild_share: float = 1e-3
     check_every: int = 10
     checkpoint_every: int = 0  # 0: only at the end
     transmittance_threshold: float = 1e-4
@@ -107,7 +113,7 @@ class TrainConfig:
         for name in ("densify_from", "densify_until", "densify_every"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a fraction of the iterations in (0, 1]")
-        for name in ("init_frustum_share", "init_near"):
+        for name in ("init_frustum_share", "init_near", "inverted_rebuild_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
         if self.target_points < 1 or self.prune_threshold < 0:
@@ -497,7 +503,8 @@ class Trainer:
             changes = self.densify()
             rebuilt = True
         elif self.state.iteration % self.config.rebuild_every == 0 or (
-            inverted and self.config.rebuild_on_inversion
+            self.config.rebuild_on_inversion
+            and inverted > self.config.inverted_rebuild_share * self.state.foam.mesh.n_tets
         ):
             self.rebuild_mesh()
             rebuilt = True
