@@ -31,6 +31,7 @@ def parse_args():
 def main():
     args = parse_args()
     device = rf.get_device()
+    device.profiling = True  # the table reports kernel event times
     rng = np.random.default_rng(args.seed)
     points = rng.uniform(0.0, 1.0, (args.points, 3))
     density = rng.normal(args.density_mean, 1.0, args.points)

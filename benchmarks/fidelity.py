@@ -34,6 +34,7 @@ sys.path.insert(0, str(HERE / "scenes"))
 from render_scenes import ensure_scenes  # noqa: E402
 
 from radfoam_cl import get_device  # noqa: E402
+from radfoam_cl.checkpoint import save_checkpoint  # noqa: E402
 from radfoam_cl.data.dataset import load_dataset  # noqa: E402
 from radfoam_cl.data.images import write_image  # noqa: E402
 from radfoam_cl.evaluate import evaluate  # noqa: E402
@@ -80,7 +81,7 @@ def sfm_dataset(folder: Path) -> tuple[Path, dict]:
     return out, json.loads(info_file.read_text())
 
 
-def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag) -> dict:
+def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eval_split) -> dict:
     meta = json.loads((folder / "scene.json").read_text())
     extra = {}
     if layout == "sfm":
@@ -89,7 +90,7 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag) -> 
     else:
         data = folder / layout
     train = load_dataset(data, "train")
-    test = load_dataset(data, "test", normalization=train.normalization)
+    test = load_dataset(data, eval_split, normalization=train.normalization)
     config = config_for_dataset(train, preset, overrides)
     t0 = time.perf_counter()
     trainer = Trainer(config, train, device)
@@ -99,9 +100,16 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag) -> 
     alpha = alpha_statistics(state.foam, test, device)
     save_previews(state.foam, test, device, out_dir / f"{tag}_previews" / f"{name}_{layout}")
     last = state.log[-1] if state.log else {}
+    log_dir = out_dir / f"{tag}_logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    (log_dir / f"{name}_{layout}.jsonl").write_text(
+        "".join(json.dumps(record) + "\n" for record in state.log)
+    )
+    save_checkpoint(log_dir / f"{name}_{layout}.h5", state, config, train.normalization)
     return {
         "scene": name,
         "layout": layout,
+        "eval_split": eval_split,
         "preset": preset,
         "overrides": overrides,
         "psnr": result["psnr"],
@@ -114,6 +122,8 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag) -> 
         "iterations": config.iterations,
         "size": meta["size"],
         "train_views": len(train),
+        "rebuilds": int(sum(r["rebuilt"] for r in state.log)),
+        "checks": len(state.log),
         **alpha,
         **extra,
     }
@@ -141,6 +151,12 @@ def main() -> None:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
     parser.add_argument("--tag", default="latest", help="results file name")
+    parser.add_argument(
+        "--eval-split",
+        choices=["test", "val"],
+        default="test",
+        help="val (blender layout): the validation views, for tuning; the table is test",
+    )
     args = parser.parse_args()
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     folders = ensure_scenes([s for s in args.scenes.split(",") if s])
@@ -153,7 +169,17 @@ def main() -> None:
     print(f"device: {device.name}", file=sys.stderr)
     for name, folder in folders.items():
         for layout in layouts:
-            row = run_scene(name, folder, layout, args.preset, overrides, device, out_dir, args.tag)
+            row = run_scene(
+                name,
+                folder,
+                layout,
+                args.preset,
+                overrides,
+                device,
+                out_dir,
+                args.tag,
+                args.eval_split,
+            )
             rows.append(row)
             results_file.write_text(json.dumps(rows, indent=1))
             print(

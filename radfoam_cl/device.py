@@ -174,6 +174,10 @@ class Device:
         self.queue = cl.CommandQueue(
             self.context, properties=cl.command_queue_properties.PROFILING_ENABLE
         )
+        # Kernel timings make the host wait for each kernel; only when asked
+        # (RADFOAM_CL_PROFILE=1, or set this attribute), so a training step can be
+        # enqueued ahead of the device.
+        self.profiling = os.environ.get("RADFOAM_CL_PROFILE", "") not in ("", "0")
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
         self.ray_tables: dict[int, tuple] = {}  # id(table) -> (table, buffer), render.py
@@ -181,6 +185,13 @@ class Device:
     @property
     def name(self) -> str:
         return self.choice.info.description
+
+    def event_seconds(self, event) -> float:
+        """A kernel's device time when profiling (waiting for it), else 0 at once."""
+        if event is None or not self.profiling:
+            return 0.0
+        event.wait()
+        return (event.profile.end - event.profile.start) * 1e-9
 
     def program(self, stage: str, **defines: int):
         """The program for ``cl/<stage>.cl`` with ``-D`` defines, built once per context."""

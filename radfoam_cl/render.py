@@ -49,13 +49,6 @@ class RenderOutput:
         )
 
 
-def _event_seconds(event) -> float:
-    if event is None:
-        return 0.0
-    event.wait()
-    return (event.profile.end - event.profile.start) * 1e-9
-
-
 class TracedRays:
     """Rays traced on the device, with what the backward pass needs kept there.
 
@@ -111,7 +104,7 @@ class TracedRays:
             self.depth_buf,
             self.steps_buf,
         )
-        self.kernel_seconds["trace"] = _event_seconds(ev)
+        self.kernel_seconds["trace"] = self.device.event_seconds(ev)
 
     def output(self) -> RenderOutput:
         import pyopencl as cl
@@ -160,7 +153,7 @@ class TracedRays:
             grads["sh_fx"],
             grads["status"],
         )
-        self.kernel_seconds["backward"] = _event_seconds(ev)
+        self.kernel_seconds["backward"] = device.event_seconds(ev)
         unscale = np.float32(1.0 / (grad_scale * FIXED_POINT_SCALE))
         b = foam.device_buffers(device)
         ev = device.launch(
@@ -177,7 +170,7 @@ class TracedRays:
             grads["sh"],
             grads["contribution"],
         )
-        self.kernel_seconds["finalize_gradients"] = _event_seconds(ev)
+        self.kernel_seconds["finalize_gradients"] = device.event_seconds(ev)
         if check:
             foam.check_gradient_status(device)
 
@@ -241,7 +234,7 @@ def _start_rays(
         buffers["density_raw"],
         buffers["sigma"],
     )
-    timings["activate"] = _event_seconds(ev)
+    timings["activate"] = device.event_seconds(ev)
 
     inside_buf = cl.Buffer(
         ctx,
@@ -273,7 +266,7 @@ def _start_rays(
         start_tet,
         start_face,
     )
-    timings["hull_entry"] = _event_seconds(ev)
+    timings["hull_entry"] = device.event_seconds(ev)
     return TracedRays(
         foam, device, origins_buf, dirs_buf, start_tet, start_face, n_rays, config, timings
     )
@@ -404,7 +397,7 @@ def camera_rays_on_device(camera: Camera, device: Device, window=None):
     ev = device.launch(
         kernel, n, np.int32(width), np.int32(height), offset, *model_args, origins_buf, dirs_buf
     )
-    return origins_buf, dirs_buf, _event_seconds(ev)
+    return origins_buf, dirs_buf, device.event_seconds(ev)
 
 
 def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:

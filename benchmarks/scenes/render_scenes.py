@@ -6,7 +6,8 @@ no code or assumptions with radfoam_cl), in the NeRF-synthetic and the COLMAP la
 
 Each scene goes to ``benchmarks/scenes/cache/NAME/`` (git-ignored) as
 
-    blender/  transforms_{train,val,test}.json + PNGs (val = test)
+    blender/  transforms_{train,val,test}.json + PNGs; val: 8 more views (v_*.png) at
+              poses of their own, for tuning, so that test views never are
     colmap/   sparse/0/{cameras,images,points3D}.txt (ground-truth poses; 3D points =
               first surface hits of random training-view pixels, with their colours),
               images/, test_list.txt
@@ -505,9 +506,9 @@ def surface_points(scene, definition, poses, images, count, rng):
     return np.array(points[:count]), np.array(colours[:count])
 
 
-def write_blender(root: Path, definition, names, poses, split_of) -> None:
-    for split in ("train", "val", "test"):
-        wanted = "test" if split == "val" else split
+def write_blender(root: Path, definition, names, poses, split_of, splits=("train", "test")):
+    for split in splits:
+        wanted = split
         frames = [
             {
                 "file_path": f"./images/{Path(name).stem}",
@@ -626,7 +627,37 @@ def render_scene(definition: SceneDef, out: Path, spp: int, noise_views: int, ma
     (tmp / "scene.json").write_text(json.dumps(meta, indent=1))
     shutil.rmtree(out, ignore_errors=True)
     os.replace(tmp, out)
+    add_validation_views(definition, out, spp, max_depth)
     return meta
+
+
+N_VALIDATION = 8
+
+
+def add_validation_views(definition: SceneDef, out: Path, spp: int, max_depth: int) -> None:
+    """Render the validation views (poses of their own, another random stream) into
+    blender/ and list them in transforms_val.json; scene.json records them last, so a
+    cache without them gets them added, and one with them is left alone."""
+    from radfoam_cl.data.images import write_image
+
+    meta = json.loads((out / "scene.json").read_text())
+    if meta["views"].get("val"):
+        return
+    rng = np.random.default_rng(sum(map(ord, definition.name)) + 7919)
+    if definition.poses == "forward":
+        poses = forward_facing(N_VALIDATION, rng)
+    else:
+        poses = orbit_cap(
+            N_VALIDATION, definition.radius, definition.elevations, definition.target, rng
+        )
+    scene = mitsuba_scene(definition, max_depth)
+    names = [f"v_{i:03d}.png" for i in range(N_VALIDATION)]
+    for i, (name, c2w) in enumerate(zip(names, poses, strict=True)):
+        image = render_view(scene, definition, c2w, spp, seed=20_000 + i)
+        write_image(out / "blender" / "images" / name, image)
+    write_blender(out / "blender", definition, names, poses, ["val"] * len(names), ("val",))
+    meta["views"]["val"] = len(names)
+    (out / "scene.json").write_text(json.dumps(meta, indent=1))
 
 
 def scene_is_current(out: Path, spp: int) -> bool:
@@ -666,6 +697,8 @@ def ensure_scenes(
                 f"{meta['noise_ceiling_psnr']:.2f} dB, {meta['sfm_points']} SfM points",
                 file=sys.stderr,
             )
+        else:
+            add_validation_views(definitions[name], out, spp, max_depth)
         folders[name] = out
     return folders
 
