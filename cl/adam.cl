@@ -2,7 +2,13 @@
  *   m <- b1 m + (1 - b1) g;  v <- b2 v + (1 - b2) g^2
  *   p <- p - lr (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps)
  * Parameters are rows of `row_length` floats; the first `head_length` of each row use
- * lr_head and the rest lr_tail (SH: the DC coefficients vs the higher bands). */
+ * lr_head and the rest lr_tail (SH: the DC coefficients vs the higher bands).
+ * relative_above > 0 makes the step relative for parameters above it: the rate is
+ * multiplied by max(1, p / relative_above). Raw density is sigma itself once it is large
+ * (softplus), and the sigma a surface needs grows as the cells shrink (~5 / cell size);
+ * a relative step reaches it in a number of steps that does not depend on the scale,
+ * as a step in log(sigma) would, while small densities keep the additive step (where
+ * softplus is already exponential, the additive step is the relative one). */
 
 __kernel void adam_step(const int n,               /* number of floats */
                         const int row_length, const int head_length,
@@ -17,7 +23,8 @@ __kernel void adam_step(const int n,               /* number of floats */
                         const float one_minus_beta1, const float one_minus_beta2,
                         const float eps,
                         const float bias_correction1,  /* 1 - beta1^t */
-                        const float bias_correction2) { /* 1 - beta2^t */
+                        const float bias_correction2,  /* 1 - beta2^t */
+                        const float relative_above) {  /* 0: plain Adam */
     int gid = get_global_id(0);
     if (gid >= n) return;
     float g = grad[gid];
@@ -26,6 +33,8 @@ __kernel void adam_step(const int n,               /* number of floats */
     moment1[gid] = m;
     moment2[gid] = v;
     float lr = (gid % row_length) < head_length ? lr_head : lr_tail;
+    float p = param[gid];
+    if (relative_above > 0.0f && p > relative_above) lr *= p / relative_above;
     float denom = sqrt(v / bias_correction2) + eps;
-    param[gid] -= lr * (m / bias_correction1) / denom;
+    param[gid] = p - lr * (m / bias_correction1) / denom;
 }

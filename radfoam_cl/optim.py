@@ -62,7 +62,8 @@ class AdamState:
 
 class Adam:
     """Adam over named device buffers: ``params`` maps a name to (param_buf, grad_buf,
-    n_floats, row_length, head_length, head_group, tail_group)."""
+    n_floats, row_length, head_length, head_group, tail_group[, relative_above]);
+    ``relative_above`` > 0 scales the rate by max(1, param / relative_above) (cl/adam.cl)."""
 
     def __init__(self, device, beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15):
         self.device, self.beta1, self.beta2, self.eps = device, beta1, beta2, eps
@@ -87,7 +88,9 @@ class Adam:
         bias1 = 1.0 - self.beta1**t
         bias2 = 1.0 - self.beta2**t
         kernel = self.device.kernel("adam", "adam_step")
-        for name, (param, grad, n, row, head, head_group, tail_group) in params.items():
+        for name, group in params.items():
+            param, grad, n, row, head, head_group, tail_group = group[:7]
+            relative_above = group[7] if len(group) > 7 else 0.0
             m, v = self._moment_buffers(name, n)
             self.device.launch(
                 kernel,
@@ -108,6 +111,7 @@ class Adam:
                 np.float32(self.eps),
                 np.float32(bias1),
                 np.float32(bias2),
+                np.float32(relative_above),
             )
 
     def state(self) -> AdamState:

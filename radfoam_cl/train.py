@@ -45,7 +45,7 @@ class TrainConfig:
     # median camera distance to the focus) to where the ray leaves 0.9 x shell_radius:
     # a floor or a background that reaches far beyond the focus gets points too.
     init_frustum_share: float = 0.5
-    init_near: float = 0.05
+    init_near: float = 0.3
     init_density: float = -3.0  # raw density of the initial points (nearly transparent)
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
@@ -63,8 +63,14 @@ class TrainConfig:
     # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
     # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
     # radius is 1). Adam moves a parameter by about lr per step it is seen in, and a
-    # point is seen in a fraction of the steps, so 5e-2 could not get there in a run.
-    lr_density: tuple[float, float] = (0.3, 0.03)
+    # point is seen in a fraction of the steps: with plain steps at 5e-2 a run could
+    # not get there; relative steps (below) at 0.1 do. (Relative steps at 0.3 diverged:
+    # the cells around a camera went opaque; benchmarks/README.md.)
+    lr_density: tuple[float, float] = (0.1, 0.01)
+    # Above this raw density, density steps are relative (the rate times raw / this;
+    # cl/adam.cl): sigma grows geometrically toward the ~5 / cell-size a surface needs,
+    # whatever the cells' scale. 0 turns it off (plain Adam).
+    density_relative_above: float = 1.0
     lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
     lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
     lr_decay: str = "cosine"
@@ -368,6 +374,7 @@ class Trainer:
                 1,
                 "density",
                 "density",
+                self.config.density_relative_above,
             ),
             "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
         }

@@ -76,6 +76,26 @@ def test_adam_matches_torch_golden_values(device):
     np.testing.assert_allclose(download(device, param_buf, 3), TORCH_GOLDEN, rtol=1e-6)
 
 
+def test_relative_steps_above_a_threshold(device, rng):
+    """Density's relative step: params above the threshold move lr * p / threshold,
+    those below move lr (Adam's first step is lr * sign(g)), as in the reference."""
+    param = np.array([-3.0, 0.5, 2.0, 40.0, 400.0])
+    param_buf = buffer(device, param)
+    adam = Adam(device, eps=1e-15)
+    reference = ReferenceAdam(param, eps=1e-15)
+    grad = -np.ones(5)
+    adam.step({"d": (param_buf, buffer(device, grad), 5, 1, 1, "lr", "lr", 2.0)}, {"lr": 0.1})
+    reference.step(grad, 0.1, relative_above=2.0)
+    expected = param + 0.1 * np.maximum(1.0, param / 2.0)
+    np.testing.assert_allclose(reference.param, expected)
+    np.testing.assert_allclose(download(device, param_buf, 5), expected, rtol=1e-6)
+    for _ in range(20):
+        grad = rng.normal(size=5)
+        adam.step({"d": (param_buf, buffer(device, grad), 5, 1, 1, "lr", "lr", 2.0)}, {"lr": 0.1})
+        reference.step(grad.astype(np.float32).astype(np.float64), 0.1, relative_above=2.0)
+    np.testing.assert_allclose(download(device, param_buf, 5), reference.param, rtol=1e-5)
+
+
 def test_schedules():
     cosine = Schedule(1.0, 0.1, "cosine", total=100)
     assert cosine(0) == pytest.approx(1.0) and cosine(100) == pytest.approx(0.1)

@@ -10,9 +10,12 @@ class ReferenceAdam:
         self.v = np.zeros_like(self.param)
         self.beta1, self.beta2, self.eps, self.t = beta1, beta2, eps, 0
 
-    def step(self, grad, lr):
-        """``lr`` is a scalar or an array broadcasting against the parameter."""
+    def step(self, grad, lr, relative_above=0.0):
+        """``lr`` is a scalar or an array broadcasting against the parameter;
+        ``relative_above`` > 0: the rate times max(1, param / relative_above)."""
         self.t += 1
+        if relative_above > 0:
+            lr = lr * np.maximum(1.0, self.param / relative_above)
         self.m = self.beta1 * self.m + (1 - self.beta1) * grad
         self.v = self.beta2 * self.v + (1 - self.beta2) * grad * grad
         m_hat = self.m / (1 - self.beta1**self.t)
