@@ -53,6 +53,25 @@ def test_train_refuses_to_overwrite_and_resume_extends(trained_run, tiny_scene):
     assert "iteration 30/30" in result.output
 
 
+def test_train_preset_sets_the_budget_from_the_data(tiny_scene, tmp_path):
+    """Without --config, --preset derives iterations and points from the training
+    pixels; an option given on the command line still wins."""
+    from radfoam_cl.data.dataset import load_dataset
+    from radfoam_cl.presets import preset_values
+
+    run = tmp_path / "run"
+    args = ["train", str(tiny_scene), "--out", str(run), "--preset", "quick"]
+    result = CliRunner().invoke(cli, [*args, "--iterations", "3", "--quiet"])
+    assert result.exit_code == 0, result.output
+    saved = json.loads((run / "config.json").read_text())
+    expected = preset_values(load_dataset(tiny_scene, "train"), "quick", saved["crop_size"])
+    assert saved["iterations"] == 3
+    assert saved["target_points"] == expected["target_points"]
+    assert saved["init_points"] == expected["init_points"]
+    result = CliRunner().invoke(cli, [*args[:-1], "best"])
+    assert result.exit_code == 2 and "best" in result.output
+
+
 def test_eval_json(trained_run):
     result = CliRunner().invoke(cli, ["eval", str(trained_run), "--json"])
     assert result.exit_code == 0, result.output

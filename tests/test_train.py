@@ -18,11 +18,17 @@ def dataset(tiny_scene):
 
 
 def test_training_raises_psnr(device, dataset):
-    trainer = Trainer(tiny_config(iterations=80, densify=False), dataset, device)
+    """Whole training images, before and after (a single crop's PSNR is too noisy,
+    with a random background each iteration all the more)."""
+    from radfoam_cl.evaluate import evaluate
+
+    trainer = Trainer(tiny_config(iterations=150, densify=False), dataset, device)
+    before = evaluate(trainer.state.foam, dataset, device)["psnr"]
     state = trainer.train(progress=False)
     psnrs = [record["psnr"] for record in state.log]
-    assert len(psnrs) == 8 and np.isfinite(psnrs).all()
-    assert np.mean(psnrs[-2:]) > psnrs[0] + 2.0, psnrs
+    assert len(psnrs) == 15 and np.isfinite(psnrs).all()
+    after = evaluate(state.foam, dataset, device)["psnr"]
+    assert after > before + 3.0, (before, after)  # measured 6.1 -> 11.3 dB
     assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
 
 
