@@ -27,10 +27,13 @@ class Preset:
     pixels_per_point: float
 
 
+# Points and iterations grow together: on checker360 (benchmarks/README.md) 40k points
+# in 2,344 iterations scored 17.6 dB where 12.6k points in 4,000 scored 18.9 dB: each
+# point needs enough steps in which it is seen.
 PRESETS = {
-    "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=80),
-    "default": Preset(epochs=8.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=40),
-    "high": Preset(epochs=20.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=20),
+    "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=200),
+    "default": Preset(epochs=8.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100),
+    "high": Preset(epochs=20.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
 }
 
 
