@@ -43,9 +43,9 @@ from .common import user_errors
     type=click.Choice(["quick", "default", "high"]),
     default="default",
     show_default=True,
-    help="Training budget derived from the data: iterations ~ epochs x training pixels, "
-    "target points ~ training pixels (quick ~1/3 of default's time, high ~3x). "
-    "--config and the options above override it.",
+    help="Training budget derived from the data: iterations = epochs x training pixels "
+    "/ crop pixels (quick 3, default 8, high 20 epochs), target points = training pixels "
+    "/ 200, 100 or 40. --config and the options above override it.",
 )
 @click.option(
     "--downsample",
