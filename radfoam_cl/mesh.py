@@ -69,25 +69,16 @@ class TetMesh:
         if len(candidates) == 0:
             return -1
         v = points[self.tets[candidates]]  # [K, 4, 3]
-        volume = _det3(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], v[:, 3] - v[:, 0])
+        volume = _corner_volumes(v)
         lam = np.empty((len(candidates), 4))
         for k in range(4):
             w = v.copy()
             w[:, k] = position
-            lam[:, k] = _det3(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0], w[:, 3] - w[:, 0])
+            lam[:, k] = _corner_volumes(w)
         usable = volume > 0
         lam = np.where(usable[:, None], lam / np.where(usable, volume, 1.0)[:, None], -np.inf)
         best = int(np.argmax(lam.min(axis=1)))
         return int(candidates[best]) if lam[best].min() >= -1e-9 else -1
-
-
-def _det3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Row-wise det[a, b, c] of (K, 3) arrays."""
-    return (
-        a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
-        - a[:, 1] * (b[:, 0] * c[:, 2] - b[:, 2] * c[:, 0])
-        + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
-    )
 
 
 def validate_points(points: np.ndarray) -> np.ndarray:
@@ -113,9 +104,13 @@ def validate_points(points: np.ndarray) -> np.ndarray:
     return points
 
 
-def _signed_volumes(points: np.ndarray, simplices: np.ndarray) -> np.ndarray:
-    v = points[simplices]
+def _corner_volumes(v: np.ndarray) -> np.ndarray:
+    """det[v1 - v0, v2 - v0, v3 - v0] of (K, 4, 3) corners (6x the signed volume)."""
     return np.linalg.det(v[:, 1:] - v[:, :1])
+
+
+def _signed_volumes(points: np.ndarray, simplices: np.ndarray) -> np.ndarray:
+    return _corner_volumes(points[simplices])
 
 
 def _flat_mask(points: np.ndarray, simplices: np.ndarray, volumes: np.ndarray) -> np.ndarray:
