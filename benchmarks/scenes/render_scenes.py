@@ -454,18 +454,23 @@ def intrinsics(definition: SceneDef) -> tuple[float, float, float, float]:
     return fx, fx, definition.width / 2.0, definition.height / 2.0
 
 
+def pixel_ray(definition: SceneDef, c2w: np.ndarray, col: int, row: int) -> np.ndarray:
+    """Unit world direction through a pixel centre, OpenCV convention (DESIGN.md §3)."""
+    fx, fy, cx, cy = intrinsics(definition)
+    d = c2w[:3, :3] @ np.array([(col + 0.5 - cx) / fx, (row + 0.5 - cy) / fy, 1.0])
+    return d / np.linalg.norm(d)
+
+
 def check_sensor_frame(definition: SceneDef, c2w: np.ndarray) -> None:
     """Mitsuba's ray through a pixel centre must be ours (OpenCV, DESIGN.md §3)."""
     import mitsuba as mi
 
     sensor = sensor_for(definition, c2w, 1)
-    fx, fy, cx, cy = intrinsics(definition)
     for col, row in [(0, 0), (definition.width - 1, 3), (17, definition.height - 1)]:
         u = (col + 0.5) / definition.width
         v = (row + 0.5) / definition.height
         ray, _ = sensor.sample_ray(0.0, 0.5, mi.ScalarPoint2f(u, v), mi.ScalarPoint2f(0.5, 0.5))
-        ours = c2w[:3, :3] @ np.array([(col + 0.5 - cx) / fx, (row + 0.5 - cy) / fy, 1.0])
-        ours /= np.linalg.norm(ours)
+        ours = pixel_ray(definition, c2w, col, row)
         theirs = np.array(ray.d)
         if np.abs(ours - theirs).max() > 1e-4:
             raise RuntimeError(f"camera frame mismatch at pixel {col},{row}: {ours} vs {theirs}")
@@ -489,15 +494,13 @@ def surface_points(scene, definition, poses, images, count, rng):
     colour: what an SfM reconstruction would give (ground-truth positions)."""
     import mitsuba as mi
 
-    fx, fy, cx, cy = intrinsics(definition)
     points, colours = [], []
     per_view = int(np.ceil(count / len(poses)))
     for c2w, image in zip(poses, images, strict=True):
         cols = rng.integers(0, definition.width, per_view)
         rows = rng.integers(0, definition.height, per_view)
         for col, row in zip(cols, rows, strict=True):
-            d = c2w[:3, :3] @ np.array([(col + 0.5 - cx) / fx, (row + 0.5 - cy) / fy, 1.0])
-            d /= np.linalg.norm(d)
+            d = pixel_ray(definition, c2w, col, row)
             ray = mi.Ray3f(mi.ScalarPoint3f(*c2w[:3, 3]), mi.ScalarVector3f(*d))
             hit = scene.ray_intersect(ray)
             if hit.is_valid():
@@ -508,14 +511,13 @@ def surface_points(scene, definition, poses, images, count, rng):
 
 def write_blender(root: Path, definition, names, poses, split_of, splits=("train", "test")):
     for split in splits:
-        wanted = split
         frames = [
             {
                 "file_path": f"./images/{Path(name).stem}",
                 "transform_matrix": (c2w @ np.diag([1.0, -1.0, -1.0, 1.0])).tolist(),
             }
             for name, c2w, s in zip(names, poses, split_of, strict=True)
-            if s == wanted
+            if s == split
         ]
         meta = {"camera_angle_x": float(np.radians(definition.fov_x)), "frames": frames}
         (root / f"transforms_{split}.json").write_text(json.dumps(meta, indent=1))
