@@ -43,13 +43,6 @@ from radfoam_cl.render import render  # noqa: E402
 from radfoam_cl.train import Trainer  # noqa: E402
 
 
-def alpha_statistics(foam, dataset, device) -> dict:
-    alphas = np.concatenate(
-        [render(foam, camera, device=device).alpha.reshape(-1) for camera in dataset.cameras]
-    )
-    return {"alpha_mean": float(alphas.mean()), "alpha_below_099": float((alphas < 0.99).mean())}
-
-
 def save_previews(foam, dataset, device, folder: Path, count: int = 3) -> None:
     """Render | truth for the first ``count`` test views, to look at."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -97,7 +90,6 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eva
     state = trainer.train(progress=True)
     seconds = time.perf_counter() - t0
     result = evaluate(state.foam, test, device)
-    alpha = alpha_statistics(state.foam, test, device)
     save_previews(state.foam, test, device, out_dir / f"{tag}_previews" / f"{name}_{layout}")
     last = state.log[-1] if state.log else {}
     log_dir = out_dir / f"{tag}_logs"
@@ -124,7 +116,8 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eva
         "train_views": len(train),
         "rebuilds": int(sum(r["rebuilt"] for r in state.log)),
         "checks": len(state.log),
-        **alpha,
+        "alpha_mean": result["alpha_mean"],
+        "alpha_below_099": result["alpha_below_099"],
         **extra,
     }
 

@@ -14,16 +14,20 @@ from .render import render
 
 def evaluate(foam: Foam, dataset: Dataset, device, progress=None) -> dict:
     """PSNR, SSIM (3DGS definition: full map, zero padding) and skimage's SSIM (5 px
-    border cropped), per image and mean, and rendering FPS."""
+    border cropped), per image and mean, rendering FPS, and the rendered alpha over all
+    pixels (mean and share below 0.99: fog, for opaque images)."""
     from skimage.metrics import structural_similarity
 
-    per_image, seconds = [], []
+    per_image, seconds, alpha_sum, alpha_low, n_pixels = [], [], 0.0, 0, 0
     for i, (camera, target) in enumerate(zip(dataset.cameras, dataset.images, strict=True)):
         if i == 0:
             render(foam, camera, device=device)  # compile outside the timing
         t0 = time.perf_counter()
         out = render(foam, camera, device=device)
         seconds.append(time.perf_counter() - t0)
+        alpha_sum += float(out.alpha.sum(dtype=np.float64))
+        alpha_low += int((out.alpha < 0.99).sum())
+        n_pixels += out.alpha.size
         values, _ = photometric_loss(out.rgb, target, device=device)
         ssim_sk = structural_similarity(
             np.clip(out.rgb, 0, 1),
@@ -49,6 +53,8 @@ def evaluate(foam: Foam, dataset: Dataset, device, progress=None) -> dict:
         "ssim": float(np.mean([p["ssim"] for p in per_image])),
         "ssim_skimage": float(np.mean([p["ssim_skimage"] for p in per_image])),
         "fps": float(len(seconds) / np.sum(seconds)),
+        "alpha_mean": alpha_sum / max(n_pixels, 1),
+        "alpha_below_099": alpha_low / max(n_pixels, 1),
         "n_images": len(per_image),
         "device": device.name,
         "per_image": per_image,

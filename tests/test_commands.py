@@ -79,6 +79,7 @@ def test_eval_json(trained_run):
     assert set(report) >= {"psnr", "ssim", "ssim_skimage", "fps", "n_images", "device", "per_image"}
     assert report["n_images"] == 2 and len(report["per_image"]) == 2
     assert np.isfinite(report["psnr"]) and 0 < report["ssim"] <= 1
+    assert 0 <= report["alpha_mean"] <= 1 and 0 <= report["alpha_below_099"] <= 1
 
 
 def test_eval_text(trained_run):
