@@ -61,8 +61,15 @@ def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
             import shutil
 
             shutil.rmtree(run)
-        config = TrainConfig(iterations=iterations, seed=0)
-        run_training(scene, run, config, resume=False, stop_after=None, quiet=quiet)
+        # The budget the demo was tuned with, not one derived from the data by a preset.
+        defaults = TrainConfig()
+        values = {
+            "iterations": iterations,
+            "seed": 0,
+            "target_points": defaults.target_points,
+            "init_points": defaults.init_points,
+        }
+        run_training(scene, run, values, resume=False, stop_after=None, quiet=quiet)
         result = evaluate_run(run, None, "test", progress=not quiet)
         paths = render_run(run, out_dir / "orbit", None, None, 8, depth=False)
         click.echo(

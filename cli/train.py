@@ -98,7 +98,7 @@ def train(
 def run_training(
     data: Path,
     run: Path,
-    config,
+    values: dict,
     resume: bool,
     stop_after,
     quiet: bool,
@@ -106,8 +106,8 @@ def run_training(
     preset: str = "default",
 ) -> dict:
     """The train command's work (also used by the demo): returns the last log record.
-    ``config`` is a TrainConfig, or a dict of TrainConfig values to put on top of the
-    preset's values for this dataset."""
+    ``values``: TrainConfig values to put on top of the preset's for this dataset
+    (a resumed run keeps its stored config)."""
     import dataclasses
     import json
 
@@ -131,18 +131,12 @@ def run_training(
             raise click.ClickException(
                 f"{run} already holds a run: use --resume to continue it, or choose another --out"
             )
-        if isinstance(config, dict):
-            from radfoam_cl.presets import config_for_dataset
+        from radfoam_cl.presets import config_for_dataset
 
-            values = config
-            downsample = values.get("downsample", TrainConfig.downsample)
-            background = values.get("background", TrainConfig.background)
-            dataset = load_dataset(data, "train", background, None, downsample, not quiet)
-            config = config_for_dataset(dataset, preset, values)
-        else:
-            dataset = load_dataset(
-                data, "train", config.background, None, config.downsample, not quiet
-            )
+        downsample = values.get("downsample", TrainConfig.downsample)
+        background = values.get("background", TrainConfig.background)
+        dataset = load_dataset(data, "train", background, None, downsample, not quiet)
+        config = config_for_dataset(dataset, preset, values)
     run.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run / "config.json", json.loads(config.to_json()))
     write_json_atomic(run / "run.json", {"data": str(Path(data).resolve())})
