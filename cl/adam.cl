@@ -24,7 +24,8 @@ __kernel void adam_step(const int n,               /* number of floats */
                         const float eps,
                         const float bias_correction1,  /* 1 - beta1^t */
                         const float bias_correction2,  /* 1 - beta2^t */
-                        const float relative_above) {  /* 0: plain Adam */
+                        const float relative_above,  /* 0: plain Adam */
+                        const float decay) {         /* 0: none */
     int gid = get_global_id(0);
     if (gid >= n) return;
     float g = grad[gid];
@@ -36,5 +37,5 @@ __kernel void adam_step(const int n,               /* number of floats */
     float p = param[gid];
     if (relative_above > 0.0f && p > relative_above) lr *= p / relative_above;
     float denom = sqrt(v / bias_correction2) + eps;
-    param[gid] = p - lr * (m / bias_correction1) / denom;
+    param[gid] = p - lr * ((m / bias_correction1) / denom + decay);
 }

@@ -147,3 +147,33 @@ __kernel void partial_sums(const int n,
     }
     if (lid == 0) partials[get_group_id(0)] = scratch[0];
 }
+
+/* Distortion regularizer (DESIGN.md section 6): per ray, the spread of the compositing
+ * weights along it relative to their mean depth,
+ *   R = (alpha E2 - E1^2) / (E1^2 + eps^2),
+ * E1 = sum T int w t (the rendered depth), E2 = sum T int w t^2 (depth_sq), alpha the
+ * opacity: alpha E2 - E1^2 = (1/2) sum_ij w_i w_j (t_i - t_j)^2 is zero for a single
+ * thin surface and grows with haze spread in front of it, in units of the depth (the
+ * same penalty near and far).  Writes weight * dR/d(E1, E2) and adds weight * dR/dalpha
+ * to the photometric gradient's w (dL/dalpha). */
+__kernel void distortion_gradient(const int n,
+                                  __global const float4 *traced_colour,  // [n] rgb, T
+                                  __global const float *traced_depth,    // [n] E1
+                                  __global const float *traced_depth_sq, // [n] E2
+                                  const float weight,  /* lambda / pixels (a mean) */
+                                  const float eps_sq,
+                                  __global float4 *grad_colour,          // [n] w += dR/dalpha
+                                  __global float *grad_depth,            // [n] out
+                                  __global float *grad_depth_sq,         // [n] out
+                                  __global float *value) {               // [n] R, out
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    float alpha = 1.0f - traced_colour[gid].w;
+    float e1 = traced_depth[gid], e2 = traced_depth_sq[gid];
+    float spread = alpha * e2 - e1 * e1;
+    float inv = 1.0f / (e1 * e1 + eps_sq);
+    value[gid] = spread * inv;
+    grad_depth_sq[gid] = weight * alpha * inv;
+    grad_depth[gid] = weight * (-2.0f * e1 * (1.0f + spread * inv) * inv);
+    grad_colour[gid].w += weight * e2 * inv;
+}

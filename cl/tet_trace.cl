@@ -91,7 +91,16 @@ typedef struct {
     float transmittance;
     float4 colour;
     float depth;
+    float depth_sq; /* second moment of the termination distance (see segment_depth_sq) */
 } Pixel;
+
+/* A segment's share of the second moment sum_i T_i int w t^2: t^2 is taken linear
+ * along the segment, like a colour whose end values are t_in^2 and t_out^2 (exact in
+ * the limit of thin segments; the distortion regularizer only needs a spread measure
+ * that the backward pass differentiates exactly). */
+inline float segment_depth_sq(float t_in, float t_out, SegmentIntegral s) {
+    return t_in * t_in * s.one_minus_psi + t_out * t_out * s.psi_minus_zeta;
+}
 
 /* Parts of a segment behind the ray origin (t < 0, walked only by rays whose start had
  * to be found from the hull, see hull_entry) are cut off; sigma and colour are linear
@@ -117,6 +126,7 @@ inline void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in
     float seg_depth = t_in * s.one_minus_zeta + length * s.psi_minus_zeta;
     px->colour += px->transmittance * seg_colour;
     px->depth += px->transmittance * seg_depth;
+    px->depth_sq += px->transmittance * segment_depth_sq(t_in, t_out, s);
     px->transmittance *= s.zeta;
 }
 
@@ -438,6 +448,7 @@ __kernel void tet_trace_forward(const int n_rays,
                                 const float transmittance_threshold, const int max_steps,
                                 __global float4 *out_colour,  // [R] rgb + T*background, T
                                 __global float *out_depth,    // [R]
+                                __global float *out_depth_sq, // [R] sum T int w t^2
                                 __global int *out_steps) {    // [R]
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
@@ -446,6 +457,7 @@ __kernel void tet_trace_forward(const int n_rays,
     px.transmittance = 1.0f;
     px.colour = (float4)(0.0f);
     px.depth = 0.0f;
+    px.depth_sq = 0.0f;
     int steps = 0;
     Ray ray;
     init_ray(&ray, ray_origins, ray_dirs, gid);
@@ -466,6 +478,7 @@ __kernel void tet_trace_forward(const int n_rays,
     colour.w = px.transmittance;
     out_colour[gid] = colour;
     out_depth[gid] = px.depth;
+    out_depth_sq[gid] = px.depth_sq;
     out_steps[gid] = steps;
 }
 
@@ -561,10 +574,13 @@ typedef struct {
     float transmittance;
     float4 colour;  /* C up to and including the current segment */
     float depth;
+    float depth_sq;
     float4 grad_rgb;
     float grad_depth;
+    float grad_depth_sq;
     float4 final_rgb; /* rgb with background, from the forward */
     float final_depth;
+    float final_depth_sq;
     float tail;       /* -T_final * dL/dalpha */
 } BackPixel;
 
@@ -593,11 +609,13 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     float seg_depth = t_in * s.one_minus_zeta + length * s.psi_minus_zeta;
     px->colour += transmittance * seg_colour;
     px->depth += transmittance * seg_depth;
+    px->depth_sq += transmittance * segment_depth_sq(t_in, t_out, s);
     px->transmittance *= s.zeta;
     /* dL/dzeta * dzeta/da: zeta scales everything behind this segment, and
      * dzeta/da = -zeta/2, so only the sum behind (not divided by T) is needed. */
     float behind = dot3(px->grad_rgb, px->final_rgb - px->colour) +
-                   px->grad_depth * (px->final_depth - px->depth) + px->tail;
+                   px->grad_depth * (px->final_depth - px->depth) +
+                   px->grad_depth_sq * (px->final_depth_sq - px->depth_sq) + px->tail;
 
     float4 grad_c = transmittance * px->grad_rgb;
     float grad_d = transmittance * px->grad_depth;
@@ -607,13 +625,18 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
                    grad_d * (t_in * half_zeta + length * (psi_a + half_zeta)) - 0.5f * behind;
     float grad_b = dot3(grad_c, colour_step * psi_b + colour_out * half_zeta) +
                    grad_d * (t_in * half_zeta + length * (psi_b + half_zeta)) - 0.5f * behind;
+    /* The second moment is a colour with end values t_in^2, t_out^2 (segment_depth_sq). */
+    float grad_q = transmittance * px->grad_depth_sq;
+    float t_in_sq = t_in * t_in, t_out_sq = t_out * t_out;
+    grad_a += grad_q * ((t_out_sq - t_in_sq) * psi_a + t_out_sq * half_zeta);
+    grad_b += grad_q * ((t_out_sq - t_in_sq) * psi_b + t_out_sq * half_zeta);
     float grad_length = grad_a * sigma_in + grad_b * sigma_out + grad_d * s.psi_minus_zeta;
     g.sigma_in = grad_a * length;
     g.sigma_out = grad_b * length;
     g.colour_in = grad_c * s.one_minus_psi;
     g.colour_out = grad_c * s.psi_minus_zeta;
-    g.t_out = grad_length;
-    g.t_in = -grad_length + grad_d * s.one_minus_zeta;
+    g.t_out = grad_length + grad_q * s.psi_minus_zeta * 2.0f * t_out;
+    g.t_in = -grad_length + grad_d * s.one_minus_zeta + grad_q * s.one_minus_psi * 2.0f * t_in;
     if (clipped > 0.0f) {
         /* The cut point moves with the segment; that (rare, degenerate-start) position
          * dependence is left out, the field values are distributed exactly. */
@@ -705,8 +728,10 @@ __kernel void tet_trace_backward(const int n_rays,
                                  const float transmittance_threshold, const int max_steps,
                                  __global const float4 *out_colour,   // [R] forward output
                                  __global const float *out_depth,     // [R] forward output
+                                 __global const float *out_depth_sq,  // [R] forward output
                                  __global const float4 *grad_colour,  // [R] dL/drgb, dL/dalpha
                                  __global const float *grad_depth,    // [R]
+                                 __global const float *grad_depth_sq, // [R]
                                  const float grad_scale,  // makes |incoming gradients| <= 1
                                  __global long *grad_points,  // [N, 4] fixed point, out
                                  __global long *grad_sigma,   // [N] fixed point, out
@@ -723,11 +748,14 @@ __kernel void tet_trace_backward(const int n_rays,
     px.transmittance = 1.0f;
     px.colour = (float4)(0.0f);
     px.depth = 0.0f;
+    px.depth_sq = 0.0f;
     px.grad_rgb = (float4)(g_in.x, g_in.y, g_in.z, 0.0f);
     px.grad_depth = grad_depth[gid] * grad_scale;
+    px.grad_depth_sq = grad_depth_sq[gid] * grad_scale;
     float4 final = out_colour[gid];
     px.final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
     px.final_depth = out_depth[gid];
+    px.final_depth_sq = out_depth_sq[gid];
     px.tail = -final.w * g_in.w; /* alpha = 1 - T_final */
 
     Ray ray;

@@ -110,19 +110,28 @@ def split_points(
     n_inner: int,
     count: int,
     rng: np.random.Generator,
+    shell_tets: bool = False,
 ):
     """``count`` new points, one each in distinct tets drawn with probability proportional
     to (mean vertex error) x (cell size, the cube root of its volume), at a uniformly
     random position in the tet; density and SH interpolated there. Tets touching the
-    shell (the background) are never split."""
+    shell (the background) are split only with ``shell_tets``, their size counted as at
+    most the largest inner tet's (they span the space out to the shell and would
+    otherwise take every draw)."""
     k = sh.shape[1]
     empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, k, 3)))
     if count <= 0 or len(tets) == 0:
         return empty
     corners = points[tets].astype(np.float64)
     volume = np.abs(np.linalg.det(corners[:, 1:] - corners[:, :1])) / 6.0
-    score = error[tets].mean(axis=1) * np.cbrt(volume)
-    score[(tets >= n_inner).any(axis=1)] = 0.0
+    size = np.cbrt(volume)
+    touches_shell = (tets >= n_inner).any(axis=1)
+    if shell_tets:
+        largest_inner = size[~touches_shell].max() if (~touches_shell).any() else size.max()
+        size = np.minimum(size, largest_inner)
+    else:
+        size[touches_shell] = 0.0
+    score = error[tets].mean(axis=1) * size
     candidates = np.nonzero(score > 0)[0]
     if len(candidates) == 0:
         return empty

@@ -139,6 +139,55 @@ class PhotometricLoss:
         return LossValues(float(loss), float(l1), float(ssim), float(sse))
 
 
+class DistortionLoss:
+    """The distortion regularizer (cl/loss.cl ``distortion_gradient``): per ray, the
+    spread of the compositing weights along it relative to their mean depth. ``add``
+    puts ``weight`` x its mean gradient over the rays into the photometric gradient's
+    dL/dalpha and returns the depth and depth_sq gradient buffers for the backward."""
+
+    def __init__(self, device: Device, eps: float = 0.05):
+        self.device, self.eps_sq = device, float(eps) ** 2
+        self._n = 0
+
+    def _allocate(self, n: int):
+        import pyopencl as cl
+
+        if n == self._n:
+            return
+        ctx, rw = self.device.context, cl.mem_flags.READ_WRITE
+        self.grad_depth = cl.Buffer(ctx, rw, size=4 * n)
+        self.grad_depth_sq = cl.Buffer(ctx, rw, size=4 * n)
+        self.value = cl.Buffer(ctx, rw, size=4 * n)
+        self._n = n
+
+    def add(self, traced, grad_colour_buf, weight: float):
+        n = traced.n_rays
+        self._allocate(n)
+        self.device.launch(
+            self.device.kernel("loss", "distortion_gradient"),
+            n,
+            np.int32(n),
+            traced.colour_buf,
+            traced.depth_buf,
+            traced.depth_sq_buf,
+            np.float32(weight / n),
+            np.float32(self.eps_sq),
+            grad_colour_buf,
+            self.grad_depth,
+            self.grad_depth_sq,
+            self.value,
+        )
+        return self.grad_depth, self.grad_depth_sq
+
+    def mean_value(self) -> float:
+        """The regularizer (before its weight) averaged over the last ``add``'s rays."""
+        import pyopencl as cl
+
+        values = np.empty(self._n, dtype=np.float32)
+        cl.enqueue_copy(self.device.queue, values, self.value)
+        return float(values.mean()) if self._n else 0.0
+
+
 def photometric_loss(
     pred: np.ndarray, target: np.ndarray, ssim_weight: float = 0.2, device: Device | None = None
 ) -> tuple[LossValues, np.ndarray]:

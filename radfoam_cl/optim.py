@@ -62,8 +62,9 @@ class AdamState:
 
 class Adam:
     """Adam over named device buffers: ``params`` maps a name to (param_buf, grad_buf,
-    n_floats, row_length, head_length, head_group, tail_group[, relative_above]);
-    ``relative_above`` > 0 scales the rate by max(1, param / relative_above) (cl/adam.cl)."""
+    n_floats, row_length, head_length, head_group, tail_group[, relative_above[, decay]]);
+    ``relative_above`` > 0 scales the rate by max(1, param / relative_above), ``decay``
+    > 0 subtracts rate x decay per step beside the Adam step (cl/adam.cl)."""
 
     def __init__(self, device, beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15):
         self.device, self.beta1, self.beta2, self.eps = device, beta1, beta2, eps
@@ -91,6 +92,7 @@ class Adam:
         for name, group in params.items():
             param, grad, n, row, head, head_group, tail_group = group[:7]
             relative_above = group[7] if len(group) > 7 else 0.0
+            decay = group[8] if len(group) > 8 else 0.0
             m, v = self._moment_buffers(name, n)
             self.device.launch(
                 kernel,
@@ -112,6 +114,7 @@ class Adam:
                 np.float32(bias1),
                 np.float32(bias2),
                 np.float32(relative_above),
+                np.float32(decay),
             )
 
     def state(self) -> AdamState:

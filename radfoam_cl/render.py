@@ -37,6 +37,9 @@ class RenderOutput:
     steps: np.ndarray  # (R,) or (H, W) int32, tets visited
     kernel_seconds: dict[str, float] = field(default_factory=dict)
     total_seconds: float = 0.0
+    # (R,) or (H, W): sum_i T_i int w t^2, the second moment of the termination
+    # distance (not / alpha); with depth, the spread the distortion regularizer measures.
+    depth_sq: np.ndarray | None = None
 
     def reshape(self, height: int, width: int) -> RenderOutput:
         return RenderOutput(
@@ -46,6 +49,7 @@ class RenderOutput:
             self.steps.reshape(height, width),
             self.kernel_seconds,
             self.total_seconds,
+            None if self.depth_sq is None else self.depth_sq.reshape(height, width),
         )
 
 
@@ -77,7 +81,18 @@ class TracedRays:
         mf = cl.mem_flags
         self.colour_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * max(n_rays, 1))
         self.depth_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
+        self.depth_sq_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
         self.steps_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
+
+    def _zeros(self):
+        """A zero float per ray (made once)."""
+        import pyopencl as cl
+
+        if getattr(self, "_zero_buf", None) is None:
+            size = 4 * max(self.n_rays, 1)
+            self._zero_buf = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=size)
+            cl.enqueue_fill_buffer(self.device.queue, self._zero_buf, np.float32(0), 0, size)
+        return self._zero_buf
 
     def _defines(self):
         return {"SH_DEGREE": self.foam.sh_degree}
@@ -102,6 +117,7 @@ class TracedRays:
             np.int32(self.config.max_steps),
             self.colour_buf,
             self.depth_buf,
+            self.depth_sq_buf,
             self.steps_buf,
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
@@ -112,26 +128,41 @@ class TracedRays:
         queue = self.device.queue
         colour = np.empty((self.n_rays, 4), dtype=np.float32)
         depth = np.empty(self.n_rays, dtype=np.float32)
+        depth_sq = np.empty(self.n_rays, dtype=np.float32)
         steps = np.empty(self.n_rays, dtype=np.int32)
         cl.enqueue_copy(queue, colour, self.colour_buf)
         cl.enqueue_copy(queue, depth, self.depth_buf)
+        cl.enqueue_copy(queue, depth_sq, self.depth_sq_buf)
         cl.enqueue_copy(queue, steps, self.steps_buf)
         queue.finish()
         return RenderOutput(
-            colour[:, :3].copy(), 1.0 - colour[:, 3], depth, steps, dict(self.kernel_seconds)
+            colour[:, :3].copy(),
+            1.0 - colour[:, 3],
+            depth,
+            steps,
+            dict(self.kernel_seconds),
+            depth_sq=depth_sq,
         )
 
     def backward_device(
-        self, grad_colour_buf, grad_depth_buf, grad_scale: float, check: bool = True
+        self,
+        grad_colour_buf,
+        grad_depth_buf,
+        grad_scale: float,
+        check: bool = True,
+        grad_depth_sq_buf=None,
     ) -> None:
         """Accumulate into the foam's device gradient buffers (zeroed first).
         ``grad_colour_buf``: float4 [R] (dL/drgb, dL/dalpha); ``grad_depth_buf``: [R];
+        ``grad_depth_sq_buf``: [R] dL/d(second moment of depth), None for zero;
         ``grad_scale`` brings the incoming values to order 1 (the fixed-point range).
         ``check=False`` defers the non-finite/overflow check (the status accumulates
         until the next ``foam.check_gradient_status``)."""
         foam, device = self.foam, self.device
         grads = foam.gradient_buffers(device)
         foam.zero_gradients(device)
+        if grad_depth_sq_buf is None:
+            grad_depth_sq_buf = self._zeros()
         ev = device.launch(
             device.kernel("tet_trace", "tet_trace_backward", **self._defines()),
             self.n_rays,
@@ -145,8 +176,10 @@ class TracedRays:
             np.int32(self.config.max_steps),
             self.colour_buf,
             self.depth_buf,
+            self.depth_sq_buf,
             grad_colour_buf,
             grad_depth_buf,
+            grad_depth_sq_buf,
             np.float32(grad_scale),
             grads["points_fx"],
             grads["sigma_fx"],
@@ -174,9 +207,10 @@ class TracedRays:
         if check:
             foam.check_gradient_status(device)
 
-    def backward(self, grad_rgb, grad_alpha=None, grad_depth=None) -> Gradients:
+    def backward(self, grad_rgb, grad_alpha=None, grad_depth=None, grad_depth_sq=None) -> Gradients:
         """Gradients of a loss given its gradients with respect to this trace's outputs
-        (grad_rgb (R, 3), grad_alpha (R,), grad_depth (R,); None means zero)."""
+        (grad_rgb (R, 3), grad_alpha (R,), grad_depth (R,), grad_depth_sq (R,); None
+        means zero)."""
         import pyopencl as cl
 
         n = self.n_rays
@@ -187,15 +221,19 @@ class TracedRays:
         depth = np.zeros(n, dtype=np.float32)
         if grad_depth is not None:
             depth[:] = _as_ray_array(grad_depth, (n,), "grad_depth")
+        depth_sq = np.zeros(n, dtype=np.float32)
+        if grad_depth_sq is not None:
+            depth_sq[:] = _as_ray_array(grad_depth_sq, (n,), "grad_depth_sq")
         if n == 0:
             return Gradients.zeros_like(self.foam)
-        largest = float(max(np.abs(grad_colour).max(initial=0.0), np.abs(depth).max(initial=0.0)))
+        largest = max(float(np.abs(x).max(initial=0.0)) for x in (grad_colour, depth, depth_sq))
         largest = largest or 1.0  # zero cotangent: zero gradients, contributions still count
         mf = cl.mem_flags
         ctx = self.device.context
         colour_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=grad_colour)
         depth_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=depth)
-        self.backward_device(colour_buf, depth_buf, 1.0 / largest)
+        depth_sq_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=depth_sq)
+        self.backward_device(colour_buf, depth_buf, 1.0 / largest, grad_depth_sq_buf=depth_sq_buf)
         return self.foam.read_gradients(self.device)
 
 

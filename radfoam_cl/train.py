@@ -21,7 +21,7 @@ from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask, split_points
 from .device import Device, as_float4, get_device
 from .foam import Foam
-from .loss import PhotometricLoss
+from .loss import DistortionLoss, PhotometricLoss
 from .mesh import build_mesh
 from .optim import Adam, Schedule
 from .render import RenderConfig, trace_camera
@@ -59,6 +59,11 @@ class TrainConfig:
     shell_density: float = -3.0
     crop_size: int = 64  # square random crops; 0 = whole images
     ssim_weight: float = 0.2
+    # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
+    # the compositing weights' spread along each ray relative to its depth. It pulls
+    # haze spread through free space onto the surfaces behind it; 0 turns it off.
+    distortion_weight: float = 0.0
+    distortion_eps: float = 0.05  # depth floor in its denominator (normalized units)
     lr_positions: tuple[float, float] = (2e-4, 1e-5)
     # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
     # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
@@ -71,6 +76,9 @@ class TrainConfig:
     # cl/adam.cl): sigma grows geometrically toward the ~5 / cell-size a surface needs,
     # whatever the cells' scale. 0 turns it off (plain Adam).
     density_relative_above: float = 1.0
+    # Each step also lowers raw density by lr x this (relative above the threshold, so
+    # sigma shrinks by a fixed factor): density fades unless the loss keeps it (cl/adam.cl).
+    density_decay: float = 0.0
     lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
     lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
     lr_decay: str = "cosine"
@@ -105,6 +113,7 @@ class TrainConfig:
     densify_every: float = 0.0625
     target_points: int = 12000
     prune_threshold: float = 0.02  # of the mean weight an inner point receives
+    split_shell_tets: bool = False  # also split tets that touch the shell (densify.py)
 
     def __post_init__(self):
         for name in ("iterations", "init_points", "shell_points", "rebuild_every", "check_every"):
@@ -122,6 +131,8 @@ class TrainConfig:
         for name in ("init_frustum_share", "init_near", "inverted_rebuild_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
+        if self.distortion_weight < 0 or not self.distortion_eps > 0:
+            raise ValueError("distortion_weight must be >= 0 and distortion_eps > 0")
         if self.target_points < 1 or self.prune_threshold < 0:
             raise ValueError("target_points must be >= 1 and prune_threshold >= 0")
         for name in ("lr_positions", "lr_density", "lr_sh_dc", "lr_sh_rest", "background"):
@@ -330,6 +341,7 @@ class Trainer:
         self.densify_steps = config.densify_steps()
         self.schedules = config.schedules()
         self.loss = PhotometricLoss(self.device, config.ssim_weight)
+        self.distortion = DistortionLoss(self.device, config.distortion_eps)
         ctx, ro = self.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
         self.targets = [
             cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in dataset.images
@@ -375,6 +387,7 @@ class Trainer:
                 "density",
                 "density",
                 self.config.density_relative_above,
+                self.config.density_decay,
             ),
             "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
         }
@@ -404,9 +417,16 @@ class Trainer:
         grad = self.loss.compute(
             traced.colour_buf, self.targets[index], w, h, camera.width, (x0, y0)
         )
+        grad_depth = grad_depth_sq = self.zero_depth
+        if self.config.distortion_weight > 0:
+            grad_depth, grad_depth_sq = self.distortion.add(
+                traced, grad, self.config.distortion_weight
+            )
         # Loss gradients are O(1 / pixels): scaling by the pixel count keeps the
         # fixed-point sums in range without reading anything back.
-        traced.backward_device(grad, self.zero_depth, float(w * h), check=False)
+        traced.backward_device(
+            grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq
+        )
         self.stats.accumulate(state.foam)
         rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
         state.adam.step(self._param_groups(), rates)
@@ -488,7 +508,15 @@ class Trainer:
         n_add = count_to_add(len(kept), config.target_points, remaining)
         error = stats[:, 0] / np.maximum(stats[:, 2], 1.0)
         new_points, new_density, new_sh = split_points(
-            foam.points, foam.density_raw, foam.sh, foam.mesh.tets, error, n_inner, n_add, state.rng
+            foam.points,
+            foam.density_raw,
+            foam.sh,
+            foam.mesh.tets,
+            error,
+            n_inner,
+            n_add,
+            state.rng,
+            shell_tets=config.split_shell_tets,
         )
         self._replace_inner(
             np.concatenate([foam.points[kept], new_points]),
@@ -522,6 +550,9 @@ class Trainer:
             "points": self.state.foam.n_points,
             "inverted": inverted,
             "rebuilt": rebuilt,
+            "distortion": (
+                self.distortion.mean_value() if self.config.distortion_weight > 0 else 0.0
+            ),
             **changes,
         }
         self.state.log.append(record)

@@ -19,6 +19,10 @@ def cotangent(rng, n):
     return rng.normal(size=(n, 3)), rng.normal(size=n), rng.normal(size=n)
 
 
+def cotangent_with_depth_sq(rng, n):
+    return (*cotangent(rng, n), rng.normal(size=n))
+
+
 def mixed_rays(rng, n_inside, n_outside):
     o_in, d_in = inside_rays(rng, n_inside)
     o_out, d_out = outside_rays(rng, n_outside)
@@ -32,16 +36,31 @@ def test_reference_gradients_match_finite_differences(rng):
     sh = foam.sh.astype(np.float64)
     tets = foam.mesh.tets
     origins, directions = mixed_rays(rng, 3, 3)
-    grad_rgb, grad_alpha, grad_depth = cotangent(rng, len(origins))
+    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangent_with_depth_sq(rng, len(origins))
 
     def loss(p, d, s):
-        rgb, alpha, depth = tet_render.render_rays(
-            p, d, s, tets, origins, directions, BACKGROUND, transmittance_threshold=0.0
+        rgb, alpha, depth, depth_sq = tet_render.render_rays(
+            p, d, s, tets, origins, directions, BACKGROUND, 0.0, with_depth_sq=True
         )
-        return (rgb * grad_rgb).sum() + alpha @ grad_alpha + depth @ grad_depth
+        return (
+            (rgb * grad_rgb).sum()
+            + alpha @ grad_alpha
+            + depth @ grad_depth
+            + depth_sq @ grad_depth_sq
+        )
 
     g_points, g_density, g_sh = tet_gradients.render_gradients(
-        points, density, sh, tets, origins, directions, grad_rgb, grad_alpha, grad_depth, BACKGROUND
+        points,
+        density,
+        sh,
+        tets,
+        origins,
+        directions,
+        grad_rgb,
+        grad_alpha,
+        grad_depth,
+        BACKGROUND,
+        grad_depth_sq,
     )
     touched = np.nonzero(np.abs(g_density) > 1e-6)[0]
     assert len(touched) >= 6, "the rays must see some points"
@@ -97,6 +116,47 @@ def test_kernel_backward_matches_reference(device, sh_degree, density_mean):
         assert scale > 0
         error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
         assert error.max() < 2e-3, f"{name}: worst relative error {error.max():.2e}"
+
+
+@pytest.mark.parametrize("sh_degree", [1, 3])
+@pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])
+def test_kernel_depth_sq_backward_matches_reference(device, sh_degree, density_mean):
+    """The second moment's gradient (the distortion regularizer's path), alone. Looser
+    than the test above: depth_sq ~ t^2 ~ 16 for rays from outside, and the kernel gets
+    what lies behind a segment as (final - partial) float32 sums (measured worst
+    4e-3, against 3e-4 for rays from inside)."""
+    rng = np.random.default_rng(200 + sh_degree)
+    foam = random_foam(rng, n_points=150, sh_degree=sh_degree, density_mean=density_mean)
+    origins, directions = mixed_rays(rng, 20, 20)
+    zero = np.zeros(len(origins))
+    grad_depth_sq = rng.normal(size=len(origins))
+    traced = rf.trace(
+        foam, origins, directions, background=BACKGROUND, transmittance_threshold=0.0, device=device
+    )
+    grads = traced.backward(np.zeros((len(origins), 3)), zero, zero, grad_depth_sq)
+    expected = tet_gradients.render_gradients(
+        foam.mesh.delaunay.points,
+        foam.density_raw,
+        foam.sh,
+        foam.mesh.tets,
+        origins,
+        directions,
+        np.zeros((len(origins), 3)),
+        zero,
+        zero,
+        BACKGROUND,
+        grad_depth_sq,
+    )
+    for name, got, want in zip(
+        ("points", "density_raw"), (grads.points, grads.density_raw), expected[:2], strict=True
+    ):
+        assert np.isfinite(got).all()
+        scale = np.abs(want).max()
+        assert scale > 0
+        error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
+        assert error.max() < 1e-2, f"{name}: worst relative error {error.max():.2e}"
+    # The second moment does not depend on colour: no SH gradient.
+    assert np.abs(grads.sh).max() <= 1e-6 * np.abs(expected[1]).max()
 
 
 @pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])

@@ -68,3 +68,55 @@ def test_ssim_agrees_with_skimage_away_from_the_border(rng):
 def test_bad_shapes_rejected(device):
     with pytest.raises(ValueError, match="H, W, 3"):
         photometric_loss(np.zeros((4, 4, 3)), np.zeros((4, 5, 3)), device=device)
+
+
+def test_distortion_reference_gradient_matches_finite_differences(rng):
+    alpha, depth = rng.uniform(0.1, 1.0, 20), rng.uniform(0.0, 3.0, 20)
+    depth_sq = depth**2 / alpha + rng.uniform(0.0, 1.0, 20)  # alpha E2 >= E1^2
+    analytic = ref.distortion_gradient(alpha, depth, depth_sq, 0.05**2)
+    h = 1e-6
+    for k, values in enumerate((alpha, depth, depth_sq)):
+        args_plus = [v + h if v is values else v for v in (alpha, depth, depth_sq)]
+        args_minus = [v - h if v is values else v for v in (alpha, depth, depth_sq)]
+        numeric = (ref.distortion(*args_plus, 0.05**2) - ref.distortion(*args_minus, 0.05**2)) / (
+            2 * h
+        )
+        np.testing.assert_allclose(analytic[k], numeric, rtol=1e-5, atol=1e-6)
+
+
+def test_distortion_kernel_matches_reference(device, rng):
+    """The kernel on a real trace: its value and gradients against the reference from
+    the trace's own alpha, depth and depth_sq."""
+    import pyopencl as cl
+    from conftest import inside_rays, random_foam
+
+    import radfoam_cl as rf
+    from radfoam_cl.loss import DistortionLoss
+
+    foam = random_foam(rng, n_points=150, sh_degree=1, density_mean=0.5)
+    origins, directions = inside_rays(rng, 30)
+    traced = rf.trace(foam, origins, directions, device=device)
+    out = traced.output()
+    n = len(origins)
+    start = np.zeros((n, 4), np.float32)
+    start[:, 3] = rng.normal(size=n)  # the photometric dL/dalpha it adds to
+    grad_colour = cl.Buffer(
+        device.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=start
+    )
+    distortion = DistortionLoss(device, eps=0.05)
+    depth_buf, depth_sq_buf = distortion.add(traced, grad_colour, weight=0.5)
+    got = {name: np.empty(n, np.float32) for name in ("depth", "depth_sq")}
+    cl.enqueue_copy(device.queue, got["depth"], depth_buf)
+    cl.enqueue_copy(device.queue, got["depth_sq"], depth_sq_buf)
+    colour = np.empty((n, 4), np.float32)
+    cl.enqueue_copy(device.queue, colour, grad_colour)
+    g_alpha, g_depth, g_depth_sq = ref.distortion_gradient(
+        out.alpha, out.depth, out.depth_sq, 0.05**2
+    )
+    value = ref.distortion(out.alpha, out.depth, out.depth_sq, 0.05**2)
+    assert np.all(value > -1e-3), "the spread is a sum of squares (up to rounding)"
+    np.testing.assert_allclose(distortion.mean_value(), value.mean(), rtol=1e-4)
+    np.testing.assert_allclose(got["depth"], 0.5 / n * g_depth, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(got["depth_sq"], 0.5 / n * g_depth_sq, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(colour[:, 3], start[:, 3] + 0.5 / n * g_alpha, rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(colour[:, :3], start[:, :3])

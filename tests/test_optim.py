@@ -96,6 +96,27 @@ def test_relative_steps_above_a_threshold(device, rng):
     np.testing.assert_allclose(download(device, param_buf, 5), reference.param, rtol=1e-5)
 
 
+def test_decay_is_decoupled_from_the_moments(device, rng):
+    """decay subtracts lr * decay (times the relative factor) beside the Adam step; with
+    a zero gradient the parameter moves by exactly that, and the moments stay zero."""
+    param = np.array([-3.0, 0.5, 4.0, 40.0])
+    param_buf = buffer(device, param)
+    adam = Adam(device, eps=1e-15)
+    reference = ReferenceAdam(param, eps=1e-15)
+    group = (param_buf, buffer(device, np.zeros(4)), 4, 1, 1, "lr", "lr", 2.0, 0.5)
+    adam.step({"d": group}, {"lr": 0.1})
+    expected = param - 0.1 * 0.5 * np.maximum(1.0, param / 2.0)
+    np.testing.assert_allclose(download(device, param_buf, 4), expected, rtol=1e-6)
+    reference.step(np.zeros(4), 0.1, relative_above=2.0, decay=0.5)
+    np.testing.assert_allclose(reference.param, expected)
+    for _ in range(10):
+        grad = rng.normal(size=4)
+        group = (param_buf, buffer(device, grad), 4, 1, 1, "lr", "lr", 2.0, 0.5)
+        adam.step({"d": group}, {"lr": 0.1})
+        reference.step(grad.astype(np.float32).astype(np.float64), 0.1, 2.0, 0.5)
+    np.testing.assert_allclose(download(device, param_buf, 4), reference.param, rtol=1e-5)
+
+
 def test_schedules():
     cosine = Schedule(1.0, 0.1, "cosine", total=100)
     assert cosine(0) == pytest.approx(1.0) and cosine(100) == pytest.approx(0.1)

@@ -11,7 +11,11 @@ ATOL, RTOL = 1e-4, 1e-3
 BACKGROUND = (0.2, 0.3, 0.4)
 
 
-def compare(foam, origins, directions, device, threshold=0.0):
+def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True):
+    """Kernel vs reference. ``depth_sq=False`` for rays through vertices and along
+    edges: the second moment takes t^2 linear per segment, so it depends on where the
+    ray is cut into segments, which such rays leave to each tracer's own tie-breaking
+    (colour, alpha and depth do not)."""
     out = rf.render_rays(
         foam,
         origins,
@@ -20,8 +24,8 @@ def compare(foam, origins, directions, device, threshold=0.0):
         transmittance_threshold=threshold,
         device=device,
     )
-    assert_finite(out.rgb, out.alpha, out.depth)
-    rgb, alpha, depth = ref.render_rays(
+    assert_finite(out.rgb, out.alpha, out.depth, out.depth_sq)
+    rgb, alpha, depth, want_depth_sq = ref.render_rays(
         foam.mesh.delaunay.points,
         foam.density_raw,
         foam.sh,
@@ -30,10 +34,13 @@ def compare(foam, origins, directions, device, threshold=0.0):
         directions,
         BACKGROUND,
         transmittance_threshold=threshold,
+        with_depth_sq=True,
     )
     np.testing.assert_allclose(out.rgb, rgb, atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(out.alpha, alpha, atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(out.depth, depth, atol=ATOL, rtol=RTOL)
+    if depth_sq:
+        np.testing.assert_allclose(out.depth_sq, want_depth_sq, atol=ATOL, rtol=RTOL)
     return out
 
 
@@ -115,7 +122,7 @@ def test_rays_through_vertices_and_edges(device, rng):
         directions.append(b - a)
         origins.append(0.5 * (a + b))  # from the middle of the edge, along it
         directions.append(a - b)
-    out = compare(foam, np.array(origins), np.array(directions), device)
+    out = compare(foam, np.array(origins), np.array(directions), device, depth_sq=False)
     assert (out.steps < 10_000).all()
 
 

@@ -10,9 +10,10 @@ class ReferenceAdam:
         self.v = np.zeros_like(self.param)
         self.beta1, self.beta2, self.eps, self.t = beta1, beta2, eps, 0
 
-    def step(self, grad, lr, relative_above=0.0):
+    def step(self, grad, lr, relative_above=0.0, decay=0.0):
         """``lr`` is a scalar or an array broadcasting against the parameter;
-        ``relative_above`` > 0: the rate times max(1, param / relative_above)."""
+        ``relative_above`` > 0: the rate times max(1, param / relative_above);
+        ``decay``: rate x decay subtracted beside the Adam step (not seen by the moments)."""
         self.t += 1
         if relative_above > 0:
             lr = lr * np.maximum(1.0, self.param / relative_above)
@@ -20,7 +21,7 @@ class ReferenceAdam:
         self.v = self.beta2 * self.v + (1 - self.beta2) * grad * grad
         m_hat = self.m / (1 - self.beta1**self.t)
         v_hat = self.v / (1 - self.beta2**self.t)
-        self.param = self.param - lr * m_hat / (np.sqrt(v_hat) + self.eps)
+        self.param = self.param - lr * (m_hat / (np.sqrt(v_hat) + self.eps) + decay)
 
     def permute(self, index):
         """Row i takes old row index[i] (-1: new row, zero parameter and moments)."""

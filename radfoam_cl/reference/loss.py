@@ -58,3 +58,17 @@ def loss_gradient(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2) -> np.
         + y * blur(ds_dcov)
     ) / n
     return (1 - ssim_weight) * np.sign(x - y) / n - ssim_weight * grad_ssim
+
+
+def distortion(alpha, depth, depth_sq, eps_sq):
+    """Per ray R = (alpha E2 - E1^2) / (E1^2 + eps^2) (cl/loss.cl distortion_gradient)."""
+    alpha, e1, e2 = (np.asarray(v, np.float64) for v in (alpha, depth, depth_sq))
+    return (alpha * e2 - e1 * e1) / (e1 * e1 + eps_sq)
+
+
+def distortion_gradient(alpha, depth, depth_sq, eps_sq):
+    """dR/dalpha, dR/dE1, dR/dE2 per ray, by hand."""
+    alpha, e1, e2 = (np.asarray(v, np.float64) for v in (alpha, depth, depth_sq))
+    d = e1 * e1 + eps_sq
+    n = alpha * e2 - e1 * e1
+    return e2 / d, (-2 * e1 * d - 2 * e1 * n) / d**2, alpha / d

@@ -94,9 +94,12 @@ def ray_gradients(
     grad_alpha,
     grad_depth,
     background=(0.0, 0.0, 0.0),
+    grad_depth_sq=0.0,
 ):
-    """Gradients of <grad_rgb, rgb> + grad_alpha*alpha + grad_depth*depth for one ray
-    (no early termination): (points (N, 3), density_raw (N,), sh (N, K, 3))."""
+    """Gradients of <grad_rgb, rgb> + grad_alpha*alpha + grad_depth*depth +
+    grad_depth_sq*depth_sq for one ray (no early termination): (points (N, 3),
+    density_raw (N,), sh (N, K, 3)). depth_sq treats t^2 as linear along each segment,
+    as tet_render.render_ray does."""
     points = np.asarray(points, np.float64)
     origin = np.asarray(origin, np.float64)
     direction = np.asarray(direction, np.float64)
@@ -124,6 +127,7 @@ def ray_gradients(
         psi, zeta = terms["psi"], terms["zeta"]
         seg_colour = colour0 * (1 - psi) + colour1 * (psi - zeta)
         seg_depth = seg.t_in - seg.t_out * zeta + length * psi
+        seg_depth_sq = seg.t_in**2 * (1 - psi) + seg.t_out**2 * (psi - zeta)
         records.append(
             dict(
                 seg=seg,
@@ -142,6 +146,7 @@ def ray_gradients(
                 T=transmittance,
                 seg_colour=seg_colour,
                 seg_depth=seg_depth,
+                seg_depth_sq=seg_depth_sq,
             )
         )
         transmittance *= zeta
@@ -156,25 +161,32 @@ def ray_gradients(
         seg, ids, terms, T = r["seg"], r["ids"], r["terms"], r["T"]
         psi, zeta, m1, m2 = terms["psi"], terms["zeta"], terms["m1"], terms["m2"]
         length, c0, c1 = r["length"], r["colour0"], r["colour1"]
-        gc, gd = T * grad_rgb, T * grad_depth
+        gc, gd, gq = T * grad_rgb, T * grad_depth, T * grad_depth_sq
         psi_a, psi_b = -(m1 - 0.5 * m2), -0.5 * m2
+        q0, q1 = seg.t_in**2, seg.t_out**2  # the second moment's "colour" at the ends
         # d/da, d/db of C_seg, D_seg; zeta's effect on everything behind: -behind / 2.
         grad_a = (
             gc @ ((c1 - c0) * psi_a + c1 * zeta / 2)
             + gd * (seg.t_in * zeta / 2 + length * (psi_a + zeta / 2))
+            + gq * ((q1 - q0) * psi_a + q1 * zeta / 2)
             - behind / 2
         )
         grad_b = (
             gc @ ((c1 - c0) * psi_b + c1 * zeta / 2)
             + gd * (seg.t_in * zeta / 2 + length * (psi_b + zeta / 2))
+            + gq * ((q1 - q0) * psi_b + q1 * zeta / 2)
             - behind / 2
         )
-        behind += T * (grad_rgb @ r["seg_colour"] + grad_depth * r["seg_depth"])
+        behind += T * (
+            grad_rgb @ r["seg_colour"]
+            + grad_depth * r["seg_depth"]
+            + grad_depth_sq * r["seg_depth_sq"]
+        )
         grad_sigma0, grad_sigma1 = grad_a * length, grad_b * length
         grad_c0, grad_c1 = gc * (1 - psi), gc * (psi - zeta)
         grad_length = grad_a * r["sigma0"] + grad_b * r["sigma1"] + gd * (psi - zeta)
-        grad_t_in = -grad_length + gd * (1 - zeta)
-        grad_t_out = grad_length
+        grad_t_in = -grad_length + gd * (1 - zeta) + gq * (1 - psi) * 2 * seg.t_in
+        grad_t_out = grad_length + gq * (psi - zeta) * 2 * seg.t_out
 
         for lam, matrix, g_sig, g_col, g_t, face in (
             (r["lam_in"], r["m_in"], grad_sigma0, grad_c0, grad_t_in, seg.face_in),
@@ -210,6 +222,7 @@ def render_gradients(
     grad_alpha,
     grad_depth,
     background=(0.0, 0.0, 0.0),
+    grad_depth_sq=None,
 ):
     """Sum of ray_gradients over rays: the vector-Jacobian product of render_rays."""
     total = None
@@ -225,6 +238,7 @@ def render_gradients(
             grad_alpha[i],
             grad_depth[i],
             background,
+            0.0 if grad_depth_sq is None else grad_depth_sq[i],
         )
         total = grads if total is None else tuple(t + g for t, g in zip(total, grads, strict=True))
     return total

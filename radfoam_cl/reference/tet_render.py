@@ -173,8 +173,11 @@ def render_ray(
     direction,
     background=(0, 0, 0),
     transmittance_threshold=1e-4,
+    with_depth_sq=False,
 ):
-    """(rgb (3,), alpha, depth) of one ray; float64 throughout."""
+    """(rgb (3,), alpha, depth) of one ray, and with ``with_depth_sq`` its depth's second
+    moment sum_i T_i int w t^2 with t^2 linear along each segment (as the kernel's
+    segment_depth_sq); float64 throughout."""
     points = np.asarray(points, np.float64)
     origin = np.asarray(origin, np.float64)
     direction = np.asarray(direction, np.float64)
@@ -183,7 +186,7 @@ def render_ray(
     colours = vertex_colours(np.asarray(sh, np.float64), direction)
     transmittance = 1.0
     rgb = np.zeros(3)
-    depth = 0.0
+    depth = depth_sq = 0.0
     for seg in ray_segments(points, tets, origin, direction):
         if transmittance < transmittance_threshold:
             break
@@ -205,8 +208,12 @@ def render_ray(
         integral = quad_vec(emission, 0.0, 1.0, epsabs=1e-12, epsrel=1e-10, limit=400)[0]
         rgb += transmittance * integral[:3]
         depth += transmittance * integral[3]
+        psi, one_minus_psi, zeta = segment_psi(a, b)
+        depth_sq += transmittance * (seg.t_in**2 * one_minus_psi + seg.t_out**2 * (psi - zeta))
         transmittance *= np.exp(-0.5 * (a + b))
     rgb = rgb + transmittance * np.asarray(background, np.float64)
+    if with_depth_sq:
+        return rgb, 1.0 - transmittance, depth, depth_sq
     return rgb, 1.0 - transmittance, depth
 
 
@@ -219,15 +226,19 @@ def render_rays(
     directions,
     background=(0, 0, 0),
     transmittance_threshold=1e-4,
+    with_depth_sq=False,
 ):
-    """Reference for ``radfoam_cl.render_rays``: (rgb (R, 3), alpha (R,), depth (R,))."""
+    """Reference for ``radfoam_cl.render_rays``: (rgb (R, 3), alpha (R,), depth (R,)),
+    and depth_sq (R,) with ``with_depth_sq``."""
     results = [
-        render_ray(points, density_raw, sh, tets, o, d, background, transmittance_threshold)
+        render_ray(points, density_raw, sh, tets, o, d, background, transmittance_threshold, True)
         for o, d in zip(origins, directions, strict=True)
     ]
     rgb = np.array([r[0] for r in results]).reshape(-1, 3)
     alpha = np.array([r[1] for r in results])
     depth = np.array([r[2] for r in results])
+    if with_depth_sq:
+        return rgb, alpha, depth, np.array([r[3] for r in results])
     return rgb, alpha, depth
 
 
