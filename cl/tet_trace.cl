@@ -92,6 +92,7 @@ typedef struct {
     float4 colour;
     float depth;
     float depth_sq; /* second moment of the termination distance (see segment_depth_sq) */
+    float near;     /* nothing nearer than this is composited (clip_to_near) */
 } Pixel;
 
 /* A segment's share of the second moment sum_i T_i int w t^2: t^2 is taken linear
@@ -102,23 +103,25 @@ inline float segment_depth_sq(float t_in, float t_out, SegmentIntegral s) {
     return t_in * t_in * s.one_minus_psi + t_out * t_out * s.psi_minus_zeta;
 }
 
-/* Parts of a segment behind the ray origin (t < 0, walked only by rays whose start had
- * to be found from the hull, see hull_entry) are cut off; sigma and colour are linear
- * in t along a segment, so the cut is exact.  Returns the cut fraction. */
-inline float clip_to_origin(float *t_in, float t_out, float *sigma_in, float sigma_out,
-                            float4 *colour_in, float4 colour_out) {
-    if (*t_in >= 0.0f) return 0.0f;
-    float f = -*t_in / (t_out - *t_in);
+/* Parts of a segment nearer than `near` are cut off: behind the ray origin (near = 0;
+ * walked only by rays whose start had to be found from the hull, see hull_entry), or
+ * inside a near plane (training, to keep each camera's own neighbourhood from
+ * explaining its pixels).  Sigma and colour are linear in t along a segment, so the cut
+ * is exact.  Returns the cut fraction. */
+inline float clip_to_near(float near, float *t_in, float t_out, float *sigma_in,
+                          float sigma_out, float4 *colour_in, float4 colour_out) {
+    if (*t_in >= near) return 0.0f;
+    float f = (near - *t_in) / (t_out - *t_in);
     *sigma_in += (sigma_out - *sigma_in) * f;
     *colour_in += (colour_out - *colour_in) * f;
-    *t_in = 0.0f;
+    *t_in = near;
     return f;
 }
 
 inline void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in,
                               float sigma_out, float4 colour_in, float4 colour_out) {
-    if (t_out <= 0.0f) return;
-    clip_to_origin(&t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
+    if (t_out <= px->near) return;
+    clip_to_near(px->near, &t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
     float length = clamp0(t_out - t_in);
     SegmentIntegral s = segment_integral(sigma_in * length, sigma_out * length);
     float4 seg_colour = s.one_minus_psi * colour_in + s.psi_minus_zeta * colour_out;
@@ -446,6 +449,7 @@ __kernel void tet_trace_forward(const int n_rays,
                                 __global const int *start_face,      // [R] -1 = origin inside
                                 const float4 background,
                                 const float transmittance_threshold, const int max_steps,
+                                const float near,  /* distance along each ray composited from */
                                 __global float4 *out_colour,  // [R] rgb + T*background, T
                                 __global float *out_depth,    // [R]
                                 __global float *out_depth_sq, // [R] sum T int w t^2
@@ -458,6 +462,7 @@ __kernel void tet_trace_forward(const int n_rays,
     px.colour = (float4)(0.0f);
     px.depth = 0.0f;
     px.depth_sq = 0.0f;
+    px.near = near;
     int steps = 0;
     Ray ray;
     init_ray(&ray, ray_origins, ray_dirs, gid);
@@ -581,6 +586,7 @@ typedef struct {
     float4 final_rgb; /* rgb with background, from the forward */
     float final_depth;
     float final_depth_sq;
+    float near;
     float tail;       /* -T_final * dL/dalpha */
 } BackPixel;
 
@@ -596,8 +602,11 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     g.sigma_in = g.sigma_out = g.t_in = g.t_out = 0.0f;
     g.colour_in = g.colour_out = (float4)(0.0f);
     g.half_weight = 0.0f;
-    if (t_out <= 0.0f) return g;
-    float clipped = clip_to_origin(&t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
+    if (t_out <= px->near) return g;
+    float t_in_uncut = t_in, sigma_in_uncut = sigma_in;
+    float4 colour_in_uncut = colour_in;
+    float clipped =
+        clip_to_near(px->near, &t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
     float length = clamp0(t_out - t_in);
     float a = sigma_in * length, b = sigma_out * length;
     float2 m;
@@ -638,13 +647,19 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     g.t_out = grad_length + grad_q * s.psi_minus_zeta * 2.0f * t_out;
     g.t_in = -grad_length + grad_d * s.one_minus_zeta + grad_q * s.one_minus_psi * 2.0f * t_in;
     if (clipped > 0.0f) {
-        /* The cut point moves with the segment; that (rare, degenerate-start) position
-         * dependence is left out, the field values are distributed exactly. */
+        /* The cut point's values interpolate the uncut ends at f = (near - t_in) /
+         * (t_out - t_in): dL/dsigma and dL/dcolour there go to both ends, and dL/df
+         * moves the ends' distances (the cut itself stays at `near`). */
+        float grad_f = g.sigma_in * (sigma_out - sigma_in_uncut) +
+                       dot3(g.colour_in, colour_out - colour_in_uncut);
+        float span = t_out - t_in_uncut;
+        float grad_f_span = grad_f / (span * span);
         g.sigma_out += g.sigma_in * clipped;
         g.sigma_in *= 1.0f - clipped;
         g.colour_out += g.colour_in * clipped;
         g.colour_in *= 1.0f - clipped;
-        g.t_in = 0.0f;
+        g.t_in = grad_f_span * (px->near - t_out);
+        g.t_out -= grad_f_span * (px->near - t_in_uncut);
     }
     return g;
 }
@@ -726,6 +741,7 @@ __kernel void tet_trace_backward(const int n_rays,
                                  __global const int *start_tet,       // [R]
                                  __global const int *start_face,      // [R]
                                  const float transmittance_threshold, const int max_steps,
+                                 const float near,
                                  __global const float4 *out_colour,   // [R] forward output
                                  __global const float *out_depth,     // [R] forward output
                                  __global const float *out_depth_sq,  // [R] forward output
@@ -756,6 +772,7 @@ __kernel void tet_trace_backward(const int n_rays,
     px.final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
     px.final_depth = out_depth[gid];
     px.final_depth_sq = out_depth_sq[gid];
+    px.near = near;
     px.tail = -final.w * g_in.w; /* alpha = 1 - T_final */
 
     Ray ray;

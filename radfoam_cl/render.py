@@ -19,6 +19,7 @@ class RenderConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     transmittance_threshold: float = 1e-4
     max_steps: int = DEFAULT_MAX_STEPS
+    near: float = 0.0  # distance along each ray from which the field is composited
 
     def __post_init__(self):
         if len(self.background) != 3 or not np.isfinite(self.background).all():
@@ -27,6 +28,8 @@ class RenderConfig:
             raise ValueError("transmittance_threshold must be in [0, 1)")
         if self.max_steps < 1:
             raise ValueError("max_steps must be >= 1")
+        if not (np.isfinite(self.near) and self.near >= 0.0):
+            raise ValueError("near must be finite and >= 0")
 
 
 @dataclass
@@ -115,6 +118,7 @@ class TracedRays:
             background,
             np.float32(self.config.transmittance_threshold),
             np.int32(self.config.max_steps),
+            np.float32(self.config.near),
             self.colour_buf,
             self.depth_buf,
             self.depth_sq_buf,
@@ -174,6 +178,7 @@ class TracedRays:
             self.start_face,
             np.float32(self.config.transmittance_threshold),
             np.int32(self.config.max_steps),
+            np.float32(self.config.near),
             self.colour_buf,
             self.depth_buf,
             self.depth_sq_buf,
@@ -310,9 +315,12 @@ def _start_rays(
     )
 
 
-def _config(background, transmittance_threshold, max_steps) -> RenderConfig:
+def _config(background, transmittance_threshold, max_steps, near=0.0) -> RenderConfig:
     return RenderConfig(
-        tuple(float(c) for c in background), float(transmittance_threshold), int(max_steps)
+        tuple(float(c) for c in background),
+        float(transmittance_threshold),
+        int(max_steps),
+        float(near),
     )
 
 
@@ -351,11 +359,13 @@ def trace(
     transmittance_threshold: float = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
+    near: float = 0.0,
 ) -> TracedRays:
     """Differentiable render of arbitrary rays: ``fwd = trace(...)``; ``fwd.output()``
     is what render_rays returns, ``fwd.backward(grad_rgb, grad_alpha, grad_depth)`` the
-    gradients with respect to the foam's points, density_raw and sh."""
-    config = _config(background, transmittance_threshold, max_steps)
+    gradients with respect to the foam's points, density_raw and sh. ``near``: the
+    distance along each ray from which the field is composited (0: from the origin)."""
+    config = _config(background, transmittance_threshold, max_steps, near)
     device = device or get_device()
     traced = _prepare_rays(foam, origins, directions, config, device)
     traced.forward()
@@ -370,9 +380,11 @@ def render_rays(
     transmittance_threshold: float = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
+    near: float = 0.0,
 ) -> RenderOutput:
     """Render arbitrary rays. ``origins``, ``directions``: (R, 3); directions are
-    normalized here. Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,)."""
+    normalized here; only the field beyond ``near`` along each ray is composited.
+    Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,), depth_sq (R,)."""
     start = time.perf_counter()
     if len(np.asarray(origins)) == 0 and np.asarray(origins).ndim == 2:
         empty = np.zeros(0, dtype=np.float32)
@@ -380,7 +392,7 @@ def render_rays(
             np.zeros((0, 3), np.float32), empty, empty.copy(), np.zeros(0, np.int32)
         )
     out = trace(
-        foam, origins, directions, background, transmittance_threshold, max_steps, device
+        foam, origins, directions, background, transmittance_threshold, max_steps, device, near
     ).output()
     out.total_seconds = time.perf_counter() - start
     return out
@@ -458,10 +470,11 @@ def trace_camera(
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
     window=None,
+    near: float = 0.0,
 ) -> TracedRays:
     """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
-    generated on the device."""
-    config = _config(background, transmittance_threshold, max_steps)
+    generated on the device. ``near``: nothing nearer than this along a ray is seen."""
+    config = _config(background, transmittance_threshold, max_steps, near)
     device = device or get_device()
     origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window)
     n_rays = camera.n_pixels if window is None else window[2] * window[3]

@@ -47,6 +47,10 @@ class TrainConfig:
     init_frustum_share: float = 0.5
     init_near: float = 0.3
     init_density: float = -3.0  # raw density of the initial points (nearly transparent)
+    # Training rays composite the field from this distance on (a fraction of the median
+    # camera distance to the focus, as init_near): a camera's own neighbourhood, which
+    # few other views constrain, cannot explain its pixels. 0: from the camera centre.
+    train_near: float = 0.0
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
     # In units of the scene's extent (scene_extent: the cameras' bounding radius, 1 after
@@ -103,6 +107,11 @@ class TrainConfig:
     # per iteration: any transparency left in the foam then costs loss, so it cannot
     # stand in for a darker colour (with a fixed black background it can: fog).
     random_background: bool = True
+    # Coarse to fine: this fraction of the iterations (the first) trains on the images
+    # at half resolution (2x2 box averages, intrinsics halved; pinhole cameras only).
+    # A crop of the same pixel count then covers four times the image area while the
+    # foam is still coarse. 0 turns it off.
+    coarse_until: float = 0.0
     # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
     # from densify_from through densify_until, prune negligible points and split where
     # the position gradients are large, growing the inner count linearly to target_points.
@@ -128,7 +137,13 @@ class TrainConfig:
         for name in ("densify_from", "densify_until", "densify_every"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a fraction of the iterations in (0, 1]")
-        for name in ("init_frustum_share", "init_near", "inverted_rebuild_share"):
+        for name in (
+            "init_frustum_share",
+            "init_near",
+            "train_near",
+            "inverted_rebuild_share",
+            "coarse_until",
+        ):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
         if self.distortion_weight < 0 or not self.distortion_eps > 0:
@@ -346,6 +361,16 @@ class Trainer:
         self.targets = [
             cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in dataset.images
         ]
+        self.coarse = None
+        if config.coarse_until > 0 and all(c.ray_table is None for c in dataset.cameras):
+            halves = [
+                half_resolution(c, im)
+                for c, im in zip(dataset.cameras, dataset.images, strict=True)
+            ]
+            self.coarse = (
+                [camera for camera, _ in halves],
+                [cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for _, im in halves],
+            )
         largest = max(c.n_pixels for c in dataset.cameras)
         self.zero_depth = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * largest)
         cl.enqueue_fill_buffer(
@@ -353,7 +378,10 @@ class Trainer:
         )
         self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
         self.render_config = RenderConfig(
-            (0.0, 0.0, 0.0), config.transmittance_threshold, config.max_steps
+            (0.0, 0.0, 0.0),
+            config.transmittance_threshold,
+            config.max_steps,
+            config.train_near * focus_point(dataset.cameras)[1],
         )
         self.timings: dict[str, float] = {}
 
@@ -402,21 +430,29 @@ class Trainer:
             cfg.max_steps,
             self.device,
             window,
+            cfg.near,
         )
+
+    def _level(self):
+        """(cameras, target buffers) this iteration trains on."""
+        if self.coarse is not None and self.state.iteration < round(
+            self.config.coarse_until * self.config.iterations
+        ):
+            return self.coarse
+        return self.dataset.cameras, self.targets
 
     def step(self) -> None:
         state = self.state
+        cameras, targets = self._level()
         index = int(state.rng.integers(len(self.dataset)))
-        camera = self.dataset.cameras[index]
+        camera = cameras[index]
         window = self._window(camera)
         x0, y0, w, h = window
         background = None
         if self.config.random_background and self.dataset.opaque:
             background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
         traced = self.trace_window(camera, window, background)
-        grad = self.loss.compute(
-            traced.colour_buf, self.targets[index], w, h, camera.width, (x0, y0)
-        )
+        grad = self.loss.compute(traced.colour_buf, targets[index], w, h, camera.width, (x0, y0))
         grad_depth = grad_depth_sq = self.zero_depth
         if self.config.distortion_weight > 0:
             grad_depth, grad_depth_sq = self.distortion.add(
@@ -612,6 +648,20 @@ class Trainer:
         device, as checkpoints read them."""
         self.state.foam.download(self.device)
         self.state.point_stats = self.stats.read()
+
+
+def half_resolution(camera, image: np.ndarray):
+    """The camera and image at half resolution: 2x2 box averages (an odd last row or
+    column dropped) and halved intrinsics, so that pixel centres stay on the same rays
+    (the new pixel i covers old pixels 2i and 2i + 1, centred at 2i + 1 = 2 (i + 0.5))."""
+    from .camera import Camera
+
+    h, w = (image.shape[0] // 2) * 2, (image.shape[1] // 2) * 2
+    small = image[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean(axis=(1, 3))
+    half = Camera.pinhole(
+        w // 2, h // 2, camera.fx / 2, camera.fy / 2, camera.cx / 2, camera.cy / 2, camera.c2w
+    )
+    return half, np.ascontiguousarray(small, dtype=np.float32)
 
 
 def _separate_duplicates(points: np.ndarray) -> np.ndarray:

@@ -203,3 +203,63 @@ def test_non_finite_cotangent_is_rejected(device, rng):
         traced.backward(bad)
     with pytest.raises(ValueError, match="shape"):
         traced.backward(np.ones((7, 3)))
+
+
+def test_near_cut_gradients(device, rng):
+    """Rays cut at ``near`` inside a tet: the reference against finite differences, and
+    the kernel (whose cut point interpolates the tet's entry and exit) against it."""
+    foam = random_foam(rng, n_points=60, sh_degree=1, density_mean=0.5)
+    points = foam.mesh.delaunay.points.copy()
+    density, sh, tets = (
+        foam.density_raw.astype(np.float64),
+        foam.sh.astype(np.float64),
+        foam.mesh.tets,
+    )
+    origins, directions = mixed_rays(rng, 4, 4)
+    near = 0.3
+    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangent_with_depth_sq(rng, len(origins))
+    cotangents = (grad_rgb, grad_alpha, grad_depth, BACKGROUND, grad_depth_sq, near)
+    expected = tet_gradients.render_gradients(
+        points, density, sh, tets, origins, directions, *cotangents
+    )
+
+    def loss(p):
+        rgb, alpha, depth, depth_sq = tet_render.render_rays(
+            p, density, sh, tets, origins, directions, BACKGROUND, 0.0, True, near
+        )
+        return (
+            (rgb * grad_rgb).sum()
+            + alpha @ grad_alpha
+            + depth @ grad_depth
+            + depth_sq @ grad_depth_sq
+        )
+
+    h = 1e-6
+    touched = np.nonzero(np.abs(expected[0]).max(axis=1) > 1e-6)[0]
+    for i in rng.choice(touched, 6, replace=False):
+        axis = int(rng.integers(3))
+        plus, minus = points.copy(), points.copy()
+        plus[i, axis] += h
+        minus[i, axis] -= h
+        numeric = (loss(plus) - loss(minus)) / (2 * h)
+        assert abs(expected[0][i, axis] - numeric) <= 1e-6 + 1e-5 * abs(numeric)
+
+    traced = rf.trace(
+        foam,
+        origins,
+        directions,
+        background=BACKGROUND,
+        transmittance_threshold=0.0,
+        device=device,
+        near=near,
+    )
+    grads = traced.backward(grad_rgb, grad_alpha, grad_depth, grad_depth_sq)
+    for name, got, want in zip(
+        ("points", "density_raw", "sh"),
+        (grads.points, grads.density_raw, grads.sh),
+        expected,
+        strict=True,
+    ):
+        scale = np.abs(want).max()
+        error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
+        assert error.max() < 1e-2, f"{name}: worst relative error {error.max():.2e}"

@@ -11,7 +11,7 @@ ATOL, RTOL = 1e-4, 1e-3
 BACKGROUND = (0.2, 0.3, 0.4)
 
 
-def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True):
+def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True, near=0.0):
     """Kernel vs reference. ``depth_sq=False`` for rays through vertices and along
     edges: the second moment takes t^2 linear per segment, so it depends on where the
     ray is cut into segments, which such rays leave to each tracer's own tie-breaking
@@ -23,6 +23,7 @@ def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True):
         background=BACKGROUND,
         transmittance_threshold=threshold,
         device=device,
+        near=near,
     )
     assert_finite(out.rgb, out.alpha, out.depth, out.depth_sq)
     rgb, alpha, depth, want_depth_sq = ref.render_rays(
@@ -35,6 +36,7 @@ def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True):
         BACKGROUND,
         transmittance_threshold=threshold,
         with_depth_sq=True,
+        near=near,
     )
     np.testing.assert_allclose(out.rgb, rgb, atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(out.alpha, alpha, atol=ATOL, rtol=RTOL)
@@ -162,3 +164,15 @@ def test_render_camera_matches_render_rays(device, rng):
         assert_finite(image.rgb, image.depth)
         if eye[1] < -1:
             assert (image.alpha > 0).any() and (image.alpha == 0).any()
+
+
+@pytest.mark.parametrize("near", [0.05, 0.4])
+def test_near_distance_cuts_the_ray(device, rng, near):
+    """Only the ray beyond ``near`` is composited (cut inside a tet where it falls)."""
+    foam = random_foam(rng, n_points=200, sh_degree=1, density_mean=1.0)
+    o_in, d_in = inside_rays(rng, 20)
+    o_out, d_out = outside_rays(rng, 20)
+    origins, directions = np.concatenate([o_in, o_out]), np.concatenate([d_in, d_out])
+    cut = compare(foam, origins, directions, device, near=near)
+    whole = rf.render_rays(foam, origins, directions, background=BACKGROUND, device=device)
+    assert (cut.alpha <= whole.alpha + 1e-6).all() and (cut.alpha < whole.alpha - 1e-3).any()

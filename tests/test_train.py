@@ -162,3 +162,33 @@ def test_interrupted_checkpoint_write_leaves_nothing(device, dataset, tmp_path, 
         save_checkpoint(target, trainer.state, config, dataset.normalization)
     assert target.read_bytes() == good, "the previous checkpoint must survive"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.h5"]
+
+
+def test_half_resolution_keeps_pixel_centres_on_the_same_rays(rng):
+    """A half-resolution pixel is the mean of its 2x2 block, and its centre ray is the
+    ray through the block's centre (the corner the four old pixels share)."""
+    from radfoam_cl.camera import Camera, look_at
+    from radfoam_cl.train import half_resolution
+
+    camera = Camera.pinhole(9, 6, 7.0, 8.0, 4.3, 2.9, look_at([1.0, 2.0, 3.0], [0, 0, 0]))
+    image = rng.uniform(0, 1, (6, 9, 3)).astype(np.float32)
+    half, small = half_resolution(camera, image)
+    assert (half.width, half.height) == (4, 3) and small.shape == (3, 4, 3)
+    np.testing.assert_allclose(small[1, 2], image[2:4, 4:6].mean(axis=(0, 1)), rtol=1e-6)
+    _, d_half = half.rays()
+    col, row = 2, 1  # block corner at old pixel coordinates (2 col + 1, 2 row + 1)
+    x = (2 * col + 1 - camera.cx) / camera.fx
+    y = (2 * row + 1 - camera.cy) / camera.fy
+    d = camera.c2w[:3, :3] @ np.array([x, y, 1.0])
+    np.testing.assert_allclose(d_half[row * half.width + col], d / np.linalg.norm(d), atol=1e-12)
+
+
+def test_coarse_phase_trains_on_half_resolution(device, dataset):
+    config = tiny_config(iterations=20, coarse_until=0.5)
+    trainer = Trainer(config, dataset, device)
+    assert trainer.coarse is not None
+    assert trainer._level()[0][0].width == dataset.cameras[0].width // 2
+    trainer.train(until=10, progress=False)
+    assert trainer._level()[0] is dataset.cameras
+    state = trainer.train(progress=False)
+    assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()

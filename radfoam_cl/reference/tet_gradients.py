@@ -40,17 +40,25 @@ class _Segment:
     t_out: float
 
 
-def _segments(points, tets, origin, direction, tolerance=1e-9):
-    """The ray's pieces in order, each with its own tet's bounding faces (generic rays:
-    every piece is exactly one tet's interval)."""
+def _segments(points, tets, origin, direction, tolerance=1e-9, near=0.0):
+    """The ray's pieces beyond ``near`` in order, each with its own tet's bounding faces
+    (generic rays: every piece is exactly one tet's interval). A piece cut at ``near``
+    starts at a fixed point in space, as one starting at the origin does (face -1)."""
     t_min, t_max, face_min, face_max = ray_tet_intervals(
         points, tets, origin, direction, return_faces=True
     )
     hit = np.nonzero(np.isfinite(t_max) & (t_max > t_min + tolerance))[0]
     order = hit[np.argsort(t_min[hit])]
     return [
-        _Segment(int(k), int(face_min[k]), int(face_max[k]), float(t_min[k]), float(t_max[k]))
+        _Segment(
+            int(k),
+            int(face_min[k]) if t_min[k] >= near else -1,
+            int(face_max[k]),
+            max(float(t_min[k]), near),
+            float(t_max[k]),
+        )
         for k in order
+        if t_max[k] > near
     ]
 
 
@@ -95,6 +103,7 @@ def ray_gradients(
     grad_depth,
     background=(0.0, 0.0, 0.0),
     grad_depth_sq=0.0,
+    near=0.0,
 ):
     """Gradients of <grad_rgb, rgb> + grad_alpha*alpha + grad_depth*depth +
     grad_depth_sq*depth_sq for one ray (no early termination): (points (N, 3),
@@ -112,7 +121,7 @@ def ray_gradients(
     # Forward, keeping everything the reverse pass needs.
     records = []
     transmittance = 1.0
-    for seg in _segments(points, tets, origin, direction):
+    for seg in _segments(points, tets, origin, direction, near=near):
         ids = tets[seg.tet]
         v = points[ids]
         ends = []
@@ -223,6 +232,7 @@ def render_gradients(
     grad_depth,
     background=(0.0, 0.0, 0.0),
     grad_depth_sq=None,
+    near=0.0,
 ):
     """Sum of ray_gradients over rays: the vector-Jacobian product of render_rays."""
     total = None
@@ -239,6 +249,7 @@ def render_gradients(
             grad_depth[i],
             background,
             0.0 if grad_depth_sq is None else grad_depth_sq[i],
+            near,
         )
         total = grads if total is None else tuple(t + g for t, g in zip(total, grads, strict=True))
     return total

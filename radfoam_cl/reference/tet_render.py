@@ -140,8 +140,11 @@ class ReferenceSegment:
     tet: int
 
 
-def ray_segments(points, tets, origin, direction, tolerance=1e-9) -> list[ReferenceSegment]:
-    """Pieces of the ray inside the mesh, in order, each with a tet that covers it."""
+def ray_segments(
+    points, tets, origin, direction, tolerance=1e-9, near=0.0
+) -> list[ReferenceSegment]:
+    """Pieces of the ray inside the mesh beyond ``near``, in order, each with a tet that
+    covers it."""
     v = points[tets]
     volume = np.abs(np.linalg.det(v[:, 1:] - v[:, :1]))
     usable = volume > 1e-12 * volume.max()
@@ -160,7 +163,8 @@ def ray_segments(points, tets, origin, direction, tolerance=1e-9) -> list[Refere
         best = int(np.argmax(margin))
         if margin[best] < 0.5 * (t1 - t0) - tolerance:
             continue  # a gap between tets (only outside a non-convex mesh)
-        segments.append(ReferenceSegment(float(t0), float(t1), int(hit_index[best])))
+        if t1 > near:
+            segments.append(ReferenceSegment(max(float(t0), near), float(t1), int(hit_index[best])))
     return segments
 
 
@@ -174,10 +178,11 @@ def render_ray(
     background=(0, 0, 0),
     transmittance_threshold=1e-4,
     with_depth_sq=False,
+    near=0.0,
 ):
     """(rgb (3,), alpha, depth) of one ray, and with ``with_depth_sq`` its depth's second
     moment sum_i T_i int w t^2 with t^2 linear along each segment (as the kernel's
-    segment_depth_sq); float64 throughout."""
+    segment_depth_sq); only the ray beyond ``near`` is composited; float64 throughout."""
     points = np.asarray(points, np.float64)
     origin = np.asarray(origin, np.float64)
     direction = np.asarray(direction, np.float64)
@@ -187,7 +192,7 @@ def render_ray(
     transmittance = 1.0
     rgb = np.zeros(3)
     depth = depth_sq = 0.0
-    for seg in ray_segments(points, tets, origin, direction):
+    for seg in ray_segments(points, tets, origin, direction, near=near):
         if transmittance < transmittance_threshold:
             break
         ids = tets[seg.tet]
@@ -227,11 +232,14 @@ def render_rays(
     background=(0, 0, 0),
     transmittance_threshold=1e-4,
     with_depth_sq=False,
+    near=0.0,
 ):
     """Reference for ``radfoam_cl.render_rays``: (rgb (R, 3), alpha (R,), depth (R,)),
-    and depth_sq (R,) with ``with_depth_sq``."""
+    and depth_sq (R,) with ``with_depth_sq``; composited beyond ``near``."""
     results = [
-        render_ray(points, density_raw, sh, tets, o, d, background, transmittance_threshold, True)
+        render_ray(
+            points, density_raw, sh, tets, o, d, background, transmittance_threshold, True, near
+        )
         for o, d in zip(origins, directions, strict=True)
     ]
     rgb = np.array([r[0] for r in results]).reshape(-1, 3)
