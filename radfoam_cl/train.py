@@ -108,10 +108,12 @@ class TrainConfig:
     # stand in for a darker colour (with a fixed black background it can: fog).
     random_background: bool = True
     # Coarse to fine: this fraction of the iterations (the first) trains on the images
-    # at half resolution (2x2 box averages, intrinsics halved; pinhole cameras only).
-    # A crop of the same pixel count then covers four times the image area while the
-    # foam is still coarse. 0 turns it off.
+    # at reduced resolution (2x2 box averages, intrinsics halved; pinhole cameras only),
+    # split evenly over coarse_levels halvings (2: 1/4 resolution, then 1/2). A crop of
+    # the same pixel count then covers 4x (16x) the image area while the foam is still
+    # coarse. 0 turns it off.
     coarse_until: float = 0.0
+    coarse_levels: int = 1
     # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
     # from densify_from through densify_until, prune negligible points and split where
     # the position gradients are large, growing the inner count linearly to target_points.
@@ -130,6 +132,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError("sh_degree must be 0..3")
+        if self.coarse_levels not in (1, 2, 3):
+            raise ValueError("coarse_levels must be 1, 2 or 3")
         if self.downsample not in (1, 2, 4, 8):
             raise ValueError("downsample must be 1, 2, 4 or 8")
         if self.crop_size < 0:
@@ -361,16 +365,16 @@ class Trainer:
         self.targets = [
             cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in dataset.images
         ]
-        self.coarse = None
+        # Coarsest first: coarse[k] is at 1 / 2^(coarse_levels - k) resolution.
+        self.coarse = []
         if config.coarse_until > 0 and all(c.ray_table is None for c in dataset.cameras):
-            halves = [
-                half_resolution(c, im)
-                for c, im in zip(dataset.cameras, dataset.images, strict=True)
-            ]
-            self.coarse = (
-                [camera for camera, _ in halves],
-                [cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for _, im in halves],
-            )
+            level = list(zip(dataset.cameras, dataset.images, strict=True))
+            for _ in range(config.coarse_levels):
+                level = [half_resolution(c, im) for c, im in level]
+                buffers = [
+                    cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for _, im in level
+                ]
+                self.coarse.insert(0, ([camera for camera, _ in level], buffers))
         largest = max(c.n_pixels for c in dataset.cameras)
         self.zero_depth = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * largest)
         cl.enqueue_fill_buffer(
@@ -435,10 +439,10 @@ class Trainer:
 
     def _level(self):
         """(cameras, target buffers) this iteration trains on."""
-        if self.coarse is not None and self.state.iteration < round(
-            self.config.coarse_until * self.config.iterations
-        ):
-            return self.coarse
+        if self.coarse:
+            fraction = self.state.iteration / (self.config.coarse_until * self.config.iterations)
+            if fraction < 1.0:
+                return self.coarse[int(fraction * len(self.coarse))]
         return self.dataset.cameras, self.targets
 
     def step(self) -> None:

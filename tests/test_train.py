@@ -183,11 +183,13 @@ def test_half_resolution_keeps_pixel_centres_on_the_same_rays(rng):
     np.testing.assert_allclose(d_half[row * half.width + col], d / np.linalg.norm(d), atol=1e-12)
 
 
-def test_coarse_phase_trains_on_half_resolution(device, dataset):
-    config = tiny_config(iterations=20, coarse_until=0.5)
+def test_coarse_phase_trains_on_reduced_resolution(device, dataset):
+    config = tiny_config(iterations=20, coarse_until=0.5, coarse_levels=2)
     trainer = Trainer(config, dataset, device)
-    assert trainer.coarse is not None
-    assert trainer._level()[0][0].width == dataset.cameras[0].width // 2
+    width = dataset.cameras[0].width
+    assert trainer._level()[0][0].width == width // 4
+    trainer.train(until=5, progress=False)
+    assert trainer._level()[0][0].width == width // 2
     trainer.train(until=10, progress=False)
     assert trainer._level()[0] is dataset.cameras
     state = trainer.train(progress=False)
