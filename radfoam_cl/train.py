@@ -111,9 +111,11 @@ class TrainConfig:
     # at reduced resolution (2x2 box averages, intrinsics halved; pinhole cameras only),
     # split evenly over coarse_levels halvings (2: 1/4 resolution, then 1/2). A crop of
     # the same pixel count then covers 4x (16x) the image area while the foam is still
-    # coarse. 0 turns it off.
-    coarse_until: float = 0.0
-    coarse_levels: int = 1
+    # coarse. 0 turns it off. On checker360's validation views at the quick preset
+    # (benchmarks/README.md): off 18.6 / 19.0 dB (two seeds), 0.4 of the run at 1/2:
+    # 20.05 / 20.04, 0.7: 20.59, 0.85: 20.75, 0.7 over 1/4 then 1/2: 21.25.
+    coarse_until: float = 0.7
+    coarse_levels: int = 2
     # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
     # from densify_from through densify_until, prune negligible points and split where
     # the position gradients are large, growing the inner count linearly to target_points.
