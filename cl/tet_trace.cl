@@ -105,8 +105,7 @@ inline float segment_depth_sq(float t_in, float t_out, SegmentIntegral s) {
 
 /* Parts of a segment nearer than `near` are cut off: behind the ray origin (near = 0;
  * walked only by rays whose start had to be found from the hull, see hull_entry), or
- * inside a near plane (training, to keep each camera's own neighbourhood from
- * explaining its pixels).  Sigma and colour are linear in t along a segment, so the cut
+ * nearer than a near distance (the trainer's train_near option).  Sigma and colour are linear in t along a segment, so the cut
  * is exact.  Returns the cut fraction. */
 inline float clip_to_near(float near, float *t_in, float t_out, float *sigma_in,
                           float sigma_out, float4 *colour_in, float4 colour_out) {

@@ -7,7 +7,8 @@ Two quantities set the budget:
   (each iteration traces one crop: rays traced ~ epochs x training pixels);
 - target_points = training pixels / ``pixels_per_point``, within [2,000, 1,000,000]
   (the foam's resolution follows the images'), starting from a quarter of it.
-Everything else (learning-rate and densification schedules) is a fraction of the run.
+Everything else (learning-rate and densification schedules, the coarse-to-fine phase at
+reduced resolution) is a fraction of the run.
 """
 
 from __future__ import annotations

@@ -48,8 +48,10 @@ class TrainConfig:
     init_near: float = 0.3
     init_density: float = -3.0  # raw density of the initial points (nearly transparent)
     # Training rays composite the field from this distance on (a fraction of the median
-    # camera distance to the focus, as init_near): a camera's own neighbourhood, which
-    # few other views constrain, cannot explain its pixels. 0: from the camera centre.
+    # camera distance to the focus, as init_near), so that a camera's own neighbourhood
+    # cannot explain its pixels. 0: from the camera centre. 0.25 cost 1.6 dB on
+    # checker360's validation views (benchmarks/README.md): the cells a camera no longer
+    # sees are left to views that see them from afar, and new views look through them.
     train_near: float = 0.0
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
@@ -65,7 +67,8 @@ class TrainConfig:
     ssim_weight: float = 0.2
     # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
     # the compositing weights' spread along each ray relative to its depth. It pulls
-    # haze spread through free space onto the surfaces behind it; 0 turns it off.
+    # haze spread through free space onto the surfaces behind it; 0 turns it off (on
+    # checker360's validation views 0.01 gave +0.2 dB, within noise, and 0.1 -1.2 dB).
     distortion_weight: float = 0.0
     distortion_eps: float = 0.05  # depth floor in its denominator (normalized units)
     lr_positions: tuple[float, float] = (2e-4, 1e-5)
@@ -82,6 +85,7 @@ class TrainConfig:
     density_relative_above: float = 1.0
     # Each step also lowers raw density by lr x this (relative above the threshold, so
     # sigma shrinks by a fixed factor): density fades unless the loss keeps it (cl/adam.cl).
+    # 0.05 cost 0.3 dB on checker360's validation views (within noise); off.
     density_decay: float = 0.0
     lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
     lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)

@@ -23,6 +23,47 @@ def cotangent_with_depth_sq(rng, n):
     return (*cotangent(rng, n), rng.normal(size=n))
 
 
+def kernel_and_reference_gradients(device, foam, origins, directions, cotangents, near=0.0):
+    """The kernel's backward and the reference's gradients for one cotangent
+    (grad_rgb, grad_alpha, grad_depth, grad_depth_sq), rays traced to the end."""
+    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangents
+    traced = rf.trace(
+        foam,
+        origins,
+        directions,
+        background=BACKGROUND,
+        transmittance_threshold=0.0,
+        device=device,
+        near=near,
+    )
+    grads = traced.backward(grad_rgb, grad_alpha, grad_depth, grad_depth_sq)
+    expected = tet_gradients.render_gradients(
+        foam.mesh.delaunay.points,
+        foam.density_raw,
+        foam.sh,
+        foam.mesh.tets,
+        origins,
+        directions,
+        grad_rgb,
+        grad_alpha,
+        grad_depth,
+        BACKGROUND,
+        grad_depth_sq,
+        near,
+    )
+    return (grads.points, grads.density_raw, grads.sh), expected
+
+
+def assert_gradients_match(got, want, tolerance, names=("points", "density_raw", "sh")):
+    """Worst error relative to each entry plus 1e-3 of the largest, per parameter."""
+    for name, g, w in zip(names, got, want, strict=False):
+        assert g.shape == w.shape and np.isfinite(g).all()
+        scale = np.abs(w).max()
+        assert scale > 0
+        error = np.abs(g - w) / (np.abs(w) + 1e-3 * scale)
+        assert error.max() < tolerance, f"{name}: worst relative error {error.max():.2e}"
+
+
 def mixed_rays(rng, n_inside, n_outside):
     o_in, d_in = inside_rays(rng, n_inside)
     o_out, d_out = outside_rays(rng, n_outside)
@@ -88,34 +129,10 @@ def test_kernel_backward_matches_reference(device, sh_degree, density_mean):
     rng = np.random.default_rng(100 + sh_degree)
     foam = random_foam(rng, n_points=150, sh_degree=sh_degree, density_mean=density_mean)
     origins, directions = mixed_rays(rng, 20, 20)
-    grad_rgb, grad_alpha, grad_depth = cotangent(rng, len(origins))
-    traced = rf.trace(
-        foam, origins, directions, background=BACKGROUND, transmittance_threshold=0.0, device=device
+    grads, expected = kernel_and_reference_gradients(
+        device, foam, origins, directions, (*cotangent(rng, len(origins)), None)
     )
-    grads = traced.backward(grad_rgb, grad_alpha, grad_depth)
-    expected = tet_gradients.render_gradients(
-        foam.mesh.delaunay.points,
-        foam.density_raw,
-        foam.sh,
-        foam.mesh.tets,
-        origins,
-        directions,
-        grad_rgb,
-        grad_alpha,
-        grad_depth,
-        BACKGROUND,
-    )
-    for name, got, want in zip(
-        ("points", "density_raw", "sh"),
-        (grads.points, grads.density_raw, grads.sh),
-        expected,
-        strict=True,
-    ):
-        assert got.shape == want.shape and np.isfinite(got).all()
-        scale = np.abs(want).max()
-        assert scale > 0
-        error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
-        assert error.max() < 2e-3, f"{name}: worst relative error {error.max():.2e}"
+    assert_gradients_match(grads, expected, 2e-3)
 
 
 @pytest.mark.parametrize("sh_degree", [1, 3])
@@ -129,34 +146,11 @@ def test_kernel_depth_sq_backward_matches_reference(device, sh_degree, density_m
     foam = random_foam(rng, n_points=150, sh_degree=sh_degree, density_mean=density_mean)
     origins, directions = mixed_rays(rng, 20, 20)
     zero = np.zeros(len(origins))
-    grad_depth_sq = rng.normal(size=len(origins))
-    traced = rf.trace(
-        foam, origins, directions, background=BACKGROUND, transmittance_threshold=0.0, device=device
-    )
-    grads = traced.backward(np.zeros((len(origins), 3)), zero, zero, grad_depth_sq)
-    expected = tet_gradients.render_gradients(
-        foam.mesh.delaunay.points,
-        foam.density_raw,
-        foam.sh,
-        foam.mesh.tets,
-        origins,
-        directions,
-        np.zeros((len(origins), 3)),
-        zero,
-        zero,
-        BACKGROUND,
-        grad_depth_sq,
-    )
-    for name, got, want in zip(
-        ("points", "density_raw"), (grads.points, grads.density_raw), expected[:2], strict=True
-    ):
-        assert np.isfinite(got).all()
-        scale = np.abs(want).max()
-        assert scale > 0
-        error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
-        assert error.max() < 1e-2, f"{name}: worst relative error {error.max():.2e}"
+    cotangents = (np.zeros((len(origins), 3)), zero, zero, rng.normal(size=len(origins)))
+    grads, expected = kernel_and_reference_gradients(device, foam, origins, directions, cotangents)
+    assert_gradients_match(grads[:2], expected[:2], 1e-2)
     # The second moment does not depend on colour: no SH gradient.
-    assert np.abs(grads.sh).max() <= 1e-6 * np.abs(expected[1]).max()
+    assert np.abs(grads[2]).max() <= 1e-6 * np.abs(expected[1]).max()
 
 
 @pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])
@@ -217,11 +211,12 @@ def test_near_cut_gradients(device, rng):
     )
     origins, directions = mixed_rays(rng, 4, 4)
     near = 0.3
-    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangent_with_depth_sq(rng, len(origins))
-    cotangents = (grad_rgb, grad_alpha, grad_depth, BACKGROUND, grad_depth_sq, near)
-    expected = tet_gradients.render_gradients(
-        points, density, sh, tets, origins, directions, *cotangents
+    cotangents = cotangent_with_depth_sq(rng, len(origins))
+    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangents
+    grads, expected = kernel_and_reference_gradients(
+        device, foam, origins, directions, cotangents, near
     )
+    assert_gradients_match(grads, expected, 1e-2)
 
     def loss(p):
         rgb, alpha, depth, depth_sq = tet_render.render_rays(
@@ -243,23 +238,3 @@ def test_near_cut_gradients(device, rng):
         minus[i, axis] -= h
         numeric = (loss(plus) - loss(minus)) / (2 * h)
         assert abs(expected[0][i, axis] - numeric) <= 1e-6 + 1e-5 * abs(numeric)
-
-    traced = rf.trace(
-        foam,
-        origins,
-        directions,
-        background=BACKGROUND,
-        transmittance_threshold=0.0,
-        device=device,
-        near=near,
-    )
-    grads = traced.backward(grad_rgb, grad_alpha, grad_depth, grad_depth_sq)
-    for name, got, want in zip(
-        ("points", "density_raw", "sh"),
-        (grads.points, grads.density_raw, grads.sh),
-        expected,
-        strict=True,
-    ):
-        scale = np.abs(want).max()
-        error = np.abs(got - want) / (np.abs(want) + 1e-3 * scale)
-        assert error.max() < 1e-2, f"{name}: worst relative error {error.max():.2e}"
