@@ -125,7 +125,11 @@ def load_train_state(path, device):
 
     foam, meta = load_foam(path)
     try:
-        config = TrainConfig.from_dict(json.loads(meta["config"]))
+        values = json.loads(meta["config"])
+        # Runs saved before coarse to fine existed trained at full resolution throughout:
+        # resume them so (the new default would switch them to reduced resolution).
+        values.setdefault("coarse_until", 0.0)
+        config = TrainConfig.from_dict(values)
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad stored config ({exc})") from exc
     rng = np.random.default_rng()

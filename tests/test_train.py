@@ -194,3 +194,19 @@ def test_coarse_phase_trains_on_reduced_resolution(device, dataset):
     assert trainer._level()[0] is dataset.cameras
     state = trainer.train(progress=False)
     assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
+
+
+def test_runs_saved_before_coarse_to_fine_resume_at_full_resolution(device, dataset, tmp_path):
+    import json
+
+    trainer = Trainer(tiny_config(iterations=20), dataset, device)
+    trainer.train(until=5, progress=False)
+    path = tmp_path / "checkpoint.h5"
+    save_checkpoint(path, trainer.state, trainer.config, dataset.normalization)
+    with h5py.File(path, "r+") as f:
+        values = json.loads(f.attrs["config"])
+        assert values["coarse_until"] > 0
+        del values["coarse_until"], values["coarse_levels"]
+        f.attrs["config"] = json.dumps(values)
+    _, stored, _ = load_train_state(path, device)
+    assert stored.coarse_until == 0.0
