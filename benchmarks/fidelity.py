@@ -55,8 +55,8 @@ def save_previews(foam, dataset, device, folder: Path, count: int = 3) -> None:
 
 def sfm_dataset(folder: Path) -> tuple[Path, dict]:
     """The scene's images through SfM (cached in folder/sfm), and what registered."""
-    import shutil
 
+    from radfoam_cl.data.colmap import read_model
     from radfoam_cl.data.ingest import ingest
 
     out = folder / "sfm"
@@ -64,14 +64,21 @@ def sfm_dataset(folder: Path) -> tuple[Path, dict]:
     if not (out / "sparse").is_dir():
         t0 = time.perf_counter()
         result = ingest(folder / "colmap" / "images", out, pyramid=(), progress=False)
-        shutil.copy(folder / "colmap" / "test_list.txt", out / "test_list.txt")
         info = {
             "registered": result.n_registered,
             "photos": result.n_photos,
             "seconds": time.perf_counter() - t0,
         }
         info_file.write_text(json.dumps(info))
-    return out, json.loads(info_file.read_text())
+    info = json.loads(info_file.read_text())
+    # The held-out views SfM registered (the others have no pose to evaluate at).
+    model, _ = read_model(out)
+    registered = {image.name for image in model.images.values()}
+    wanted = (folder / "colmap" / "test_list.txt").read_text().split()
+    test = [name for name in wanted if name in registered]
+    (out / "test_list.txt").write_text("".join(f"{name}\n" for name in test))
+    info["test_registered"] = f"{len(test)} of {len(wanted)}"
+    return out, info
 
 
 def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eval_split) -> dict:
