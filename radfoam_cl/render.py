@@ -86,12 +86,13 @@ class TracedRays:
         self.depth_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
         self.depth_sq_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
         self.steps_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
+        self._zero_buf = None  # made on first use (_zeros)
 
     def _zeros(self):
         """A zero float per ray (made once)."""
         import pyopencl as cl
 
-        if getattr(self, "_zero_buf", None) is None:
+        if self._zero_buf is None:
             size = 4 * max(self.n_rays, 1)
             self._zero_buf = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=size)
             cl.enqueue_fill_buffer(self.device.queue, self._zero_buf, np.float32(0), 0, size)
@@ -389,7 +390,11 @@ def render_rays(
     if len(np.asarray(origins)) == 0 and np.asarray(origins).ndim == 2:
         empty = np.zeros(0, dtype=np.float32)
         return RenderOutput(
-            np.zeros((0, 3), np.float32), empty, empty.copy(), np.zeros(0, np.int32)
+            np.zeros((0, 3), np.float32),
+            empty,
+            empty.copy(),
+            np.zeros(0, np.int32),
+            depth_sq=empty.copy(),
         )
     out = trace(
         foam, origins, directions, background, transmittance_threshold, max_steps, device, near

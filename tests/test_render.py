@@ -176,3 +176,10 @@ def test_near_distance_cuts_the_ray(device, rng, near):
     cut = compare(foam, origins, directions, device, near=near)
     whole = rf.render_rays(foam, origins, directions, background=BACKGROUND, device=device)
     assert (cut.alpha <= whole.alpha + 1e-6).all() and (cut.alpha < whole.alpha - 1e-3).any()
+
+
+def test_no_rays_give_empty_outputs(device, rng):
+    foam = random_foam(rng, n_points=50, sh_degree=0, density_mean=0.0)
+    out = rf.render_rays(foam, np.zeros((0, 3)), np.zeros((0, 3)), device=device)
+    assert out.rgb.shape == (0, 3)
+    assert all(len(v) == 0 for v in (out.alpha, out.depth, out.steps, out.depth_sq))
