@@ -148,11 +148,11 @@ __kernel void partial_sums(const int n,
     if (lid == 0) partials[get_group_id(0)] = scratch[0];
 }
 
-/* Distortion regularizer (DESIGN.md section 6): per ray, the spread of the compositing
- * weights along it relative to their mean depth,
+/* Distortion regularizer (ours, not in DESIGN.md; TrainConfig.distortion_weight): per
+ * ray, the spread of the compositing weights along it relative to their mean depth,
  *   R = (alpha E2 - E1^2) / (E1^2 + eps^2),
  * E1 = sum T int w t (the rendered depth), E2 = sum T int w t^2 (depth_sq), alpha the
- * opacity: alpha E2 - E1^2 = (1/2) sum_ij w_i w_j (t_i - t_j)^2 is zero for a single
+ * opacity: alpha E2 - E1^2 = (1/2) sum_ij w_i w_j (t_i - t_j)^2 tends to zero for a
  * thin surface and grows with haze spread in front of it, in units of the depth (the
  * same penalty near and far).  Writes weight * dR/d(E1, E2) and adds weight * dR/dalpha
  * to the photometric gradient's w (dL/dalpha). */
