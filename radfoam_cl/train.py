@@ -112,7 +112,7 @@ class TrainConfig:
     # stand in for a darker colour (with a fixed black background it can: fog).
     random_background: bool = True
     # Coarse to fine: this fraction of the iterations (the first) trains on the images
-    # at reduced resolution (2x2 box averages, intrinsics halved; pinhole cameras only),
+    # at reduced resolution (2x2 box averages, intrinsics halved, ray tables averaged),
     # split evenly over coarse_levels halvings (2: 1/4 resolution, then 1/2). A crop of
     # the same pixel count then covers 4x (16x) the image area while the foam is still
     # coarse. 0 turns it off. On checker360's validation views at the quick preset
@@ -373,7 +373,7 @@ class Trainer:
         ]
         # Coarsest first: coarse[k] is at 1 / 2^(coarse_levels - k) resolution.
         self.coarse = []
-        if config.coarse_until > 0 and all(c.ray_table is None for c in dataset.cameras):
+        if config.coarse_until > 0:
             level = list(zip(dataset.cameras, dataset.images, strict=True))
             for _ in range(config.coarse_levels):
                 level = [half_resolution(c, im) for c, im in level]
@@ -660,18 +660,29 @@ class Trainer:
         self.state.point_stats = self.stats.read()
 
 
+def _block_means(values: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(h // 2, w // 2, C) means of the 2x2 blocks of (h, w, C) values."""
+    return values[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean(axis=(1, 3))
+
+
 def half_resolution(camera, image: np.ndarray):
     """The camera and image at half resolution: 2x2 box averages (an odd last row or
     column dropped) and halved intrinsics, so that pixel centres stay on the same rays
-    (the new pixel i covers old pixels 2i and 2i + 1, centred at 2i + 1 = 2 (i + 0.5))."""
+    (the new pixel i covers old pixels 2i and 2i + 1, centred at 2i + 1 = 2 (i + 0.5)).
+    A camera with a ray table (distortion) gets the normalized means of its blocks'
+    rays: the ray through the block's centre where the distortion is smooth."""
     from .camera import Camera
 
     h, w = (image.shape[0] // 2) * 2, (image.shape[1] // 2) * 2
-    small = image[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean(axis=(1, 3))
-    half = Camera.pinhole(
-        w // 2, h // 2, camera.fx / 2, camera.fy / 2, camera.cx / 2, camera.cy / 2, camera.c2w
-    )
-    return half, np.ascontiguousarray(small, dtype=np.float32)
+    small = np.ascontiguousarray(_block_means(image, h, w), dtype=np.float32)
+    intrinsics = (camera.fx / 2, camera.fy / 2, camera.cx / 2, camera.cy / 2)
+    if camera.ray_table is None:
+        return Camera.pinhole(w // 2, h // 2, *intrinsics, camera.c2w), small
+    table = _block_means(camera.ray_table.reshape(camera.height, camera.width, 3), h, w)
+    table = table.reshape(-1, 3)
+    table /= np.linalg.norm(table, axis=1, keepdims=True)
+    half = Camera.with_ray_table(w // 2, h // 2, *intrinsics, camera.c2w, camera.model, table)
+    return half, small
 
 
 def _separate_duplicates(points: np.ndarray) -> np.ndarray:

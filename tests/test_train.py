@@ -210,3 +210,17 @@ def test_runs_saved_before_coarse_to_fine_resume_at_full_resolution(device, data
         f.attrs["config"] = json.dumps(values)
     _, stored, _ = load_train_state(path, device)
     assert stored.coarse_until == 0.0
+
+
+def test_half_resolution_of_a_distorted_camera_averages_its_rays(rng):
+    from radfoam_cl.camera import Camera, look_at
+    from radfoam_cl.train import half_resolution
+
+    base = Camera.pinhole(6, 4, 5.0, 5.0, 3.0, 2.0, look_at([0.0, -2.0, 0.5], [0, 0, 0]))
+    table = rng.normal(0, 0.05, (24, 3)) + [0.0, 0.0, 1.0]
+    table /= np.linalg.norm(table, axis=1, keepdims=True)
+    camera = Camera.with_ray_table(6, 4, 5.0, 5.0, 3.0, 2.0, base.c2w, "opencv", table)
+    half, small = half_resolution(camera, rng.uniform(0, 1, (4, 6, 3)))
+    assert (half.width, half.height, half.model) == (3, 2, "opencv") and small.shape == (2, 3, 3)
+    block = table.reshape(4, 6, 3)[2:4, 2:4].reshape(-1, 3).mean(axis=0)
+    np.testing.assert_allclose(half.ray_table[1 * 3 + 1], block / np.linalg.norm(block))
