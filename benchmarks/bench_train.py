@@ -48,7 +48,13 @@ def instrumented_step(trainer: Trainer) -> dict:
     )
 
     def backward():
-        traced.backward_device(grad, trainer.zero_depth, float(w * h), check=False)
+        traced.backward_device(
+            grad,
+            trainer.zero_depth,
+            float(w * h),
+            check=False,
+            grad_depth_sq_buf=trainer.zero_depth,
+        )
         trainer.stats.accumulate(state.foam)  # densification statistics, as in step()
 
     _, times["backward"] = timed(device, backward)

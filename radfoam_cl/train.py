@@ -368,19 +368,19 @@ class Trainer:
         self.loss = PhotometricLoss(self.device, config.ssim_weight)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
         ctx, ro = self.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        self.targets = [
-            cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in dataset.images
-        ]
+
+        def upload(images):
+            return [cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in images]
+
+        self.targets = upload(dataset.images)
         # Coarsest first: coarse[k] is at 1 / 2^(coarse_levels - k) resolution.
         self.coarse = []
         if config.coarse_until > 0:
             level = list(zip(dataset.cameras, dataset.images, strict=True))
             for _ in range(config.coarse_levels):
                 level = [half_resolution(c, im) for c, im in level]
-                buffers = [
-                    cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for _, im in level
-                ]
-                self.coarse.insert(0, ([camera for camera, _ in level], buffers))
+                cameras, images = zip(*level, strict=True)
+                self.coarse.insert(0, (list(cameras), upload(images)))
         largest = max(c.n_pixels for c in dataset.cameras)
         self.zero_depth = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * largest)
         cl.enqueue_fill_buffer(

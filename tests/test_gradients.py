@@ -23,21 +23,11 @@ def cotangent_with_depth_sq(rng, n):
     return (*cotangent(rng, n), rng.normal(size=n))
 
 
-def kernel_and_reference_gradients(device, foam, origins, directions, cotangents, near=0.0):
-    """The kernel's backward and the reference's gradients for one cotangent
+def reference_gradients(foam, origins, directions, cotangents, near=0.0):
+    """The float64 reference's gradients of the cotangent-weighted outputs
     (grad_rgb, grad_alpha, grad_depth, grad_depth_sq), rays traced to the end."""
     grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangents
-    traced = rf.trace(
-        foam,
-        origins,
-        directions,
-        background=BACKGROUND,
-        transmittance_threshold=0.0,
-        device=device,
-        near=near,
-    )
-    grads = traced.backward(grad_rgb, grad_alpha, grad_depth, grad_depth_sq)
-    expected = tet_gradients.render_gradients(
+    return tet_gradients.render_gradients(
         foam.mesh.delaunay.points,
         foam.density_raw,
         foam.sh,
@@ -51,6 +41,33 @@ def kernel_and_reference_gradients(device, foam, origins, directions, cotangents
         grad_depth_sq,
         near,
     )
+
+
+def weighted_outputs(points, density, sh, tets, origins, directions, cotangents, near=0.0):
+    """The reference forward's outputs weighted by the cotangents: the scalar whose
+    finite differences the analytic gradients are checked against."""
+    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangents
+    rgb, alpha, depth, depth_sq = tet_render.render_rays(
+        points, density, sh, tets, origins, directions, BACKGROUND, 0.0, True, near
+    )
+    return (
+        (rgb * grad_rgb).sum() + alpha @ grad_alpha + depth @ grad_depth + depth_sq @ grad_depth_sq
+    )
+
+
+def kernel_and_reference_gradients(device, foam, origins, directions, cotangents, near=0.0):
+    """The kernel's backward and the reference's gradients for one cotangent."""
+    traced = rf.trace(
+        foam,
+        origins,
+        directions,
+        background=BACKGROUND,
+        transmittance_threshold=0.0,
+        device=device,
+        near=near,
+    )
+    grads = traced.backward(*cotangents)
+    expected = reference_gradients(foam, origins, directions, cotangents, near)
     return (grads.points, grads.density_raw, grads.sh), expected
 
 
@@ -77,32 +94,12 @@ def test_reference_gradients_match_finite_differences(rng):
     sh = foam.sh.astype(np.float64)
     tets = foam.mesh.tets
     origins, directions = mixed_rays(rng, 3, 3)
-    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangent_with_depth_sq(rng, len(origins))
+    cotangents = cotangent_with_depth_sq(rng, len(origins))
 
     def loss(p, d, s):
-        rgb, alpha, depth, depth_sq = tet_render.render_rays(
-            p, d, s, tets, origins, directions, BACKGROUND, 0.0, with_depth_sq=True
-        )
-        return (
-            (rgb * grad_rgb).sum()
-            + alpha @ grad_alpha
-            + depth @ grad_depth
-            + depth_sq @ grad_depth_sq
-        )
+        return weighted_outputs(p, d, s, tets, origins, directions, cotangents)
 
-    g_points, g_density, g_sh = tet_gradients.render_gradients(
-        points,
-        density,
-        sh,
-        tets,
-        origins,
-        directions,
-        grad_rgb,
-        grad_alpha,
-        grad_depth,
-        BACKGROUND,
-        grad_depth_sq,
-    )
+    g_points, g_density, g_sh = reference_gradients(foam, origins, directions, cotangents)
     touched = np.nonzero(np.abs(g_density) > 1e-6)[0]
     assert len(touched) >= 6, "the rays must see some points"
     h = 1e-6
@@ -212,22 +209,13 @@ def test_near_cut_gradients(device, rng):
     origins, directions = mixed_rays(rng, 4, 4)
     near = 0.3
     cotangents = cotangent_with_depth_sq(rng, len(origins))
-    grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangents
     grads, expected = kernel_and_reference_gradients(
         device, foam, origins, directions, cotangents, near
     )
     assert_gradients_match(grads, expected, 1e-2)
 
     def loss(p):
-        rgb, alpha, depth, depth_sq = tet_render.render_rays(
-            p, density, sh, tets, origins, directions, BACKGROUND, 0.0, True, near
-        )
-        return (
-            (rgb * grad_rgb).sum()
-            + alpha @ grad_alpha
-            + depth @ grad_depth
-            + depth_sq @ grad_depth_sq
-        )
+        return weighted_outputs(p, density, sh, tets, origins, directions, cotangents, near)
 
     h = 1e-6
     touched = np.nonzero(np.abs(expected[0]).max(axis=1) > 1e-6)[0]
