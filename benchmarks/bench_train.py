@@ -6,6 +6,14 @@ crops) with --points initial points (default: 30k and 100k), a few warm-up itera
 first. Each stage is timed with the queue drained around it, so stages do not overlap.
 
     python benchmarks/bench_train.py [--points 30000 100000] [--size 256] [--iterations 10]
+
+With ``--scene DATA``: an end-to-end run instead, Trainer.train on that dataset with a
+preset's configuration (``--set KEY=JSON`` on top) up to ``--until`` (a fraction of the
+preset's iterations, so the coarse-to-fine and densification schedules are the real
+ones): training rays per second over the whole wall time, and the share of it spent
+in mesh rebuilds and densification on the host.
+
+    python benchmarks/bench_train.py --scene benchmarks/scenes/cache/checker360 --preset default
 """
 
 from __future__ import annotations
@@ -66,8 +74,35 @@ def instrumented_step(trainer: Trainer) -> dict:
     return times
 
 
+def end_to_end(args, device) -> None:
+    import json
+
+    from radfoam_cl.presets import config_for_dataset
+
+    dataset = load_dataset(args.scene, "train")
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    config = config_for_dataset(dataset, args.preset, overrides)
+    until = max(1, round(args.until * config.iterations))
+    trainer = Trainer(config, dataset, device)
+    start = time.perf_counter()
+    trainer.train(until=until, progress=False)
+    wall = time.perf_counter() - start
+    t = trainer.timings
+    print(
+        f"{args.scene.name}, preset {args.preset} {' '.join(args.set)}: {until} of "
+        f"{config.iterations} iterations in {wall:.1f} s, {trainer.state.foam.n_points} points; "
+        f"{t['rays'] / wall / 1e3:.1f} k training rays/s; mesh rebuilds and densification "
+        f"{t.get('mesh_seconds', 0.0):.1f} s ({100 * t.get('mesh_seconds', 0.0) / wall:.1f}%, "
+        f"{t.get('rebuilds', 0)} of them)"
+    )
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", type=Path, help="dataset folder: end-to-end run")
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--until", type=float, default=1.0, help="fraction of the iterations")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
     parser.add_argument("--points", type=int, nargs="+", default=[30_000, 100_000])
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--iterations", type=int, default=10)
@@ -75,6 +110,9 @@ def main():
     args = parser.parse_args()
     device = get_device()
     print(f"device: {device.name}")
+    if args.scene is not None:
+        end_to_end(args, device)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "scene"
         write_scene(root, SceneSpec(n_train=4, n_test=1, width=args.size, height=args.size))

@@ -1,48 +1,53 @@
 /* Ray generation, one work-item per pixel (DESIGN.md section 3: OpenCV frame,
  * pixel centres at (i + 0.5, j + 0.5), unit directions).  A window of the image
- * (offset, size) can be generated alone, for training on random crops. */
+ * (offset, size) can be generated alone, for training on random crops, and written
+ * from ray `first` of the output on, so that windows of several cameras can share one
+ * ray buffer (training on patches of many views). */
 
-/* Ray `gid`: from the camera centre along camera-frame direction d, rotated into the
+/* Ray `index`: from the camera centre along camera-frame direction d, rotated into the
  * world and normalized. */
-inline void write_world_ray(__global const float *c2w,  // [4, 4] row-major camera-to-world
-                            float4 d, int gid,
-                            __global float4 *ray_origins,  // [h*w]
-                            __global float4 *ray_dirs) {   // [h*w]
+INLINE void write_world_ray(__global const float *c2w,  // [4, 4] row-major camera-to-world
+                            float4 d, int index,
+                            __global float4 *ray_origins,  // [> index]
+                            __global float4 *ray_dirs) {   // [> index]
     float dx = c2w[0] * d.x + c2w[1] * d.y + c2w[2] * d.z;
     float dy = c2w[4] * d.x + c2w[5] * d.y + c2w[6] * d.z;
     float dz = c2w[8] * d.x + c2w[9] * d.y + c2w[10] * d.z;
     float inv_norm = rsqrt(dx * dx + dy * dy + dz * dz);
-    ray_origins[gid] = (float4)(c2w[3], c2w[7], c2w[11], 0.0f);
-    ray_dirs[gid] = (float4)(dx * inv_norm, dy * inv_norm, dz * inv_norm, 0.0f);
+    ray_origins[index] = (float4)(c2w[3], c2w[7], c2w[11], 0.0f);
+    ray_dirs[index] = (float4)(dx * inv_norm, dy * inv_norm, dz * inv_norm, 0.0f);
 }
 
 __kernel void pinhole_rays(const int width, const int height,  /* of the window */
                            const int2 offset,                  /* window origin in pixels */
+                           const int first,                    /* output index of its first ray */
                            const float4 intrinsics,            // fx, fy, cx, cy
                            __global const float *c2w,          // [4, 4] row-major camera-to-world
-                           __global float4 *ray_origins,       // [h*w]
-                           __global float4 *ray_dirs) {        // [h*w]
+                           __global float4 *ray_origins,       // [first + h*w]
+                           __global float4 *ray_dirs) {        // [first + h*w]
     int gid = get_global_id(0);
     if (gid >= width * height) return;
     int col = gid % width + offset.x;
     int row = gid / width + offset.y;
     float x = ((float)col + 0.5f - intrinsics.z) / intrinsics.x;
     float y = ((float)row + 0.5f - intrinsics.w) / intrinsics.y;
-    write_world_ray(c2w, (float4)(x, y, 1.0f, 0.0f), gid, ray_origins, ray_dirs);
+    write_world_ray(c2w, (float4)(x, y, 1.0f, 0.0f), first + gid, ray_origins, ray_dirs);
 }
 
 /* Cameras with distortion: camera-frame rays per pixel, precomputed on the host from
  * the model's exact unprojection, rotated into the world here. */
 __kernel void table_rays(const int width, const int height,  /* of the window */
                          const int2 offset,                  /* window origin in pixels */
+                         const int first,                    /* output index of its first ray */
                          const int image_width,
                          __global const float *c2w,          // [4, 4] row-major camera-to-world
                          __global const float4 *ray_table,   // [H*W] camera frame, unit
-                         __global float4 *ray_origins,       // [h*w]
-                         __global float4 *ray_dirs) {        // [h*w]
+                         __global float4 *ray_origins,       // [first + h*w]
+                         __global float4 *ray_dirs) {        // [first + h*w]
     int gid = get_global_id(0);
     if (gid >= width * height) return;
     int col = gid % width + offset.x;
     int row = gid / width + offset.y;
-    write_world_ray(c2w, ray_table[row * image_width + col], gid, ray_origins, ray_dirs);
+    write_world_ray(c2w, ray_table[row * image_width + col], first + gid, ray_origins,
+                    ray_dirs);
 }

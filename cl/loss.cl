@@ -4,7 +4,9 @@
  * SSIM follows 3DGS: per channel, separable 11-tap Gaussian (sigma 1.5) with zero
  * padding, population moments, C1 = 0.01^2, C2 = 0.03^2, mean over every pixel and
  * channel.  Its gradient is three more blurs of per-pixel terms (the blur is
- * self-adjoint).  Planes are [n_planes, h, w] float arrays.
+ * self-adjoint).  Planes are [n_planes, h, w] float arrays.  The h rows may hold
+ * several images of equal size stacked (blocks, see gaussian_blur): SSIM is then the
+ * mean of their SSIMs.
  */
 
 #define SSIM_RADIUS 5
@@ -13,12 +15,12 @@
 #define MOMENT_PLANES 15 /* per channel: x, y, x^2, y^2, x*y */
 #define GRADIENT_PLANES 9 /* per channel: alpha, beta, gamma */
 
-inline float4 target_pixel(__global const float4 *target, int target_width, int2 offset,
+INLINE float4 target_pixel(__global const float4 *target, int target_width, int2 offset,
                            int col, int row) {
     return target[(size_t)(row + offset.y) * target_width + (col + offset.x)];
 }
 
-inline float channel(float4 v, int c) { return c == 0 ? v.x : (c == 1 ? v.y : v.z); }
+INLINE float channel(float4 v, int c) { return c == 0 ? v.x : (c == 1 ? v.y : v.z); }
 
 __kernel void ssim_moments(const int width, const int height, const int target_width,
                            const int2 offset,
@@ -41,21 +43,24 @@ __kernel void ssim_moments(const int width, const int height, const int target_w
     }
 }
 
-/* One separable pass of the Gaussian: along rows (step 1) or columns (step w). */
-inline float blur_at(__global const float *plane, __constant const float *weights, int col,
-                     int row, int width, int height, int along_rows) {
+/* One separable pass of the Gaussian: along rows (step 1) or columns (step w).  The
+ * rows form independent images of block_height rows each (patches of several views
+ * stacked; block_height = height for one image): zero padding at every block's edge. */
+INLINE float blur_at(__global const float *plane, __constant const float *weights, int col,
+                     int row, int width, int block_height, int along_rows) {
     float acc = 0.0f;
+    int top = row - row % block_height;
     for (int k = -SSIM_RADIUS; k <= SSIM_RADIUS; ++k) {
         int c = along_rows ? col + k : col;
         int r = along_rows ? row : row + k;
-        if (c >= 0 && c < width && r >= 0 && r < height)
+        if (c >= 0 && c < width && r >= top && r < top + block_height)
             acc += weights[k + SSIM_RADIUS] * plane[r * width + c];
     }
     return acc;
 }
 
-__kernel void gaussian_blur(const int width, const int height, const int n_planes,
-                            const int along_rows,
+__kernel void gaussian_blur(const int width, const int height, const int block_height,
+                            const int n_planes, const int along_rows,
                             __constant const float *weights,  // [11]
                             __global const float *src,        // [n_planes, h, w]
                             __global float *dst) {            // [n_planes, h, w]
@@ -64,7 +69,7 @@ __kernel void gaussian_blur(const int width, const int height, const int n_plane
     if (gid >= n * n_planes) return;
     int plane = gid / n, pixel = gid % n;
     dst[gid] = blur_at(src + (size_t)plane * n, weights, pixel % width, pixel / width, width,
-                       height, along_rows);
+                       block_height, along_rows);
 }
 
 /* Per pixel: the SSIM map and the terms whose blurs give its gradient; the loss terms

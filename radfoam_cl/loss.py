@@ -68,20 +68,32 @@ class PhotometricLoss:
         self.partials = cl.Buffer(ctx, rw, size=16 * self.n_groups)
         self._size = (width, height)
 
-    def _blur(self, planes, n_planes: int, width: int, height: int):
+    def _blur(self, planes, n_planes: int, width: int, height: int, block_height: int):
         """Separable blur of ``planes`` in place (through the scratch buffer)."""
         kernel = self.device.kernel("loss", "gaussian_blur")
         n = width * height * n_planes
-        args = (np.int32(width), np.int32(height), np.int32(n_planes))
+        args = (np.int32(width), np.int32(height), np.int32(block_height), np.int32(n_planes))
         self.device.launch(kernel, n, *args, np.int32(1), self.weights, planes, self.scratch)
         self.device.launch(kernel, n, *args, np.int32(0), self.weights, self.scratch, planes)
 
     def compute(
-        self, pred_buf, target_buf, width: int, height: int, target_width: int, offset=(0, 0)
+        self,
+        pred_buf,
+        target_buf,
+        width: int,
+        height: int,
+        target_width: int,
+        offset=(0, 0),
+        block_height: int | None = None,
     ):
         """Loss of the h x w prediction ``pred_buf`` (float4 [h*w]) against the window at
         ``offset`` (x, y) of ``target_buf`` (float4 [H*W], row length target_width).
+        ``block_height``: the rows are independent images of this many rows each (the
+        default: one image), SSIM the mean of theirs (patches of several views).
         Returns the gradient buffer (float4 [h*w]: dL/drgb, 0)."""
+        block_height = height if block_height is None else int(block_height)
+        if block_height < 1 or height % block_height:
+            raise ValueError(f"block_height {block_height} must divide the height {height}")
         self._allocate(width, height)
         dev = self.device
         n = width * height
@@ -94,7 +106,7 @@ class PhotometricLoss:
         dev.launch(
             dev.kernel("loss", "ssim_moments"), n, *geometry, pred_buf, target_buf, self.moments
         )
-        self._blur(self.moments, 15, width, height)
+        self._blur(self.moments, 15, width, height, block_height)
         dev.launch(
             dev.kernel("loss", "ssim_terms"),
             n,
@@ -105,7 +117,7 @@ class PhotometricLoss:
             self.gradient_planes,
             self.pixel_terms,
         )
-        self._blur(self.gradient_planes, 9, width, height)
+        self._blur(self.gradient_planes, 9, width, height, block_height)
         dev.launch(
             dev.kernel("loss", "loss_gradient"),
             n,
@@ -189,9 +201,14 @@ class DistortionLoss:
 
 
 def photometric_loss(
-    pred: np.ndarray, target: np.ndarray, ssim_weight: float = 0.2, device: Device | None = None
+    pred: np.ndarray,
+    target: np.ndarray,
+    ssim_weight: float = 0.2,
+    device: Device | None = None,
+    block_height: int | None = None,
 ) -> tuple[LossValues, np.ndarray]:
-    """Host convenience (tests, evaluation): loss values and dL/dpred for (H, W, 3)."""
+    """Host convenience (tests, evaluation): loss values and dL/dpred for (H, W, 3);
+    ``block_height`` as in PhotometricLoss.compute."""
     import pyopencl as cl
 
     pred = np.asarray(pred, dtype=np.float32)
@@ -209,7 +226,9 @@ def photometric_loss(
         padded[:, :3] = image.reshape(-1, 3)
         return cl.Buffer(ctx, ro, hostbuf=padded)
 
-    grad_buf = loss.compute(upload(pred), upload(target), width, height, width)
+    grad_buf = loss.compute(
+        upload(pred), upload(target), width, height, width, block_height=block_height
+    )
     grad = np.empty((height * width, 4), dtype=np.float32)
     cl.enqueue_copy(loss.device.queue, grad, grad_buf)
     return loss.values(), grad[:, :3].reshape(height, width, 3)

@@ -429,14 +429,24 @@ def camera_rays_on_device(camera: Camera, device: Device, window=None):
     ``window`` = (x, y, width, height) (default: the whole image), row-major."""
     import pyopencl as cl
 
-    x0, y0, width, height = window or (0, 0, camera.width, camera.height)
+    _, _, width, height = window or (0, 0, camera.width, camera.height)
     mf = cl.mem_flags
     n = width * height
     origins_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
     dirs_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
+    ev = write_camera_rays(camera, device, window, origins_buf, dirs_buf, 0)
+    return origins_buf, dirs_buf, device.event_seconds(ev)
+
+
+def write_camera_rays(camera: Camera, device: Device, window, origins_buf, dirs_buf, first: int):
+    """Launch the kernel writing the rays of ``window`` (default: the whole image) into
+    rows ``first`` on of ``origins_buf`` and ``dirs_buf`` (float4). Returns its event."""
+    import pyopencl as cl
+
+    x0, y0, width, height = window or (0, 0, camera.width, camera.height)
     c2w = cl.Buffer(
         device.context,
-        mf.READ_ONLY | mf.COPY_HOST_PTR,
+        cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
         hostbuf=np.ascontiguousarray(camera.c2w, dtype=np.float32),
     )
     if camera.ray_table is not None:
@@ -449,10 +459,17 @@ def camera_rays_on_device(camera: Camera, device: Device, window=None):
     else:
         raise ValueError(f"camera model {camera.model!r} has neither a ray kernel nor a table")
     offset = np.array([x0, y0], dtype=np.int32)
-    ev = device.launch(
-        kernel, n, np.int32(width), np.int32(height), offset, *model_args, origins_buf, dirs_buf
+    return device.launch(
+        kernel,
+        width * height,
+        np.int32(width),
+        np.int32(height),
+        offset,
+        np.int32(first),
+        *model_args,
+        origins_buf,
+        dirs_buf,
     )
-    return origins_buf, dirs_buf, device.event_seconds(ev)
 
 
 def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:
@@ -489,6 +506,41 @@ def trace_camera(
     hull_faces = front_facing_hull_faces(foam, camera.centre) if start_tet < 0 else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
     traced.kernel_seconds["rays"] = ray_seconds
+    traced.forward()
+    return traced
+
+
+def trace_windows(
+    foam: Foam,
+    cameras: list[Camera],
+    windows: list,
+    background=(0.0, 0.0, 0.0),
+    transmittance_threshold: float = 1e-4,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    device: Device | None = None,
+    near: float = 0.0,
+) -> TracedRays:
+    """trace() for one window (x, y, w, h) of each camera, in one launch: the rays of
+    window i follow those of window i - 1, each row-major (the trainer's patches of
+    many views). ``near`` as in trace_camera."""
+    import pyopencl as cl
+
+    if len(cameras) != len(windows) or not cameras:
+        raise ValueError("trace_windows needs one window per camera, at least one")
+    config = _config(background, transmittance_threshold, max_steps, near)
+    device = device or get_device()
+    counts = [w * h for _, _, w, h in windows]
+    n_rays = int(sum(counts))
+    mf = cl.mem_flags
+    origins_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n_rays)
+    dirs_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n_rays)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+    for camera, window, start in zip(cameras, windows, first, strict=True):
+        write_camera_rays(camera, device, window, origins_buf, dirs_buf, int(start))
+    # One point location per camera: its window's rays share its centre.
+    start_tets = foam.mesh.locate(np.array([c.centre for c in cameras]))
+    inside_tet = np.repeat(np.asarray(start_tets, dtype=np.int32), counts)
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config)
     traced.forward()
     return traced
 

@@ -14,6 +14,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,7 +25,7 @@ from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss
 from .mesh import build_mesh
 from .optim import Adam, Schedule
-from .render import RenderConfig, trace_camera
+from .render import RenderConfig, trace_camera, trace_windows
 
 
 @dataclass
@@ -64,6 +65,11 @@ class TrainConfig:
     # measured 3.4 dB worse on the built-in scene (benchmarks/README.md).
     shell_density: float = -3.0
     crop_size: int = 64  # square random crops; 0 = whole images
+    # Each iteration's crop_size^2 rays as square patches of this side from as many
+    # random views (16: sixteen 16x16 patches of sixteen views), SSIM per patch; 0: one
+    # crop of one view. Spreading a step's rays over the scene gives every point more,
+    # less correlated gradient steps (NeRF trains on rays drawn from all images).
+    patch_size: int = 0
     ssim_weight: float = 0.2
     # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
     # the compositing weights' spread along each ray relative to its depth. It pulls
@@ -142,8 +148,8 @@ class TrainConfig:
             raise ValueError("coarse_levels must be 1, 2 or 3")
         if self.downsample not in (1, 2, 4, 8):
             raise ValueError("downsample must be 1, 2, 4 or 8")
-        if self.crop_size < 0:
-            raise ValueError("crop_size must be >= 0")
+        if self.crop_size < 0 or self.patch_size < 0:
+            raise ValueError("crop_size and patch_size must be >= 0")
         for name in ("densify_from", "densify_until", "densify_every"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a fraction of the iterations in (0, 1]")
@@ -324,6 +330,14 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
     return Foam(points, density, sh)
 
 
+class Level(NamedTuple):
+    """The training images at one resolution: cameras, device targets, host images."""
+
+    cameras: list
+    targets: list
+    images: list
+
+
 @dataclass
 class TrainState:
     foam: Foam
@@ -373,6 +387,7 @@ class Trainer:
             return [cl.Buffer(ctx, ro, hostbuf=as_float4(im.reshape(-1, 3))) for im in images]
 
         self.targets = upload(dataset.images)
+        self.full = Level(dataset.cameras, self.targets, dataset.images)
         # Coarsest first: coarse[k] is at 1 / 2^(coarse_levels - k) resolution.
         self.coarse = []
         if config.coarse_until > 0:
@@ -380,8 +395,10 @@ class Trainer:
             for _ in range(config.coarse_levels):
                 level = [half_resolution(c, im) for c, im in level]
                 cameras, images = zip(*level, strict=True)
-                self.coarse.insert(0, (list(cameras), upload(images)))
-        largest = max(c.n_pixels for c in dataset.cameras)
+                self.coarse.insert(0, Level(list(cameras), upload(images), list(images)))
+        self.patch_target = None  # device buffer of the stacked patch targets
+        # Rays per step: a crop, an image, or patches (up to ~crop_size^2 + a patch).
+        largest = max(max(c.n_pixels for c in dataset.cameras), 2 * config.crop_size**2)
         self.zero_depth = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * largest)
         cl.enqueue_fill_buffer(
             self.device.queue, self.zero_depth, np.float32(0), 0, self.zero_depth.size
@@ -396,8 +413,8 @@ class Trainer:
         self.timings: dict[str, float] = {}
 
     # -- one iteration ---------------------------------------------------------------
-    def _window(self, camera):
-        size = self.config.crop_size
+    def _window(self, camera, size: int | None = None):
+        size = self.config.crop_size if size is None else size
         if size == 0 or (size >= camera.width and size >= camera.height):
             return (0, 0, camera.width, camera.height)
         w, h = min(size, camera.width), min(size, camera.height)
@@ -443,26 +460,83 @@ class Trainer:
             cfg.near,
         )
 
-    def _level(self):
-        """(cameras, target buffers) this iteration trains on."""
+    def _level(self) -> Level:
+        """The resolution this iteration trains on."""
         if self.coarse:
             fraction = self.state.iteration / (self.config.coarse_until * self.config.iterations)
             if fraction < 1.0:
                 return self.coarse[int(fraction * len(self.coarse))]
-        return self.dataset.cameras, self.targets
+        return self.full
+
+    def _patch_side(self, level: Level) -> int:
+        """Side of this level's patches; 0: train on one crop (patches off, or a crop no
+        larger than one patch)."""
+        size, crop = self.config.patch_size, self.config.crop_size
+        if size == 0 or crop == 0 or size >= crop:
+            return 0
+        return min(size, *(min(c.width, c.height) for c in level.cameras))
+
+    def _trace_patches(self, level: Level, side: int, background):
+        """crop_size^2 rays as side x side patches of random views, stacked in rows;
+        their targets gathered into one buffer. Returns (traced, targets buffer, views,
+        windows)."""
+        import pyopencl as cl
+
+        state = self.state
+        count = max(1, round(self.config.crop_size**2 / side**2))
+        # Distinct views; every view once before any twice when there are fewer.
+        n_views = len(self.dataset)
+        views = np.concatenate(
+            [state.rng.permutation(n_views) for _ in range(-(-count // n_views))]
+        )
+        views = views[:count]
+        cameras = [level.cameras[int(i)] for i in views]
+        windows = [self._window(camera, side) for camera in cameras]
+        stacked = np.concatenate(
+            [
+                level.images[int(i)][y0 : y0 + side, x0 : x0 + side]
+                for i, (x0, y0, _, _) in zip(views, windows, strict=True)
+            ]
+        )
+        host = as_float4(stacked.reshape(-1, 3))
+        if self.patch_target is None or self.patch_target.size != host.nbytes:
+            self.patch_target = cl.Buffer(self.device.context, cl.mem_flags.READ_ONLY, host.nbytes)
+        cl.enqueue_copy(self.device.queue, self.patch_target, host)
+        cfg = self.render_config
+        traced = trace_windows(
+            state.foam,
+            cameras,
+            windows,
+            cfg.background if background is None else background,
+            cfg.transmittance_threshold,
+            cfg.max_steps,
+            self.device,
+            cfg.near,
+        )
+        return traced, self.patch_target, views, windows
 
     def step(self) -> None:
         state = self.state
-        cameras, targets = self._level()
-        index = int(state.rng.integers(len(self.dataset)))
-        camera = cameras[index]
-        window = self._window(camera)
-        x0, y0, w, h = window
+        level = self._level()
         background = None
-        if self.config.random_background and self.dataset.opaque:
-            background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
-        traced = self.trace_window(camera, window, background)
-        grad = self.loss.compute(traced.colour_buf, targets[index], w, h, camera.width, (x0, y0))
+        side = self._patch_side(level)
+        if side:
+            if self.config.random_background and self.dataset.opaque:
+                background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
+            traced, target, views, _ = self._trace_patches(level, side, background)
+            w, h = side, side * len(views)
+            grad = self.loss.compute(traced.colour_buf, target, w, h, w, block_height=side)
+        else:
+            index = int(state.rng.integers(len(self.dataset)))
+            camera = level.cameras[index]
+            window = self._window(camera)
+            x0, y0, w, h = window
+            if self.config.random_background and self.dataset.opaque:
+                background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
+            traced = self.trace_window(camera, window, background)
+            grad = self.loss.compute(
+                traced.colour_buf, level.targets[index], w, h, camera.width, (x0, y0)
+            )
         grad_depth = grad_depth_sq = self.zero_depth
         if self.config.distortion_weight > 0:
             grad_depth, grad_depth_sq = self.distortion.add(
@@ -474,6 +548,7 @@ class Trainer:
             grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq
         )
         self.stats.accumulate(state.foam)
+        self.timings["rays"] = self.timings.get("rays", 0) + w * h
         rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
         state.adam.step(self._param_groups(), rates)
         state.iteration += 1
@@ -580,6 +655,7 @@ class Trainer:
         inverted = self.count_inverted()
         rebuilt = False
         changes = {"pruned": 0, "added": 0}
+        start = time.perf_counter()
         if self.state.iteration in self.densify_steps:
             changes = self.densify()
             rebuilt = True
@@ -589,6 +665,12 @@ class Trainer:
         ):
             self.rebuild_mesh()
             rebuilt = True
+        if rebuilt:
+            # Host time of rebuilds and densification (the device idles meanwhile).
+            self.timings["mesh_seconds"] = self.timings.get("mesh_seconds", 0.0) + (
+                time.perf_counter() - start
+            )
+            self.timings["rebuilds"] = self.timings.get("rebuilds", 0) + 1
         record = {
             "iteration": self.state.iteration,
             "loss": values.loss,

@@ -41,6 +41,23 @@ def test_kernel_matches_reference(device, rng, ssim_weight):
     np.testing.assert_allclose(grad, want, atol=1e-5 * np.abs(want).max())
 
 
+def test_stacked_patches_are_independent_images(device, rng):
+    """Patches of several views stacked in rows: the loss is the mean of the patches'
+    losses (SSIM padded at every patch's edge), the gradient each patch's over their count."""
+    patches = [images(rng, 9, 13) for _ in range(3)]
+    pred = np.concatenate([p for p, _ in patches])
+    target = np.concatenate([t for _, t in patches])
+    values, grad = photometric_loss(pred, target, 0.2, device=device, block_height=9)
+    want_loss = np.mean([ref.loss(p, t, 0.2) for p, t in patches])
+    assert values.loss == pytest.approx(want_loss, abs=1e-5)
+    want = np.concatenate([ref.loss_gradient(p, t, 0.2) for p, t in patches]) / len(patches)
+    np.testing.assert_allclose(grad, want, atol=1e-5 * np.abs(want).max())
+    whole, _ = photometric_loss(pred, target, 0.2, device=device)
+    assert abs(whole.loss - values.loss) > 1e-4  # the blocks do change the SSIM
+    with pytest.raises(ValueError, match="block_height"):
+        photometric_loss(pred, target, device=device, block_height=10)
+
+
 def test_identical_images_give_perfect_ssim(device, rng):
     _, target = images(rng)
     values, grad = photometric_loss(target, target, device=device)

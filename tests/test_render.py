@@ -166,6 +166,29 @@ def test_render_camera_matches_render_rays(device, rng):
             assert (image.alpha > 0).any() and (image.alpha == 0).any()
 
 
+def test_windows_of_several_cameras_trace_as_each_camera_alone(device, rng):
+    """trace_windows: the rays of each window, in order, as trace_camera traces them
+    (one camera inside the hull, one outside)."""
+    from radfoam_cl.render import trace_camera, trace_windows
+
+    foam = random_foam(rng, n_points=300, sh_degree=1)
+    cameras = [
+        rf.Camera.pinhole(24, 16, 20.0, 20.0, 12.0, 8.0, rf.look_at(eye, [0, 0, 0]))
+        for eye in ([0.1, -0.2, 0.05], [0.0, -3.0, 0.5], [0.2, 0.1, -0.1])
+    ]
+    windows = [(3, 2, 8, 8), (10, 5, 8, 8), (0, 0, 8, 8)]
+    out = trace_windows(foam, cameras, windows, BACKGROUND, device=device).output()
+    assert_finite(out.rgb, out.depth)
+    for k, (camera, window) in enumerate(zip(cameras, windows, strict=True)):
+        alone = trace_camera(foam, camera, BACKGROUND, device=device, window=window).output()
+        rows = slice(64 * k, 64 * (k + 1))
+        np.testing.assert_array_equal(out.rgb[rows], alone.rgb)
+        np.testing.assert_array_equal(out.depth[rows], alone.depth)
+    assert (out.alpha[64:128] > 0).any()
+    with pytest.raises(ValueError, match="one window per camera"):
+        trace_windows(foam, cameras, windows[:2], device=device)
+
+
 @pytest.mark.parametrize("near", [0.05, 0.4])
 def test_near_distance_cuts_the_ray(device, rng, near):
     """Only the ray beyond ``near`` is composited (cut inside a tet where it falls)."""

@@ -32,6 +32,32 @@ def test_training_raises_psnr(device, dataset):
     assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
 
 
+def test_patches_of_many_views_train(device, dataset):
+    """patch_size: each step's rays come from several views, each patch's target
+    gathered beside it; training on them raises PSNR like crops do."""
+    from radfoam_cl.evaluate import evaluate
+
+    config = tiny_config(iterations=150, densify=False, patch_size=8, coarse_until=0.5)
+    trainer = Trainer(config, dataset, device)
+    assert trainer._patch_side(trainer._level()) == 8
+    before = evaluate(trainer.state.foam, dataset, device)["psnr"]
+    traced, target, views, windows = trainer._trace_patches(trainer.full, 8, None)
+    assert len(views) == 9 and traced.n_rays == 9 * 64  # crop 24^2 = 9 patches of 8^2
+    # Distinct views while there are enough of them.
+    assert len(set(views.tolist())) == min(9, len(dataset))
+    stacked = np.empty((9 * 64, 4), np.float32)
+    cl.enqueue_copy(device.queue, stacked, target)
+    want = [
+        dataset.images[i][y : y + 8, x : x + 8]
+        for i, (x, y, _, _) in zip(views, windows, strict=True)
+    ]
+    np.testing.assert_array_equal(stacked[:, :3], np.concatenate(want).reshape(-1, 3))
+    state = trainer.train(progress=False)
+    after = evaluate(state.foam, dataset, device)["psnr"]
+    assert after > before + 3.0, (before, after)
+    assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
+
+
 def test_same_seed_same_run(device, dataset):
     runs = [
         Trainer(tiny_config(iterations=20), dataset, device).train(progress=False) for _ in range(2)
@@ -187,11 +213,11 @@ def test_coarse_phase_trains_on_reduced_resolution(device, dataset):
     config = tiny_config(iterations=20, coarse_until=0.5, coarse_levels=2)
     trainer = Trainer(config, dataset, device)
     width = dataset.cameras[0].width
-    assert trainer._level()[0][0].width == width // 4
+    assert trainer._level().cameras[0].width == width // 4
     trainer.train(until=5, progress=False)
-    assert trainer._level()[0][0].width == width // 2
+    assert trainer._level().cameras[0].width == width // 2
     trainer.train(until=10, progress=False)
-    assert trainer._level()[0] is dataset.cameras
+    assert trainer._level().cameras is dataset.cameras
     state = trainer.train(progress=False)
     assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
 
