@@ -5,12 +5,21 @@ given degree; one 256x256 pinhole camera inside the foam, one outside it. Prints
 device, rays/s, tet-steps/s (from out.steps) and kernel vs whole-call time.
 
     python benchmarks/bench_render.py [--points 100000] [--size 256] [--sh-degree 3]
+
+``--compare-native``: instead, the native anchor (../shared/native-anchor, a C tracer
+of the same field: 8 rays per thread in vector lanes, 2 threads) and this project's
+forward render the very same foam (the anchor's make_foam / Mesh, Morton-ordered) and
+rays (its two cameras), in one run; prints both tet-steps/s, their ratio and the
+largest image difference.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -25,13 +34,66 @@ def parse_args():
     parser.add_argument("--density-mean", type=float, default=-2.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compare-native", action="store_true")
+    parser.add_argument(
+        "--sigma", type=float, default=2.0, help="--compare-native: median density (anchor's)"
+    )
+    parser.add_argument(
+        "--anchor",
+        type=Path,
+        default=Path(__file__).resolve().parents[2] / "shared" / "native-anchor",
+        help="folder of the native anchor's driver.py",
+    )
     return parser.parse_args()
+
+
+def compare_native(args, device) -> None:
+    """Anchor vs project on one foam and one set of rays, alternating, best of repeats."""
+    sys.path.insert(0, str(args.anchor))
+    import driver  # the anchor's own driver: foam, mesh, rays, files, runs
+
+    exe = driver.build(tempfile.gettempdir() + "/tettrace_build", ["tettrace"], quiet=True)
+    exe = exe["tettrace"]
+    points, raw, sh = driver.make_foam(args.points, args.seed, args.sh_degree, args.sigma)
+    mesh = driver.Mesh(points, raw, sh)
+    foam = rf.Foam(mesh.points, mesh.raw, mesh.sh)
+    print(f"device: {device.name}\nfoam: {foam} (the anchor's, Morton-ordered)")
+    with tempfile.TemporaryDirectory() as tmp:
+        scene = f"{tmp}/scene.bin"
+        driver.write_scene(scene, mesh.points, mesh.raw, mesh.sh, mesh.tets, mesh.neighbors)
+        for name, (eye, target, up, fov) in driver.CAMERAS.items():
+            rotation, eye = driver.look_at(eye, target, up)
+            origins, dirs = driver.pinhole_rays(args.size, args.size, fov, rotation, eye)
+            tet, face = mesh.start_cells(origins, dirs)
+            rays, out_path = f"{tmp}/rays_{name}.bin", f"{tmp}/out_{name}.bin"
+            driver.write_rays(rays, origins, dirs, tet, face, args.size, args.size)
+            traced = rf.trace(foam, origins, dirs, device=device)  # JIT, uploads
+            native_best = ours_best = np.inf
+            for _ in range(args.repeats):
+                result = driver.run_trace(exe, scene, rays, out_path, threads=2, reps=3)
+                native_best = min(native_best, min(result["times"]))
+                traced = rf.trace(foam, origins, dirs, device=device)
+                ours_best = min(ours_best, traced.kernel_seconds["trace"])
+            ours = traced.output()
+            rgb, alpha, _, steps = driver.read_out(out_path)
+            native_rate = steps.sum() / native_best / 1e6
+            ours_rate = ours.steps.sum() / ours_best / 1e6
+            print(
+                f"[{name:7s}] native {native_rate:6.1f} M tet-steps/s, ours (trace kernel) "
+                f"{ours_rate:6.1f} M: ratio {ours_rate / native_rate:.2f}; steps/ray "
+                f"{steps.mean():.1f} vs {ours.steps.mean():.1f}; max |rgb diff| "
+                f"{np.abs(rgb - ours.rgb).max():.1e}, |alpha diff| "
+                f"{np.abs(alpha - ours.alpha).max():.1e}"
+            )
 
 
 def main():
     args = parse_args()
     device = rf.get_device()
     device.profiling = True  # the table reports kernel event times
+    if args.compare_native:
+        compare_native(args, device)
+        return
     rng = np.random.default_rng(args.seed)
     points = rng.uniform(0.0, 1.0, (args.points, 3))
     density = rng.normal(args.density_mean, 1.0, args.points)

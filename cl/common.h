@@ -13,6 +13,12 @@
  * same edge; the traversal's watertightness relies on bit-identical edge tests. */
 #pragma OPENCL FP_CONTRACT OFF
 
+/* Every helper is inlined: PoCL's LLVM otherwise keeps the large ones (step_geometry,
+ * the segment integral) as calls that pass their struct results through the stack,
+ * and cannot drop what a caller does not use (the forward has no use for the
+ * integral's moments). */
+#define INLINE inline __attribute__((always_inline))
+
 #ifndef SH_DEGREE
 #define SH_DEGREE 0
 #endif
@@ -22,12 +28,12 @@ typedef struct {
     float x, y;
 } vec2;
 
-inline float min_f(float a, float b) { return a < b ? a : b; }
-inline float max_f(float a, float b) { return a > b ? a : b; }
-inline float clamp0(float a) { return a > 0.0f ? a : 0.0f; }
+INLINE float min_f(float a, float b) { return a < b ? a : b; }
+INLINE float max_f(float a, float b) { return a > b ? a : b; }
+INLINE float clamp0(float a) { return a > 0.0f ? a : 0.0f; }
 
 /* 2D cross product: signed doubled area of the triangle (origin, a, b). */
-inline float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
+INLINE float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
 
 /* Value of a zero cross product after the tie-break below: tiny, so it weighs nothing
  * as a barycentric coordinate, but normal (not flushed to zero). */
@@ -44,7 +50,7 @@ inline float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
  * mutually consistent and the walk cannot cycle around a vertex.  Both terms vanish
  * only when the edge projects to a point (the ray runs along it); that case falls
  * back to a fixed sign and relies on the step cap. */
-inline float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
+INLINE float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
     bool flip = ida > idb;
     vec2 u = flip ? qb : qa;
     vec2 v = flip ? qa : qb;
@@ -59,7 +65,7 @@ inline float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
 
 /* Orthonormal basis (e1, e2) with e1 x e2 = d for a unit d, without branches on the
  * hot path (Duff et al. 2017, "Building an orthonormal basis, revisited"). */
-inline void ray_basis(float4 d, float4 *e1, float4 *e2) {
+INLINE void ray_basis(float4 d, float4 *e1, float4 *e2) {
     float sgn = d.z >= 0.0f ? 1.0f : -1.0f;
     float a = -1.0f / (sgn + d.z);
     float b = d.x * d.y * a;
@@ -68,7 +74,7 @@ inline void ray_basis(float4 d, float4 *e1, float4 *e2) {
 }
 
 /* Real SH basis, 3DGS sign convention, evaluated at a unit direction. */
-inline void sh_basis(float4 d, float *basis) {
+INLINE void sh_basis(float4 d, float *basis) {
     basis[0] = 0.28209479f;
 #if SH_DEGREE >= 1
     float x = d.x, y = d.y, z = d.z;
@@ -97,7 +103,7 @@ inline void sh_basis(float4 d, float *basis) {
 
 /* Vertex colour seen along the ray: max(0, 0.5 + sum_k Y_k sh_k), per channel.
  * Also returns the unclamped value so the backward pass can tell where the clamp bit. */
-inline float4 sh_colour(__global const float *sh,  // [N, SH_K, 3]
+INLINE float4 sh_colour(__global const float *sh,  // [N, SH_K, 3]
                         int vertex, const float *basis) {
     __global const float *coeffs = sh + (size_t)vertex * (SH_K * 3);
     float r = 0.5f, g = 0.5f, b = 0.5f;
@@ -109,7 +115,7 @@ inline float4 sh_colour(__global const float *sh,  // [N, SH_K, 3]
     return (float4)(r, g, b, 0.0f);
 }
 
-inline float4 clamp_colour(float4 c) {
+INLINE float4 clamp_colour(float4 c) {
     return (float4)(clamp0(c.x), clamp0(c.y), clamp0(c.z), 0.0f);
 }
 
@@ -119,7 +125,7 @@ inline float4 clamp_colour(float4 c) {
  * relative on the range they are used on (x <= 0). */
 
 /* e^x for x <= 0 (clamped below at -87, where e^x ~ 1.6e-38 is treated as zero-ish). */
-inline float exp_neg(float x) {
+INLINE float exp_neg(float x) {
     x = x > -87.0f ? x : -87.0f;
     float t = x * 1.44269504f;
     int n = (int)(t - 0.5f); /* round to nearest for t <= 0 */
@@ -131,13 +137,20 @@ inline float exp_neg(float x) {
     return p * as_float((n + 127) << 23);
 }
 
-/* 1 - e^-f for f >= 0, without cancellation for small f. */
-inline float one_minus_exp_neg(float f) {
-    if (f < 0.35f) {
-        return f * (1.0f - f * 0.5f * (1.0f - f * 0.333333333f * (1.0f - f * 0.25f *
-               (1.0f - f * 0.2f * (1.0f - f * 0.166666667f * (1.0f - f * 0.142857143f))))));
-    }
-    return 1.0f - exp_neg(-f);
+/* 1 - e^-f for f >= 0, without cancellation for small f and without a branch (the
+ * Gauss-Legendre nodes below then run as straight-line code): with x = -f = n ln2 + r,
+ * e^x - 1 = 2^n (e^r - 1) + (2^n - 1), and e^r - 1 is the polynomial of exp_neg less
+ * its constant term, so for n = 0 (f < ln2 / 2) no two terms cancel. */
+INLINE float one_minus_exp_neg(float f) {
+    float x = -f > -87.0f ? -f : -87.0f;
+    float t = x * 1.44269504f;
+    int n = (int)(t - 0.5f);
+    float nf = (float)n;
+    float r = (x - nf * 0.693145752f) - nf * 1.42860677e-06f;
+    float q = r * (1.0f + r * (0.5f + r * (0.166666667f + r * (0.0416666667f +
+              r * (0.00833333333f + r * (0.00138888889f + r * 0.000198412698f))))));
+    float scale = as_float((n + 127) << 23);
+    return (1.0f - scale) - scale * q;
 }
 
 /* ---- Closed-form segment integral (DESIGN.md section 4.2) ----------------------
@@ -192,7 +205,7 @@ typedef struct {
 /* The segment integral plus the moments m1 = int x T, m2 = int x^2 T (DESIGN.md 4.3),
  * in one pass over the nodes.
  * Forward and backward both go through it, so they stop rays at the same step. */
-inline float4 gauss_all(__constant const float *nodes, __constant const float *weights, int n,
+INLINE float4 gauss_all(__constant const float *nodes, __constant const float *weights, int n,
                         float a, float half_delta) {
     float acc = 0.0f, m1 = 0.0f, m2 = 0.0f;
     for (int i = 0; i < n; ++i) {
@@ -206,7 +219,7 @@ inline float4 gauss_all(__constant const float *nodes, __constant const float *w
     return (float4)(acc, m1, m2, 0.0f);
 }
 
-inline SegmentIntegral segment_integral_moments(float a, float b, float2 *moments) {
+INLINE SegmentIntegral segment_integral_moments(float a, float b, float2 *moments) {
     SegmentIntegral s;
     float half_delta = 0.5f * (b - a);
     float thickness = 0.5f * (a + b);
@@ -245,7 +258,7 @@ inline SegmentIntegral segment_integral_moments(float a, float b, float2 *moment
 
 /* The forward's segment integral: the same code path as the backward's (so the two
  * agree bit for bit); the unused moments are dead code the compiler removes. */
-inline SegmentIntegral segment_integral(float a, float b) {
+INLINE SegmentIntegral segment_integral(float a, float b) {
     float2 unused;
     return segment_integral_moments(a, b, &unused);
 }
@@ -260,7 +273,7 @@ inline SegmentIntegral segment_integral(float a, float b) {
 #define FIXED_POINT_SCALE 1073741824.0f /* 2^30 */
 #define FIXED_POINT_LIMIT 4.5e15f       /* ~2^52: far below overflow of the sums */
 
-inline void atomic_add_fixed(volatile __global long *target, float value,
+INLINE void atomic_add_fixed(volatile __global long *target, float value,
                              __global int *status) {  // [2] non-finite, overflow
     if (value == 0.0f) return;
     float scaled = value * FIXED_POINT_SCALE;
@@ -276,6 +289,6 @@ inline void atomic_add_fixed(volatile __global long *target, float value,
 }
 
 /* Softplus, the density activation: log(1 + e^x), linear past 20. */
-inline float softplus(float x) { return x > 20.0f ? x : log1p(exp(x)); }
+INLINE float softplus(float x) { return x > 20.0f ? x : log1p(exp(x)); }
 
 #endif

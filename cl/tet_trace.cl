@@ -26,7 +26,7 @@ typedef struct {
     float basis[SH_K];
 } Ray;
 
-inline RayVertex make_vertex(int id, const Ray *ray,
+INLINE RayVertex make_vertex(int id, const Ray *ray,
                              __global const float4 *points,  // [N]
                              __global const float *sigma,    // [N]
                              __global const float *sh) {     // [N, SH_K, 3]
@@ -43,11 +43,11 @@ inline RayVertex make_vertex(int id, const Ray *ray,
     return v;
 }
 
-inline float vertex_cross(const RayVertex *a, const RayVertex *b) {
+INLINE float vertex_cross(const RayVertex *a, const RayVertex *b) {
     return edge_cross(a->q, a->id, b->q, b->id);
 }
 
-inline float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+INLINE float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
 /* Where the ray crosses face (a, b, c), given its three edge crosses.  A face the ray
  * only grazes (all crosses zero) gets the centroid; its segment has zero length. */
@@ -60,7 +60,7 @@ typedef struct {
     float4 colour;
 } FacePoint;
 
-inline FacePoint face_point(const RayVertex *a, const RayVertex *b, const RayVertex *c,
+INLINE FacePoint face_point(const RayVertex *a, const RayVertex *b, const RayVertex *c,
                             float cross_bc, float cross_ca, float cross_ab) {
     FacePoint f;
     float wa = clamp0(cross_bc), wb = clamp0(cross_ca), wc = clamp0(cross_ab);
@@ -99,7 +99,7 @@ typedef struct {
  * along the segment, like a colour whose end values are t_in^2 and t_out^2 (exact in
  * the limit of thin segments; the distortion regularizer only needs a spread measure
  * that the backward pass differentiates exactly). */
-inline float segment_depth_sq(float t_in, float t_out, SegmentIntegral s) {
+INLINE float segment_depth_sq(float t_in, float t_out, SegmentIntegral s) {
     return t_in * t_in * s.one_minus_psi + t_out * t_out * s.psi_minus_zeta;
 }
 
@@ -107,7 +107,7 @@ inline float segment_depth_sq(float t_in, float t_out, SegmentIntegral s) {
  * walked only by rays whose start had to be found from the hull, see hull_entry), or
  * nearer than a near distance (the trainer's train_near option).  Sigma and colour are linear in t along a segment, so the cut
  * is exact.  Returns the cut fraction. */
-inline float clip_to_near(float near, float *t_in, float t_out, float *sigma_in,
+INLINE float clip_to_near(float near, float *t_in, float t_out, float *sigma_in,
                           float sigma_out, float4 *colour_in, float4 colour_out) {
     if (*t_in >= near) return 0.0f;
     float f = (near - *t_in) / (t_out - *t_in);
@@ -117,7 +117,7 @@ inline float clip_to_near(float near, float *t_in, float t_out, float *sigma_in,
     return f;
 }
 
-inline void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in,
+INLINE void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in,
                               float sigma_out, float4 colour_in, float4 colour_out) {
     if (t_out <= px->near) return;
     clip_to_near(px->near, &t_in, t_out, &sigma_in, sigma_out, &colour_in, colour_out);
@@ -135,15 +135,15 @@ inline void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in
 /* Outward faces of a positively oriented tet: face k is opposite vertex k. */
 __constant int FACE_VERTS[4][3] = {{1, 2, 3}, {0, 3, 2}, {0, 1, 3}, {0, 2, 1}};
 
-inline int slot_of(int4 tv, int id) {
+INLINE int slot_of(int4 tv, int id) {
     return tv.x == id ? 0 : (tv.y == id ? 1 : (tv.z == id ? 2 : (tv.w == id ? 3 : -1)));
 }
 
-inline int tet_vertex(int4 tv, int slot) {
+INLINE int tet_vertex(int4 tv, int slot) {
     return slot == 0 ? tv.x : (slot == 1 ? tv.y : (slot == 2 ? tv.z : tv.w));
 }
 
-inline void init_ray(Ray *ray, __global const float4 *origins, __global const float4 *dirs,
+INLINE void init_ray(Ray *ray, __global const float4 *origins, __global const float4 *dirs,
                      int gid) {
     ray->origin = origins[gid];
     ray->origin.w = 0.0f;
@@ -154,13 +154,13 @@ inline void init_ray(Ray *ray, __global const float4 *origins, __global const fl
 }
 
 /* Signed volume of (p0, p1, p2, p3), times 6. */
-inline float orient3(float4 p0, float4 p1, float4 p2, float4 p3) {
+INLINE float orient3(float4 p0, float4 p1, float4 p2, float4 p3) {
     float4 u = p1 - p0, v = p2 - p0, w = p3 - p0;
     return u.x * (v.y * w.z - v.z * w.y) - u.y * (v.x * w.z - v.z * w.x) +
            u.z * (v.x * w.y - v.y * w.x);
 }
 
-inline float4 cross3(float4 a, float4 b) {
+INLINE float4 cross3(float4 a, float4 b) {
     return (float4)(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x, 0.0f);
 }
 
@@ -187,7 +187,7 @@ typedef struct {
     int next;
 } StartInside;
 
-inline StartInside start_inside_geometry(const Ray *ray, int tet,
+INLINE StartInside start_inside_geometry(const Ray *ray, int tet,
                                          __global const float4 *points,
                                          __global const float *sigma,
                                          __global const float *sh,
@@ -247,7 +247,7 @@ inline StartInside start_inside_geometry(const Ray *ray, int tet,
 /* Enter the walk at the start tet's exit face.  The exit is not clamped to t >= 0:
  * with the origin on the tet's boundary it can lie (a rounding error) behind it, and
  * the walk must then go on from there. */
-inline void enter_from_inside(WalkState *st, const StartInside *s) {
+INLINE void enter_from_inside(WalkState *st, const StartInside *s) {
     for (int k = 0; k < 3; ++k) st->face[k] = s->v[FACE_VERTS[s->exit_face][k]];
     st->entry = s->exit;
     st->tet = s->next;
@@ -255,7 +255,7 @@ inline void enter_from_inside(WalkState *st, const StartInside *s) {
 
 /* Entry through hull face `face` (outward-ordered) of `tet` for a ray from outside.
  * t may be negative for a start found from the hull (see hull_entry). */
-inline void enter_from_hull(WalkState *st, const Ray *ray, int tet, int face,
+INLINE void enter_from_hull(WalkState *st, const Ray *ray, int tet, int face,
                             __global const float4 *points, __global const float *sigma,
                             __global const float *sh, __global const int4 *tets) {
     int4 tv = tets[tet];
@@ -283,11 +283,11 @@ typedef struct {
 
 /* st->face[k] for a run-time k, by selects: indexing the private array with a run-time
  * value would force the whole walk state out of registers. */
-inline RayVertex pick_vertex(const WalkState *st, int k) {
+INLINE RayVertex pick_vertex(const WalkState *st, int k) {
     return k == 0 ? st->face[0] : (k == 1 ? st->face[1] : st->face[2]);
 }
 
-inline Step step_geometry(const WalkState *st, const Ray *ray,
+INLINE Step step_geometry(const WalkState *st, const Ray *ray,
                           __global const float4 *points, __global const float *sigma,
                           __global const float *sh, __global const int4 *tets,
                           __global const int4 *neighbors) {
@@ -322,7 +322,7 @@ inline Step step_geometry(const WalkState *st, const Ray *ray,
     return s;
 }
 
-inline void advance(WalkState *st, const Step *s) {
+INLINE void advance(WalkState *st, const Step *s) {
     RayVertex x = pick_vertex(st, s->x), y = pick_vertex(st, s->y);
     st->face[0] = s->n;
     st->face[1] = x;
@@ -335,7 +335,7 @@ inline void advance(WalkState *st, const Step *s) {
 /* Does the ray leave `tet` through a face whose edge crosses are all positive?  False
  * only when the origin sits on the tet's boundary in a way the tie-break resolves
  * into a neighbouring tet (an origin on an edge, moving along it). */
-inline bool has_exit_face(int tet, float4 o, float4 e1, float4 e2,
+INLINE bool has_exit_face(int tet, float4 o, float4 e1, float4 e2,
                           __global const float4 *points, __global const int4 *tets) {
     int4 tv = tets[tet];
     vec2 q[4];
@@ -419,7 +419,7 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
 }
 
 /* Starts the walk of ray `gid`.  Returns false for a ray that misses the mesh. */
-inline bool start_walk(WalkState *st, Pixel *px, int *steps, const Ray *ray, int tet, int face,
+INLINE bool start_walk(WalkState *st, Pixel *px, int *steps, const Ray *ray, int tet, int face,
                        __global const float4 *points, __global const float *sigma,
                        __global const float *sh, __global const int4 *tets,
                        __global const int4 *neighbors) {
@@ -499,11 +499,11 @@ typedef struct {
     float weight; /* compositing weight received (densification statistics) */
 } VertexGrad;
 
-inline VertexGrad pick_grad(const VertexGrad *g, int k) {
+INLINE VertexGrad pick_grad(const VertexGrad *g, int k) {
     return k == 0 ? g[0] : (k == 1 ? g[1] : g[2]);
 }
 
-inline VertexGrad zero_grad(void) {
+INLINE VertexGrad zero_grad(void) {
     VertexGrad g;
     g.position = (float4)(0.0f);
     g.sigma = 0.0f;
@@ -519,7 +519,7 @@ typedef struct {
     __global int *status;   // [2]
 } GradTargets;
 
-inline void flush_vertex(const GradTargets *out, const RayVertex *v, const VertexGrad *g,
+INLINE void flush_vertex(const GradTargets *out, const RayVertex *v, const VertexGrad *g,
                          const Ray *ray) {
     size_t id = (size_t)v->id;
     atomic_add_fixed(&out->points[4 * id + 0], g->position.x, out->status);
@@ -539,14 +539,14 @@ inline void flush_vertex(const GradTargets *out, const RayVertex *v, const Verte
     }
 }
 
-inline float4 vec2_to_world(const Ray *ray, float gx, float gy, float gz) {
+INLINE float4 vec2_to_world(const Ray *ray, float gx, float gy, float gz) {
     return gx * ray->e1 + gy * ray->e2 + gz * ray->dir;
 }
 
 /* Pull the gradient of a face point (upstream: dL/dlam_k for the interpolated values and
  * dL/dt) back to the positions of its three vertices, through the normalized edge
  * crosses: lam_k = w_k / W, w_a = cross(q_b, q_c) (cyclic), t = sum lam_k z_k. */
-inline void face_point_backward(const FacePoint *f, const RayVertex *v0, const RayVertex *v1,
+INLINE void face_point_backward(const FacePoint *f, const RayVertex *v0, const RayVertex *v1,
                                 const RayVertex *v2, const float *grad_lam, float grad_t,
                                 const Ray *ray, VertexGrad *g0, VertexGrad *g1,
                                 VertexGrad *g2) {
@@ -595,7 +595,7 @@ typedef struct {
     float half_weight; /* half the segment's compositing weight T (1 - zeta), per end */
 } SegmentGrad;
 
-inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, float sigma_in,
+INLINE SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, float sigma_in,
                                     float sigma_out, float4 colour_in, float4 colour_out) {
     SegmentGrad g;
     g.sigma_in = g.sigma_out = g.t_in = g.t_out = 0.0f;
@@ -664,7 +664,7 @@ inline SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
 }
 
 /* dL/dlam for the three vertices of a face point, from dL/dsigma and dL/dcolour there. */
-inline void grad_lam_of(const RayVertex *v0, const RayVertex *v1, const RayVertex *v2,
+INLINE void grad_lam_of(const RayVertex *v0, const RayVertex *v1, const RayVertex *v2,
                         float grad_sigma, float4 grad_colour, float *out) {
     out[0] = grad_sigma * v0->sigma + dot3(grad_colour, v0->colour);
     out[1] = grad_sigma * v1->sigma + dot3(grad_colour, v1->colour);
@@ -673,7 +673,7 @@ inline void grad_lam_of(const RayVertex *v0, const RayVertex *v1, const RayVerte
 
 /* The segment's weight goes to the vertices by their barycentrics, half at each end:
  * summed over the vertices it is the pixel's alpha. */
-inline void add_field_grad(VertexGrad *g, float lam, float grad_sigma, float4 grad_colour,
+INLINE void add_field_grad(VertexGrad *g, float lam, float grad_sigma, float4 grad_colour,
                            float half_weight) {
     g->sigma += lam * grad_sigma;
     g->colour += lam * grad_colour;
@@ -683,7 +683,7 @@ inline void add_field_grad(VertexGrad *g, float lam, float grad_sigma, float4 gr
 /* The first segment of a ray starting inside: from the origin (barycentrics from
  * volumes) to the exit face.  Flushes the vertex not on the exit face; leaves the
  * exit face's gradients in face_grad and its pending point gradient in pending. */
-inline void start_inside_backward(BackPixel *px, const StartInside *s, const Ray *ray,
+INLINE void start_inside_backward(BackPixel *px, const StartInside *s, const Ray *ray,
                                   const GradTargets *out, VertexGrad *face_grad,
                                   float *pending_lam, float *pending_t) {
     VertexGrad vg[4];
