@@ -31,6 +31,7 @@ typedef struct {
 INLINE float min_f(float a, float b) { return a < b ? a : b; }
 INLINE float max_f(float a, float b) { return a > b ? a : b; }
 INLINE float clamp0(float a) { return a > 0.0f ? a : 0.0f; }
+INLINE float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
 /* 2D cross product: signed doubled area of the triangle (origin, a, b). */
 INLINE float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }

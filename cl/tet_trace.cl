@@ -47,8 +47,6 @@ INLINE float vertex_cross(const RayVertex *a, const RayVertex *b) {
     return edge_cross(a->q, a->id, b->q, b->id);
 }
 
-INLINE float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
-
 /* Where the ray crosses face (a, b, c), given its three edge crosses.  A face the ray
  * only grazes (all crosses zero) gets the centroid; its segment has zero length. */
 typedef struct {

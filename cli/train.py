@@ -39,6 +39,13 @@ from .common import user_errors
 )
 @click.option("--sh-degree", type=click.IntRange(0, 3))
 @click.option(
+    "--field",
+    type=click.Choice(["tet", "voronoi"]),
+    help="tet: values interpolated linearly in the Delaunay tets (the default); voronoi: "
+    "constant per Voronoi cell (the published Radiant Foam model). Stored in the run; "
+    "eval and render follow it.",
+)
+@click.option(
     "--preset",
     type=click.Choice(["quick", "default", "high"]),
     default="default",
@@ -69,6 +76,7 @@ def train(
     init_points,
     target_points,
     sh_degree,
+    field,
     preset,
     downsample,
     no_densify,
@@ -88,6 +96,7 @@ def train(
             "init_points": init_points,
             "target_points": target_points,
             "sh_degree": sh_degree,
+            "field": field,
             "downsample": int(downsample) if downsample else None,
             "densify": False if no_densify else None,
         }

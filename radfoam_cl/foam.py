@@ -8,7 +8,9 @@ import numpy as np
 
 from .mesh import TetMesh, build_mesh
 
-FIELDS = ("tet",)
+# "tet": linear interpolation of the points' values in the Delaunay tets (DESIGN.md 4);
+# "voronoi": constant values in the points' Voronoi cells (the published model, 5).
+FIELDS = ("tet", "voronoi")
 # Gradients are summed on the device in fixed point with this many units per 1.0
 # (FIXED_POINT_SCALE in cl/common.h).
 FIXED_POINT_SCALE = 2.0**30
@@ -115,6 +117,10 @@ class Foam:
                 ),
                 "sigma": cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * self.n_points),
             }
+            if self.field == "voronoi":
+                start, neighbours = self.mesh.adjacency()
+                state["adjacency_start"] = upload(start)
+                state["adjacency"] = upload(neighbours)
             self._device_state[key] = state
         return state
 

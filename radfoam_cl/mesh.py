@@ -38,6 +38,26 @@ class TetMesh:
     delaunay: Delaunay  # for point location on the host
     scipy_to_tet: np.ndarray  # [S] int32, scipy simplex -> tet index, -1 if dropped
     _boxes: tuple | None = field(default=None, repr=False, compare=False)
+    _tree: object = field(default=None, repr=False, compare=False)
+
+    def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
+        """Delaunay neighbours of every point as CSR (start [N + 1], neighbours [E]),
+        int32: the faces of the Voronoi cells (a cell's faces are the bisector planes
+        with exactly these points)."""
+        start, neighbours = self.delaunay.vertex_neighbor_vertices
+        return (
+            np.ascontiguousarray(start, dtype=np.int32),
+            np.ascontiguousarray(neighbours, dtype=np.int32),
+        )
+
+    def nearest(self, positions: np.ndarray) -> np.ndarray:
+        """Index of the point nearest each position (whose Voronoi cell holds it)."""
+        from scipy.spatial import cKDTree
+
+        if self._tree is None:
+            self._tree = cKDTree(self.delaunay.points)
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        return self._tree.query(positions)[1].astype(np.int32)
 
     @property
     def n_tets(self) -> int:

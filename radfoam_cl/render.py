@@ -1,4 +1,5 @@
-"""Forward rendering: ray generation, start-tet finding and the tet traversal kernel."""
+"""Forward rendering: ray generation, start-cell finding and the traversal kernels of
+both fields (cl/tet_trace.cl, cl/voronoi_trace.cl), chosen by ``foam.field``."""
 
 from __future__ import annotations
 
@@ -101,21 +102,33 @@ class TracedRays:
     def _defines(self):
         return {"SH_DEGREE": self.foam.sh_degree}
 
+    def _kernel(self, direction: str):
+        stage = f"{self.foam.field}_trace"
+        return self.device.kernel(stage, f"{stage}_{direction}", **self._defines())
+
     def _foam_args(self):
         b = self.foam.device_buffers(self.device)
+        if self.foam.field == "voronoi":
+            return [b["points"], b["sigma"], b["sh"], b["adjacency_start"], b["adjacency"]]
         return [b["points"], b["sigma"], b["sh"], b["tets"], b["neighbors"]]
+
+    def _start_args(self):
+        """Where each ray starts: (tet, entry face) for the tet field, the cell of the
+        nearest site for the Voronoi field."""
+        if self.foam.field == "voronoi":
+            return [self.start_tet]
+        return [self.start_tet, self.start_face]
 
     def forward(self):
         background = np.array([*self.config.background, 0.0], dtype=np.float32)
         ev = self.device.launch(
-            self.device.kernel("tet_trace", "tet_trace_forward", **self._defines()),
+            self._kernel("forward"),
             self.n_rays,
             np.int32(self.n_rays),
             *self._foam_args(),
             self.origins_buf,
             self.dirs_buf,
-            self.start_tet,
-            self.start_face,
+            *self._start_args(),
             background,
             np.float32(self.config.transmittance_threshold),
             np.int32(self.config.max_steps),
@@ -169,14 +182,13 @@ class TracedRays:
         if grad_depth_sq_buf is None:
             grad_depth_sq_buf = self._zeros()
         ev = device.launch(
-            device.kernel("tet_trace", "tet_trace_backward", **self._defines()),
+            self._kernel("backward"),
             self.n_rays,
             np.int32(self.n_rays),
             *self._foam_args(),
             self.origins_buf,
             self.dirs_buf,
-            self.start_tet,
-            self.start_face,
+            *self._start_args(),
             np.float32(self.config.transmittance_threshold),
             np.int32(self.config.max_steps),
             np.float32(self.config.near),
@@ -252,22 +264,30 @@ def _as_ray_array(values, shape, name) -> np.ndarray:
     return values.astype(np.float32)
 
 
+def locate_starts(foam: Foam, positions: np.ndarray) -> np.ndarray:
+    """Per position, the cell a ray from it starts in: the tet holding it (-1 outside
+    the mesh) for the tet field, the nearest site for the Voronoi field."""
+    if foam.field == "voronoi":
+        return foam.mesh.nearest(positions)
+    return foam.mesh.locate(positions)
+
+
 def _start_rays(
     foam: Foam,
     device: Device,
     origins_buf,
     dirs_buf,
-    inside_tet: np.ndarray,
+    located: np.ndarray,
     config: RenderConfig,
     hull_faces: np.ndarray | None = None,
 ) -> TracedRays:
-    """Activate the density, find every ray's start, and return the (not yet traced)
-    rays. ``hull_faces`` restricts the hull-entry search (default: all hull faces,
-    which every ray may need)."""
+    """Activate the density, find every ray's start from ``located`` (locate_starts of
+    its origin), and return the (not yet traced) rays. ``hull_faces`` restricts the tet
+    field's hull-entry search (default: all hull faces, which every ray may need)."""
     import pyopencl as cl
 
     ctx = device.context
-    n_rays = len(inside_tet)
+    n_rays = len(located)
     buffers = foam.device_buffers(device)
     mf = cl.mem_flags
     timings = {}
@@ -280,11 +300,16 @@ def _start_rays(
     )
     timings["activate"] = device.event_seconds(ev)
 
-    inside_buf = cl.Buffer(
+    located_buf = cl.Buffer(
         ctx,
         mf.READ_ONLY | mf.COPY_HOST_PTR,
-        hostbuf=np.ascontiguousarray(inside_tet, dtype=np.int32),
+        hostbuf=np.ascontiguousarray(located, dtype=np.int32),
     )
+    if foam.field == "voronoi":
+        # Voronoi cells cover all of space: the nearest site's cell is the start.
+        return TracedRays(
+            foam, device, origins_buf, dirs_buf, located_buf, None, n_rays, config, timings
+        )
     start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
     if hull_faces is None:
@@ -306,7 +331,7 @@ def _start_rays(
         hull_buf,
         origins_buf,
         dirs_buf,
-        inside_buf,
+        located_buf,
         start_tet,
         start_face,
     )
@@ -349,7 +374,7 @@ def _prepare_rays(foam, origins, directions, config, device):
     dirs_buf = cl.Buffer(
         device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=as_float4(directions / norms)
     )
-    return _start_rays(foam, device, origins_buf, dirs_buf, foam.mesh.locate(origins), config)
+    return _start_rays(foam, device, origins_buf, dirs_buf, locate_starts(foam, origins), config)
 
 
 def trace(
@@ -501,9 +526,10 @@ def trace_camera(
     origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window)
     n_rays = camera.n_pixels if window is None else window[2] * window[3]
     # Every pixel shares the camera centre: one point location for the whole image.
-    start_tet = int(foam.mesh.locate(camera.centre[None])[0])
-    inside_tet = np.full(n_rays, start_tet, dtype=np.int32)
-    hull_faces = front_facing_hull_faces(foam, camera.centre) if start_tet < 0 else None
+    start = int(locate_starts(foam, camera.centre[None])[0])
+    inside_tet = np.full(n_rays, start, dtype=np.int32)
+    outside = foam.field == "tet" and start < 0
+    hull_faces = front_facing_hull_faces(foam, camera.centre) if outside else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
     traced.kernel_seconds["rays"] = ray_seconds
     traced.forward()
@@ -538,8 +564,8 @@ def trace_windows(
     for camera, window, start in zip(cameras, windows, first, strict=True):
         write_camera_rays(camera, device, window, origins_buf, dirs_buf, int(start))
     # One point location per camera: its window's rays share its centre.
-    start_tets = foam.mesh.locate(np.array([c.centre for c in cameras]))
-    inside_tet = np.repeat(np.asarray(start_tets, dtype=np.int32), counts)
+    starts = locate_starts(foam, np.array([c.centre for c in cameras]))
+    inside_tet = np.repeat(np.asarray(starts, dtype=np.int32), counts)
     traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config)
     traced.forward()
     return traced

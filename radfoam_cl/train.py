@@ -21,7 +21,7 @@ import numpy as np
 from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask, split_points
 from .device import Device, as_float4, get_device
-from .foam import Foam
+from .foam import FIELDS, Foam
 from .loss import DistortionLoss, PhotometricLoss
 from .mesh import build_mesh
 from .optim import Adam, Schedule
@@ -34,6 +34,9 @@ class TrainConfig:
 
     iterations: int = 4000
     seed: int = 0
+    # The field the foam's values define: "tet" (linear in the Delaunay tets) or
+    # "voronoi" (constant per Voronoi cell: the published Radiant Foam model).
+    field: str = "tet"
     sh_degree: int = 1
     init_points: int = 4000  # SfM points sampled when the dataset has them, else random
     # Added to SfM points (at least this many; more when there are fewer SfM points than
@@ -144,6 +147,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError("sh_degree must be 0..3")
+        if self.field not in FIELDS:
+            raise ValueError(f"field must be one of {', '.join(FIELDS)}, got {self.field!r}")
         if self.coarse_levels not in (1, 2, 3):
             raise ValueError("coarse_levels must be 1, 2 or 3")
         if self.downsample not in (1, 2, 4, 8):
@@ -327,7 +332,7 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
     sh[: len(inner), 0] += rng.normal(0, 0.1, (len(inner), 3))
     mean_colour = np.mean([im.mean(axis=(0, 1)) for im in dataset.images], axis=0)
     sh[len(inner) :, 0] = (mean_colour - 0.5) / 0.28209479
-    return Foam(points, density, sh)
+    return Foam(points, density, sh, field=config.field)
 
 
 class Level(NamedTuple):
@@ -604,6 +609,7 @@ class Trainer:
             new_points,
             np.concatenate([np.asarray(density_raw)[order], foam.density_raw[n_old_inner:]]),
             np.concatenate([np.asarray(sh)[order], foam.sh[n_old_inner:]]),
+            field=foam.field,
             mesh=build_mesh(new_points),
         )
         k3 = foam.sh.shape[1] * 3

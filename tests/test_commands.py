@@ -72,6 +72,19 @@ def test_train_preset_sets_the_budget_from_the_data(tiny_scene, tmp_path):
     assert result.exit_code == 2 and "best" in result.output
 
 
+def test_train_field_voronoi_then_eval_and_render_follow_it(tiny_scene, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", str(tiny_scene), "--out", str(run), "--preset", "quick", "--field"]
+    result = CliRunner().invoke(cli, [*args, "voronoi", "--iterations", "20", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "config.json").read_text())["field"] == "voronoi"
+    result = CliRunner().invoke(cli, ["eval", str(run), "--json"])
+    assert result.exit_code == 0, result.output
+    assert np.isfinite(json.loads(result.stdout)["psnr"])
+    result = CliRunner().invoke(cli, [*args, "cubes"])
+    assert result.exit_code == 2 and "cubes" in result.output
+
+
 def test_eval_json(trained_run):
     result = CliRunner().invoke(cli, ["eval", str(trained_run), "--json"])
     assert result.exit_code == 0, result.output

@@ -58,6 +58,31 @@ def test_patches_of_many_views_train(device, dataset):
     assert np.isfinite(state.foam.points).all() and np.isfinite(state.foam.sh).all()
 
 
+def test_voronoi_field_trains_and_its_checkpoint_renders_it(device, dataset, tmp_path):
+    """field="voronoi": the same trainer (densification, rebuilds, patches) on the
+    Voronoi kernels; the checkpoint keeps the field, so what loads renders the same."""
+    from radfoam_cl.evaluate import evaluate
+    from radfoam_cl.render import render
+
+    config = tiny_config(iterations=150, field="voronoi", rebuild_every=50)
+    trainer = Trainer(config, dataset, device)
+    assert trainer.state.foam.field == "voronoi"
+    before = evaluate(trainer.state.foam, dataset, device)["psnr"]
+    state = trainer.train(progress=False)
+    assert state.foam.field == "voronoi" and any(r["added"] for r in state.log)
+    after = evaluate(state.foam, dataset, device)["psnr"]
+    assert after > before + 3.0, (before, after)
+    path = save_checkpoint(tmp_path / "checkpoint.h5", state, config, dataset.normalization)
+    foam, meta = load_foam(path)
+    assert foam.field == meta["field"] == "voronoi"
+    camera = dataset.cameras[0]
+    np.testing.assert_array_equal(
+        render(foam, camera, device=device).rgb, render(state.foam, camera, device=device).rgb
+    )
+    with pytest.raises(ValueError, match="field must be one of"):
+        tiny_config(field="cubes")
+
+
 def test_same_seed_same_run(device, dataset):
     runs = [
         Trainer(tiny_config(iterations=20), dataset, device).train(progress=False) for _ in range(2)

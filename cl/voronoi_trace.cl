@@ -1,0 +1,341 @@
+/* Voronoi field: the published Radiant Foam model (DESIGN.md section 5).
+ *
+ * Cell i is the set of points nearer to site p_i than to any other; its faces are the
+ * bisector planes with its Delaunay neighbours (CSR adjacency).  Density and colour
+ * are constant per cell.  A ray starts in the cell of the site nearest its origin and
+ * leaves each cell through the nearest bisector plane ahead; a cell with no plane
+ * ahead (unbounded, on the hull) ends the walk and is not integrated, so the
+ * background shows through.
+ *
+ * Forward and backward share cell_exit() and voronoi_segment(), so the backward
+ * re-walk crosses the same cells and stops at the same step.
+ */
+
+typedef struct {
+    float4 origin, dir;
+    float basis[SH_K];
+} CellRay;
+
+/* The nearest bisector plane ahead of a ray in cell `cell`, excluding the plane to
+ * `previous` (the one it entered through).  t = ((m - o).n) / (n.d) with m the face
+ * midpoint and n = p_j - p_i; the smallest t is found by cross-multiplication (both
+ * denominators positive), so only the winner is divided. */
+typedef struct {
+    int next;    /* the neighbour across the exit plane, -1 when none lies ahead */
+    float t;     /* distance along the ray of the exit */
+    float denom; /* n.d > 0 of the exit plane */
+} CellExit;
+
+INLINE CellExit cell_exit(int cell, int previous, float4 site, const CellRay *ray,
+                          __global const float4 *points,       // [N]
+                          __global const int *adjacency_start, // [N + 1]
+                          __global const int *adjacency) {     // [E]
+    CellExit e;
+    e.next = -1;
+    float best_num = 0.0f, best_denom = 1.0f;
+    int end = adjacency_start[cell + 1];
+    for (int k = adjacency_start[cell]; k < end; ++k) {
+        int j = adjacency[k];
+        if (j == previous) continue;
+        float4 other = points[j];
+        float nx = other.x - site.x, ny = other.y - site.y, nz = other.z - site.z;
+        float denom = nx * ray->dir.x + ny * ray->dir.y + nz * ray->dir.z;
+        if (!(denom > 0.0f)) continue;
+        float mx = 0.5f * (other.x + site.x) - ray->origin.x;
+        float my = 0.5f * (other.y + site.y) - ray->origin.y;
+        float mz = 0.5f * (other.z + site.z) - ray->origin.z;
+        float num = mx * nx + my * ny + mz * nz;
+        if (e.next < 0 || num * best_denom < best_num * denom) {
+            e.next = j;
+            best_num = num;
+            best_denom = denom;
+        }
+    }
+    e.t = best_num / best_denom;
+    e.denom = best_denom;
+    return e;
+}
+
+/* A constant-density segment of optical thickness x: alpha = 1 - zeta, zeta = e^-x,
+ * psi = (1 - zeta) / x its mean transmittance, and the differences the depth moments
+ * need, by series where they would cancel. */
+typedef struct {
+    float alpha, zeta;
+    float psi_minus_zeta;
+    float one_minus_psi;
+    float b_over_x; /* (psi - zeta) / x = -dpsi/dx */
+} CellSegment;
+
+INLINE CellSegment voronoi_segment(float x) {
+    CellSegment s;
+    s.alpha = one_minus_exp_neg(x);
+    s.zeta = exp_neg(-x);
+    if (x < 0.1f) {
+        s.b_over_x = 0.5f - x * (0.333333333f - x * (0.125f - x * (0.0333333333f -
+                     x * 0.00694444444f)));
+        s.psi_minus_zeta = x * s.b_over_x;
+        s.one_minus_psi = x * (0.5f - x * (0.166666667f - x * (0.0416666667f -
+                          x * (0.00833333333f - x * 0.00138888889f))));
+    } else {
+        float psi = s.alpha / x;
+        s.psi_minus_zeta = psi - s.zeta;
+        s.one_minus_psi = 1.0f - psi;
+        s.b_over_x = s.psi_minus_zeta / x;
+    }
+    return s;
+}
+
+typedef struct {
+    float transmittance;
+    float4 colour;
+    float depth;
+    float depth_sq;
+} CellPixel;
+
+/* Composite [t_in, t_out] of a cell (t_in already cut at the near distance). */
+INLINE CellSegment composite_cell(CellPixel *px, float t_in, float t_out, float sigma,
+                                  float4 colour) {
+    float length = clamp0(t_out - t_in);
+    CellSegment s = voronoi_segment(sigma * length);
+    float weight = px->transmittance;
+    px->colour += (weight * s.alpha) * colour;
+    px->depth += weight * (t_in * s.alpha + length * s.psi_minus_zeta);
+    px->depth_sq += weight * (t_in * t_in * s.one_minus_psi + t_out * t_out * s.psi_minus_zeta);
+    px->transmittance *= s.zeta;
+    return s;
+}
+
+INLINE void init_cell_ray(CellRay *ray, __global const float4 *origins,
+                          __global const float4 *dirs, int gid) {
+    ray->origin = origins[gid];
+    ray->origin.w = 0.0f;
+    ray->dir = dirs[gid];
+    ray->dir.w = 0.0f;
+    sh_basis(ray->dir, ray->basis);
+}
+
+INLINE float4 cell_colour(__global const float *sh, int cell, const CellRay *ray,
+                          int *unclamped) {
+    float4 raw = sh_colour(sh, cell, ray->basis);
+    *unclamped = (raw.x > 0.0f ? 1 : 0) | (raw.y > 0.0f ? 2 : 0) | (raw.z > 0.0f ? 4 : 0);
+    return clamp_colour(raw);
+}
+
+__kernel void voronoi_trace_forward(const int n_rays,
+                                    __global const float4 *points,        // [N] xyz, w unused
+                                    __global const float *sigma,          // [N] softplus(density_raw)
+                                    __global const float *sh,             // [N, SH_K, 3]
+                                    __global const int *adjacency_start,  // [N + 1] CSR offsets
+                                    __global const int *adjacency,        // [E] Delaunay neighbours
+                                    __global const float4 *ray_origins,   // [R]
+                                    __global const float4 *ray_dirs,      // [R] unit length
+                                    __global const int *start_cell,       // [R] nearest site, -1 = none
+                                    const float4 background,
+                                    const float transmittance_threshold, const int max_steps,
+                                    const float near,
+                                    __global float4 *out_colour,   // [R] rgb + T*background, T
+                                    __global float *out_depth,     // [R]
+                                    __global float *out_depth_sq,  // [R]
+                                    __global int *out_steps) {     // [R]
+    int gid = get_global_id(0);
+    if (gid >= n_rays) return;
+    CellRay ray;
+    init_cell_ray(&ray, ray_origins, ray_dirs, gid);
+    CellPixel px;
+    px.transmittance = 1.0f;
+    px.colour = (float4)(0.0f);
+    px.depth = 0.0f;
+    px.depth_sq = 0.0f;
+    int cell = start_cell[gid], previous = -1, steps = 0;
+    float t_in = 0.0f;
+    while (cell >= 0 && steps < max_steps && px.transmittance >= transmittance_threshold) {
+        float4 site = points[cell];
+        CellExit e = cell_exit(cell, previous, site, &ray, points, adjacency_start, adjacency);
+        if (e.next < 0) break;
+        float t_out = e.t > t_in ? e.t : t_in;
+        if (t_out > near) {
+            int unclamped;
+            float4 colour = cell_colour(sh, cell, &ray, &unclamped);
+            composite_cell(&px, t_in > near ? t_in : near, t_out, sigma[cell], colour);
+        }
+        previous = cell;
+        cell = e.next;
+        t_in = t_out;
+        ++steps;
+    }
+    float4 colour = px.colour + px.transmittance * background;
+    colour.w = px.transmittance;
+    out_colour[gid] = colour;
+    out_depth[gid] = px.depth;
+    out_depth_sq[gid] = px.depth_sq;
+    out_steps[gid] = steps;
+}
+
+/* ---- Backward ----------------------------------------------------------------------
+ * Per segment: dL/dx through the segment's own terms and through zeta scaling what
+ * lies behind (recovered from the forward's final sums), then dL/dsigma = dL/dx * D
+ * and the gradients of its two ends.  An end is a bisector crossing at
+ * t = ((m - o).n)/(n.d): dt/dp_i = (x - p_i)/(n.d), dt/dp_j = (p_j - x)/(n.d) with
+ * x = o + t d.  A cell's gradients are summed in registers until the crossing that
+ * ends it is complete (the next segment adds its share), then written once. */
+
+typedef struct {
+    float4 position;
+    float sigma;
+    float4 colour;
+    float weight;
+    int unclamped;
+} CellGrad;
+
+INLINE CellGrad zero_cell_grad(void) {
+    CellGrad g;
+    g.position = (float4)(0.0f);
+    g.sigma = 0.0f;
+    g.colour = (float4)(0.0f);
+    g.weight = 0.0f;
+    g.unclamped = 0;
+    return g;
+}
+
+INLINE void flush_cell(int id, const CellGrad *g, const CellRay *ray,
+                       __global long *grad_points,  // [N, 4] w: weight received
+                       __global long *grad_sigma,   // [N]
+                       __global long *grad_sh,      // [N, SH_K, 3]
+                       __global int *status) {      // [2]
+    size_t i = (size_t)id;
+    atomic_add_fixed(&grad_points[4 * i + 0], g->position.x, status);
+    atomic_add_fixed(&grad_points[4 * i + 1], g->position.y, status);
+    atomic_add_fixed(&grad_points[4 * i + 2], g->position.z, status);
+    atomic_add_fixed(&grad_points[4 * i + 3], g->weight, status);
+    atomic_add_fixed(&grad_sigma[i], g->sigma, status);
+    float gr = (g->unclamped & 1) ? g->colour.x : 0.0f;
+    float gg = (g->unclamped & 2) ? g->colour.y : 0.0f;
+    float gb = (g->unclamped & 4) ? g->colour.z : 0.0f;
+    if (gr == 0.0f && gg == 0.0f && gb == 0.0f) return;
+    __global long *coeffs = grad_sh + i * (SH_K * 3);
+    for (int k = 0; k < SH_K; ++k) {
+        atomic_add_fixed(&coeffs[3 * k + 0], ray->basis[k] * gr, status);
+        atomic_add_fixed(&coeffs[3 * k + 1], ray->basis[k] * gg, status);
+        atomic_add_fixed(&coeffs[3 * k + 2], ray->basis[k] * gb, status);
+    }
+}
+
+/* dL/dt of the crossing at t from cell `from` (site p_from) into `to` (p_to). */
+INLINE void crossing_backward(float grad_t, float t, float denom, float4 p_from, float4 p_to,
+                              const CellRay *ray, CellGrad *g_from, CellGrad *g_to) {
+    float4 x = ray->origin + t * ray->dir;
+    float scale = grad_t / denom;
+    g_from->position += scale * (x - p_from);
+    g_to->position += scale * (p_to - x);
+    g_from->position.w = 0.0f;
+    g_to->position.w = 0.0f;
+}
+
+__kernel void voronoi_trace_backward(const int n_rays,
+                                     __global const float4 *points,        // [N]
+                                     __global const float *sigma,          // [N]
+                                     __global const float *sh,             // [N, SH_K, 3]
+                                     __global const int *adjacency_start,  // [N + 1]
+                                     __global const int *adjacency,        // [E]
+                                     __global const float4 *ray_origins,   // [R]
+                                     __global const float4 *ray_dirs,      // [R]
+                                     __global const int *start_cell,       // [R]
+                                     const float transmittance_threshold, const int max_steps,
+                                     const float near,
+                                     __global const float4 *out_colour,    // [R] forward output
+                                     __global const float *out_depth,      // [R] forward output
+                                     __global const float *out_depth_sq,   // [R] forward output
+                                     __global const float4 *grad_colour,   // [R] dL/drgb, dL/dalpha
+                                     __global const float *grad_depth,     // [R]
+                                     __global const float *grad_depth_sq,  // [R]
+                                     const float grad_scale,  // makes |incoming gradients| <= 1
+                                     __global long *grad_points,  // [N, 4] fixed point, out
+                                     __global long *grad_sigma,   // [N] fixed point, out
+                                     __global long *grad_sh,      // [N, SH_K, 3] fixed point, out
+                                     __global int *status) {      // [2] non-finite, overflow
+    int gid = get_global_id(0);
+    if (gid >= n_rays) return;
+    int cell = start_cell[gid];
+    if (cell < 0) return;
+    CellRay ray;
+    init_cell_ray(&ray, ray_origins, ray_dirs, gid);
+    float4 g_in = grad_colour[gid] * grad_scale;
+    float4 grad_rgb = (float4)(g_in.x, g_in.y, g_in.z, 0.0f);
+    float grad_d = grad_depth[gid] * grad_scale;
+    float grad_q = grad_depth_sq[gid] * grad_scale;
+    float4 final = out_colour[gid];
+    float4 final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
+    float final_depth = out_depth[gid], final_depth_sq = out_depth_sq[gid];
+    float tail = -final.w * g_in.w; /* alpha = 1 - T_final */
+
+    CellPixel px;
+    px.transmittance = 1.0f;
+    px.colour = (float4)(0.0f);
+    px.depth = 0.0f;
+    px.depth_sq = 0.0f;
+    int previous = -1, steps = 0;
+    float t_in = 0.0f;
+    float4 p_previous = (float4)(0.0f);
+    CellGrad g_previous = zero_cell_grad();
+    float pending_t = 0.0f, pending_denom = 1.0f; /* the crossing into `cell` */
+    while (steps < max_steps && px.transmittance >= transmittance_threshold) {
+        float4 site = points[cell];
+        site.w = 0.0f;
+        CellExit e = cell_exit(cell, previous, site, &ray, points, adjacency_start, adjacency);
+        if (e.next < 0) break;
+        bool clamped = !(e.t > t_in);
+        float t_out = clamped ? t_in : e.t;
+        CellGrad g = zero_cell_grad();
+        float grad_t_in = 0.0f, grad_t_out = 0.0f;
+        if (t_out > near) {
+            float4 colour = cell_colour(sh, cell, &ray, &g.unclamped);
+            bool cut = !(t_in > near);
+            float start = cut ? near : t_in;
+            float length = clamp0(t_out - start);
+            float cell_sigma = sigma[cell];
+            float transmittance = px.transmittance;
+            CellSegment s = composite_cell(&px, start, t_out, cell_sigma, colour);
+            float behind = dot3(grad_rgb, final_rgb - px.colour) +
+                           grad_d * (final_depth - px.depth) +
+                           grad_q * (final_depth_sq - px.depth_sq) + tail;
+            float d_psi_minus_zeta = s.zeta - s.b_over_x;
+            float grad_x = transmittance * (dot3(grad_rgb, colour) * s.zeta +
+                                            grad_d * (start * s.zeta + length * d_psi_minus_zeta) +
+                                            grad_q * (start * start * s.b_over_x +
+                                                      t_out * t_out * d_psi_minus_zeta)) -
+                           behind;
+            g.sigma = grad_x * length;
+            g.colour = (transmittance * s.alpha) * grad_rgb;
+            g.weight = transmittance * s.alpha;
+            float grad_length = grad_x * cell_sigma + transmittance * grad_d * s.psi_minus_zeta;
+            grad_t_out = grad_length + transmittance * grad_q * 2.0f * t_out * s.psi_minus_zeta;
+            grad_t_in = cut ? 0.0f
+                            : -grad_length + transmittance * grad_d * s.alpha +
+                                  transmittance * grad_q * 2.0f * start * s.one_minus_psi;
+        }
+        if (previous >= 0) {
+            crossing_backward(pending_t + grad_t_in, t_in, pending_denom, p_previous, site, &ray,
+                              &g_previous, &g);
+            flush_cell(previous, &g_previous, &ray, grad_points, grad_sigma, grad_sh, status);
+        }
+        /* A clamped exit (rounding put the plane behind the entry) does not move. */
+        pending_t = clamped ? 0.0f : grad_t_out;
+        pending_denom = e.denom;
+        g_previous = g;
+        p_previous = site;
+        previous = cell;
+        cell = e.next;
+        t_in = t_out;
+        ++steps;
+    }
+    if (previous >= 0) {
+        /* The last crossing: into a cell the walk did not integrate. */
+        CellGrad g_last = zero_cell_grad();
+        float4 site = points[cell];
+        site.w = 0.0f;
+        crossing_backward(pending_t, t_in, pending_denom, p_previous, site, &ray, &g_previous,
+                          &g_last);
+        flush_cell(previous, &g_previous, &ray, grad_points, grad_sigma, grad_sh, status);
+        flush_cell(cell, &g_last, &ray, grad_points, grad_sigma, grad_sh, status);
+    }
+}
