@@ -2,7 +2,8 @@
 
 100k points uniform in the unit cube, random raw density N(mean, 1) and SH of the
 given degree; one 256x256 pinhole camera inside the foam, one outside it. Prints the
-device, rays/s, tet-steps/s (from out.steps) and kernel vs whole-call time.
+device, rays/s, steps/s (tets or cells crossed, from out.steps; ``--field``) and
+kernel vs whole-call time.
 
     python benchmarks/bench_render.py [--points 100000] [--size 256] [--sh-degree 3]
 
@@ -34,6 +35,7 @@ def parse_args():
     parser.add_argument("--density-mean", type=float, default=-2.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--field", choices=["tet", "voronoi"], default="tet")
     parser.add_argument("--compare-native", action="store_true")
     parser.add_argument(
         "--sigma", type=float, default=2.0, help="--compare-native: median density (anchor's)"
@@ -99,7 +101,7 @@ def main():
     density = rng.normal(args.density_mean, 1.0, args.points)
     sh = rng.normal(0.0, 0.2, (args.points, (args.sh_degree + 1) ** 2, 3))
     t0 = time.perf_counter()
-    foam = rf.Foam(points, density, sh)
+    foam = rf.Foam(points, density, sh, field=args.field)
     print(f"device: {device.name}")
     print(f"foam: {foam} (mesh built in {time.perf_counter() - t0:.1f} s)")
     focal = 0.5 * args.size / np.tan(np.radians(30.0))
@@ -123,8 +125,8 @@ def main():
         rays = camera.n_pixels
         print(
             f"[{name:7s}] {rays / best.total_seconds / 1e6:6.3f} M rays/s  "
-            f"{steps / best.total_seconds / 1e6:6.2f} M tet-steps/s (whole call)  "
-            f"{steps / trace / 1e6:6.2f} M tet-steps/s (trace kernel)  "
+            f"{steps / best.total_seconds / 1e6:6.2f} M {args.field}-steps/s (whole call)  "
+            f"{steps / trace / 1e6:6.2f} M {args.field}-steps/s (trace kernel)  "
             f"{steps / rays:6.1f} steps/ray  alpha {best.alpha.mean():.3f}"
         )
         parts = "  ".join(f"{k} {v * 1e3:.1f}" for k, v in best.kernel_seconds.items())

@@ -103,17 +103,20 @@ INLINE void sh_basis(float4 d, float *basis) {
 }
 
 /* Vertex colour seen along the ray: max(0, 0.5 + sum_k Y_k sh_k), per channel.
- * Also returns the unclamped value so the backward pass can tell where the clamp bit. */
+ * Also returns the unclamped value so the backward pass can tell where the clamp bit.
+ * Four partial sums: one running sum would chain SH_K dependent additions (at SH 3
+ * the longest latency chain of a forward step). */
 INLINE float4 sh_colour(__global const float *sh,  // [N, SH_K, 3]
                         int vertex, const float *basis) {
     __global const float *coeffs = sh + (size_t)vertex * (SH_K * 3);
-    float r = 0.5f, g = 0.5f, b = 0.5f;
+    float4 partial[4] = {(float4)(0.0f), (float4)(0.0f), (float4)(0.0f), (float4)(0.0f)};
+#pragma unroll
     for (int k = 0; k < SH_K; ++k) {
-        r += basis[k] * coeffs[3 * k + 0];
-        g += basis[k] * coeffs[3 * k + 1];
-        b += basis[k] * coeffs[3 * k + 2];
+        float4 c = (float4)(coeffs[3 * k + 0], coeffs[3 * k + 1], coeffs[3 * k + 2], 0.0f);
+        partial[k % 4] += basis[k] * c;
     }
-    return (float4)(r, g, b, 0.0f);
+    float4 sum = (partial[0] + partial[1]) + (partial[2] + partial[3]);
+    return (float4)(0.5f + sum.x, 0.5f + sum.y, 0.5f + sum.z, 0.0f);
 }
 
 INLINE float4 clamp_colour(float4 c) {
@@ -125,34 +128,48 @@ INLINE float4 clamp_colour(float4 c) {
  * step, which dominated the trace.  These inline versions are accurate to ~2e-7
  * relative on the range they are used on (x <= 0). */
 
-/* e^x for x <= 0 (clamped below at -87, where e^x ~ 1.6e-38 is treated as zero-ish). */
-INLINE float exp_neg(float x) {
-    x = x > -87.0f ? x : -87.0f;
-    float t = x * 1.44269504f;
-    int n = (int)(t - 0.5f); /* round to nearest for t <= 0 */
-    float nf = (float)n;
-    /* Cody-Waite reduction: r = x - n ln2, |r| <= ln2 / 2. */
-    float r = (x - nf * 0.693145752f) - nf * 1.42860677e-06f;
-    float p = 1.0f + r * (1.0f + r * (0.5f + r * (0.166666667f + r * (0.0416666667f +
-              r * (0.00833333333f + r * 0.00138888889f)))));
-    return p * as_float((n + 127) << 23);
-}
+/* The bodies below are macros over a type T (float or float4), its int type IT and
+ * the conversions, so the quadrature can evaluate four nodes in one vector register
+ * with exactly the scalar code (the four exponentials of a thin segment, each a
+ * dependent polynomial chain, were a third of the forward pass one after another). */
 
-/* 1 - e^-f for f >= 0, without cancellation for small f and without a branch (the
- * Gauss-Legendre nodes below then run as straight-line code): with x = -f = n ln2 + r,
- * e^x - 1 = 2^n (e^r - 1) + (2^n - 1), and e^r - 1 is the polynomial of exp_neg less
- * its constant term, so for n = 0 (f < ln2 / 2) no two terms cancel. */
-INLINE float one_minus_exp_neg(float f) {
-    float x = -f > -87.0f ? -f : -87.0f;
-    float t = x * 1.44269504f;
-    int n = (int)(t - 0.5f);
-    float nf = (float)n;
-    float r = (x - nf * 0.693145752f) - nf * 1.42860677e-06f;
-    float q = r * (1.0f + r * (0.5f + r * (0.166666667f + r * (0.0416666667f +
-              r * (0.00833333333f + r * (0.00138888889f + r * 0.000198412698f))))));
-    float scale = as_float((n + 127) << 23);
-    return (1.0f - scale) - scale * q;
-}
+/* e^x for x <= 0 (clamped below at -87, where e^x ~ 1.6e-38 is treated as zero-ish):
+ * Cody-Waite reduction r = x - n ln2, |r| <= ln2 / 2, n rounded to nearest (t <= 0),
+ * then a polynomial times 2^n built in the exponent bits. */
+#define DEFINE_EXP_NEG(NAME, T, IT, TO_INT, TO_FLOAT, AS_FLOAT)                        \
+    INLINE T NAME(T x) {                                                                \
+        x = x > (T)(-87.0f) ? x : (T)(-87.0f);                                          \
+        IT n = TO_INT(x * 1.44269504f - 0.5f);                                          \
+        T nf = TO_FLOAT(n);                                                             \
+        T r = (x - nf * 0.693145752f) - nf * 1.42860677e-06f;                           \
+        T p = 1.0f + r * (1.0f + r * (0.5f + r * (0.166666667f + r * (0.0416666667f +   \
+                  r * (0.00833333333f + r * 0.00138888889f)))));                        \
+        return p * AS_FLOAT((n + 127) << 23);                                           \
+    }
+
+/* 1 - e^-f for f >= 0, without cancellation for small f and without a branch: with
+ * x = -f = n ln2 + r, e^x - 1 = 2^n (e^r - 1) + (2^n - 1), and e^r - 1 is the
+ * polynomial of exp_neg less its constant term, so for n = 0 (f < ln2 / 2) no two
+ * terms cancel. */
+#define DEFINE_ONE_MINUS_EXP_NEG(NAME, T, IT, TO_INT, TO_FLOAT, AS_FLOAT)              \
+    INLINE T NAME(T f) {                                                                \
+        T x = -f > (T)(-87.0f) ? -f : (T)(-87.0f);                                      \
+        IT n = TO_INT(x * 1.44269504f - 0.5f);                                          \
+        T nf = TO_FLOAT(n);                                                             \
+        T r = (x - nf * 0.693145752f) - nf * 1.42860677e-06f;                           \
+        T q = r * (1.0f + r * (0.5f + r * (0.166666667f + r * (0.0416666667f +          \
+                  r * (0.00833333333f + r * (0.00138888889f + r * 0.000198412698f))))));\
+        T scale = AS_FLOAT((n + 127) << 23);                                            \
+        return (1.0f - scale) - scale * q;                                              \
+    }
+
+DEFINE_EXP_NEG(exp_neg, float, int, convert_int, convert_float, as_float)
+DEFINE_EXP_NEG(exp_neg4, float4, int4, convert_int4, convert_float4, as_float4)
+DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg, float, int, convert_int, convert_float, as_float)
+DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg4, float4, int4, convert_int4, convert_float4,
+                         as_float4)
+
+INLINE float sum4(float4 v) { return (v.x + v.y) + (v.z + v.w); }
 
 /* ---- Closed-form segment integral (DESIGN.md section 4.2) ----------------------
  * Along a segment, sigma is linear; a = sigma0*D, b = sigma1*D, delta = b - a and
@@ -208,16 +225,16 @@ typedef struct {
  * Forward and backward both go through it, so they stop rays at the same step. */
 INLINE float4 gauss_all(__constant const float *nodes, __constant const float *weights, int n,
                         float a, float half_delta) {
-    float acc = 0.0f, m1 = 0.0f, m2 = 0.0f;
-    for (int i = 0; i < n; ++i) {
-        float x = nodes[i];
-        float omt = one_minus_exp_neg((a + half_delta * x) * x);
-        acc += weights[i] * omt;
-        float wt = weights[i] * (1.0f - omt);
+    float4 acc = (float4)(0.0f), m1 = (float4)(0.0f), m2 = (float4)(0.0f);
+    for (int i = 0; i < n / 4; ++i) {
+        float4 x = vload4(i, nodes), w = vload4(i, weights);
+        float4 omt = one_minus_exp_neg4((a + half_delta * x) * x);
+        acc += w * omt;
+        float4 wt = w * (1.0f - omt);
         m1 += wt * x;
         m2 += wt * x * x;
     }
-    return (float4)(acc, m1, m2, 0.0f);
+    return (float4)(sum4(acc), sum4(m1), sum4(m2), 0.0f);
 }
 
 INLINE SegmentIntegral segment_integral_moments(float a, float b, float2 *moments) {
@@ -240,19 +257,18 @@ INLINE SegmentIntegral segment_integral_moments(float a, float b, float2 *moment
             x_max = 40.0f / (a + sqrt(disc));
             x_max = x_max < 1.0f ? x_max : 1.0f;
         }
-        float acc = 0.0f, m1 = 0.0f, m2 = 0.0f;
-        for (int i = 0; i < 16; ++i) {
-            float x = GL16_X[i] * x_max;
-            float t = exp_neg(-(a + half_delta * x) * x);
-            acc += GL16_W[i] * t;
-            float wt = GL16_W[i] * t;
+        float4 acc = (float4)(0.0f), m1 = (float4)(0.0f), m2 = (float4)(0.0f);
+        for (int i = 0; i < 4; ++i) {
+            float4 x = vload4(i, GL16_X) * x_max, w = vload4(i, GL16_W);
+            float4 wt = w * exp_neg4(-(a + half_delta * x) * x);
+            acc += wt;
             m1 += wt * x;
             m2 += wt * x * x;
         }
-        s.psi = acc * x_max;
+        s.psi = sum4(acc) * x_max;
         s.one_minus_psi = 1.0f - s.psi;
         s.psi_minus_zeta = s.psi - s.zeta;
-        *moments = (float2)(m1 * x_max, m2 * x_max);
+        *moments = (float2)(sum4(m1) * x_max, sum4(m2) * x_max);
     }
     return s;
 }
