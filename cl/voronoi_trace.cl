@@ -220,11 +220,19 @@ INLINE void flush_cell(int id, const CellGrad *g, const CellRay *ray,
     }
 }
 
+/* A plane the ray crosses at an angle whose cosine is below this counts as crossed at
+ * that cosine in the gradient.  dt/dp grows as 1/cos^2 (the crossing point slides
+ * along the plane), and a nearly parallel plane would otherwise send one ray's
+ * gradient past the fixed-point range (it stopped a training run). */
+#define GRAZING_COSINE 1e-2f
+
 /* dL/dt of the crossing at t from cell `from` (site p_from) into `to` (p_to). */
 INLINE void crossing_backward(float grad_t, float t, float denom, float4 p_from, float4 p_to,
                               const CellRay *ray, CellGrad *g_from, CellGrad *g_to) {
     float4 x = ray->origin + t * ray->dir;
-    float scale = grad_t / denom;
+    float4 n = p_to - p_from;
+    float floor = GRAZING_COSINE * sqrt(n.x * n.x + n.y * n.y + n.z * n.z);
+    float scale = grad_t / (denom > floor ? denom : floor);
     g_from->position += scale * (x - p_from);
     g_to->position += scale * (p_to - x);
     g_from->position.w = 0.0f;
