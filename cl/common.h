@@ -223,11 +223,16 @@ typedef struct {
 /* The segment integral plus the moments m1 = int x T, m2 = int x^2 T (DESIGN.md 4.3),
  * in one pass over the nodes.
  * Forward and backward both go through it, so they stop rays at the same step. */
+/* Constants i*4 .. i*4+3 (vload4 from __constant memory is a library call on PoCL). */
+INLINE float4 load4(__constant const float *values, int i) {
+    return (float4)(values[4 * i], values[4 * i + 1], values[4 * i + 2], values[4 * i + 3]);
+}
+
 INLINE float4 gauss_all(__constant const float *nodes, __constant const float *weights, int n,
                         float a, float half_delta) {
     float4 acc = (float4)(0.0f), m1 = (float4)(0.0f), m2 = (float4)(0.0f);
     for (int i = 0; i < n / 4; ++i) {
-        float4 x = vload4(i, nodes), w = vload4(i, weights);
+        float4 x = load4(nodes, i), w = load4(weights, i);
         float4 omt = one_minus_exp_neg4((a + half_delta * x) * x);
         acc += w * omt;
         float4 wt = w * (1.0f - omt);
@@ -259,7 +264,7 @@ INLINE SegmentIntegral segment_integral_moments(float a, float b, float2 *moment
         }
         float4 acc = (float4)(0.0f), m1 = (float4)(0.0f), m2 = (float4)(0.0f);
         for (int i = 0; i < 4; ++i) {
-            float4 x = vload4(i, GL16_X) * x_max, w = vload4(i, GL16_W);
+            float4 x = load4(GL16_X, i) * x_max, w = load4(GL16_W, i);
             float4 wt = w * exp_neg4(-(a + half_delta * x) * x);
             acc += wt;
             m1 += wt * x;
