@@ -226,6 +226,19 @@ INLINE void flush_cell(int id, const CellGrad *g, const CellRay *ray,
  * gradient past the fixed-point range (it stopped a training run). */
 #define GRAZING_COSINE 1e-2f
 
+/* And a crossing's gradient to either site is clipped to this norm (in the backward's
+ * scaled units, where one pixel's colour gradient is O(1)).  dL/dt carries the cell's
+ * density: at the face of a small, dense cell a site's gradient reaches millions, past
+ * the fixed-point range, which stopped default-preset runs at the Voronoi field's
+ * densest stage.  Gradient clipping per contribution; healthy crossings stay far
+ * below it. */
+#define CROSSING_GRADIENT_LIMIT 1e5f
+
+INLINE float4 clamp_norm(float4 v, float limit) {
+    float norm_sq = v.x * v.x + v.y * v.y + v.z * v.z;
+    return norm_sq > limit * limit ? v * (limit / sqrt(norm_sq)) : v;
+}
+
 /* dL/dt of the crossing at t from cell `from` (site p_from) into `to` (p_to). */
 INLINE void crossing_backward(float grad_t, float t, float denom, float4 p_from, float4 p_to,
                               const CellRay *ray, CellGrad *g_from, CellGrad *g_to) {
@@ -233,8 +246,10 @@ INLINE void crossing_backward(float grad_t, float t, float denom, float4 p_from,
     float4 n = p_to - p_from;
     float floor = GRAZING_COSINE * sqrt(n.x * n.x + n.y * n.y + n.z * n.z);
     float scale = grad_t / (denom > floor ? denom : floor);
-    g_from->position += scale * (x - p_from);
-    g_to->position += scale * (p_to - x);
+    float4 from = clamp_norm(scale * (x - p_from), CROSSING_GRADIENT_LIMIT);
+    float4 to = clamp_norm(scale * (p_to - x), CROSSING_GRADIENT_LIMIT);
+    g_from->position += from;
+    g_to->position += to;
     g_from->position.w = 0.0f;
     g_to->position.w = 0.0f;
 }
