@@ -75,6 +75,9 @@ def instrumented_step(trainer: Trainer) -> dict:
 
 
 def end_to_end(args, device) -> None:
+    """Trainer.train with its own schedules; rays and host mesh time are counted by
+    wrapping the trainer's methods (so the script also runs on older versions of the
+    trainer, for side-by-side ratios)."""
     import json
 
     from radfoam_cl.presets import config_for_dataset
@@ -84,16 +87,47 @@ def end_to_end(args, device) -> None:
     config = config_for_dataset(dataset, args.preset, overrides)
     until = max(1, round(args.until * config.iterations))
     trainer = Trainer(config, dataset, device)
+    counts = {"rays": 0, "mesh_seconds": 0.0, "rebuilds": 0}
+
+    def counting(method):
+        def wrapped(*a, **k):
+            traced = method(*a, **k)
+            counts["rays"] += traced.n_rays
+            return traced
+
+        return wrapped
+
+    def timing(method):
+        def wrapped(*a, **k):
+            start = time.perf_counter()
+            result = method(*a, **k)
+            counts["mesh_seconds"] += time.perf_counter() - start
+            counts["rebuilds"] += 1
+            return result
+
+        return wrapped
+
+    trainer.trace_window = counting(trainer.trace_window)
+    if hasattr(trainer, "_trace_patches"):
+        patches = trainer._trace_patches
+
+        def counted_patches(*a, **k):
+            result = patches(*a, **k)
+            counts["rays"] += result[0].n_rays
+            return result
+
+        trainer._trace_patches = counted_patches
+    trainer.rebuild_mesh = timing(trainer.rebuild_mesh)
+    trainer.densify = timing(trainer.densify)
     start = time.perf_counter()
     trainer.train(until=until, progress=False)
     wall = time.perf_counter() - start
-    t = trainer.timings
     print(
         f"{args.scene.name}, preset {args.preset} {' '.join(args.set)}: {until} of "
         f"{config.iterations} iterations in {wall:.1f} s, {trainer.state.foam.n_points} points; "
-        f"{t['rays'] / wall / 1e3:.1f} k training rays/s; mesh rebuilds and densification "
-        f"{t.get('mesh_seconds', 0.0):.1f} s ({100 * t.get('mesh_seconds', 0.0) / wall:.1f}%, "
-        f"{t.get('rebuilds', 0)} of them)"
+        f"{counts['rays'] / wall / 1e3:.1f} k training rays/s; mesh rebuilds and "
+        f"densification {counts['mesh_seconds']:.1f} s "
+        f"({100 * counts['mesh_seconds'] / wall:.1f}%, {counts['rebuilds']} of them)"
     )
 
 

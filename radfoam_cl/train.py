@@ -553,7 +553,6 @@ class Trainer:
             grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq
         )
         self.stats.accumulate(state.foam)
-        self.timings["rays"] = self.timings.get("rays", 0) + w * h
         rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
         state.adam.step(self._param_groups(), rates)
         state.iteration += 1
@@ -661,7 +660,6 @@ class Trainer:
         inverted = self.count_inverted()
         rebuilt = False
         changes = {"pruned": 0, "added": 0}
-        start = time.perf_counter()
         if self.state.iteration in self.densify_steps:
             changes = self.densify()
             rebuilt = True
@@ -671,12 +669,6 @@ class Trainer:
         ):
             self.rebuild_mesh()
             rebuilt = True
-        if rebuilt:
-            # Host time of rebuilds and densification (the device idles meanwhile).
-            self.timings["mesh_seconds"] = self.timings.get("mesh_seconds", 0.0) + (
-                time.perf_counter() - start
-            )
-            self.timings["rebuilds"] = self.timings.get("rebuilds", 0) + 1
         record = {
             "iteration": self.state.iteration,
             "loss": values.loss,
