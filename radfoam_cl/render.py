@@ -70,17 +70,19 @@ class TracedRays:
         device: Device,
         origins_buf,
         dirs_buf,
-        start_tet,
+        start_cell,
         start_face,
         n_rays: int,
         config: RenderConfig,
         timings: dict,
     ):
+        """``start_cell``: per ray, the tet (with ``start_face``, -1 for an origin
+        inside it) or the Voronoi cell (``start_face`` None) its walk starts in."""
         import pyopencl as cl
 
         self.foam, self.device, self.config, self.n_rays = foam, device, config, n_rays
         self.origins_buf, self.dirs_buf = origins_buf, dirs_buf
-        self.start_tet, self.start_face = start_tet, start_face
+        self.start_cell, self.start_face = start_cell, start_face
         self.kernel_seconds = timings
         mf = cl.mem_flags
         self.colour_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * max(n_rays, 1))
@@ -116,8 +118,8 @@ class TracedRays:
         """Where each ray starts: (tet, entry face) for the tet field, the cell of the
         nearest site for the Voronoi field."""
         if self.foam.field == "voronoi":
-            return [self.start_tet]
-        return [self.start_tet, self.start_face]
+            return [self.start_cell]
+        return [self.start_cell, self.start_face]
 
     def forward(self):
         background = np.array([*self.config.background, 0.0], dtype=np.float32)
