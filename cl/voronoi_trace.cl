@@ -301,6 +301,7 @@ __kernel void voronoi_trace_backward(const int n_rays,
     float4 p_previous = (float4)(0.0f);
     CellGrad g_previous = zero_cell_grad();
     float pending_t = 0.0f, pending_denom = 1.0f; /* the crossing into `cell` */
+    bool pending_moves = true; /* false: that crossing was clamped to the entry */
     while (steps < max_steps && px.transmittance >= transmittance_threshold) {
         float4 site = points[cell];
         site.w = 0.0f;
@@ -337,12 +338,15 @@ __kernel void voronoi_trace_backward(const int n_rays,
                                   transmittance * grad_q * 2.0f * start * s.one_minus_psi;
         }
         if (previous >= 0) {
-            crossing_backward(pending_t + grad_t_in, t_in, pending_denom, p_previous, site, &ray,
-                              &g_previous, &g);
+            if (pending_moves)
+                crossing_backward(pending_t + grad_t_in, t_in, pending_denom, p_previous, site,
+                                  &ray, &g_previous, &g);
             flush_cell(previous, &g_previous, &ray, grad_points, grad_sigma, grad_sh, status);
         }
-        /* A clamped exit (rounding put the plane behind the entry) does not move. */
-        pending_t = clamped ? 0.0f : grad_t_out;
+        /* A clamped exit (rounding put the plane behind the entry) does not move: its
+         * distance is the entry's, not the plane's. */
+        pending_moves = !clamped;
+        pending_t = grad_t_out;
         pending_denom = e.denom;
         g_previous = g;
         p_previous = site;
@@ -356,8 +360,9 @@ __kernel void voronoi_trace_backward(const int n_rays,
         CellGrad g_last = zero_cell_grad();
         float4 site = points[cell];
         site.w = 0.0f;
-        crossing_backward(pending_t, t_in, pending_denom, p_previous, site, &ray, &g_previous,
-                          &g_last);
+        if (pending_moves)
+            crossing_backward(pending_t, t_in, pending_denom, p_previous, site, &ray,
+                              &g_previous, &g_last);
         flush_cell(previous, &g_previous, &ray, grad_points, grad_sigma, grad_sh, status);
         flush_cell(cell, &g_last, &ray, grad_points, grad_sigma, grad_sh, status);
     }
