@@ -310,6 +310,54 @@ INLINE void atomic_add_fixed(volatile __global long *target, float value,
     atom_add(target, (long)(scaled + (scaled >= 0.0f ? 0.5f : -0.5f)));
 }
 
+/* Where a backward pass sums its per-point gradients (fixed point). */
+typedef struct {
+    __global long *points;  // [N, 4] fixed point; w: compositing weight received
+    __global long *sigma;   // [N]
+    __global long *sh;      // [N, SH_K, 3]
+    __global int *status;   // [2]
+} GradTargets;
+
+/* One point's share of a ray's gradients, written once: position, the compositing
+ * weight it received, sigma, and its SH coefficients through the colour seen along
+ * the ray (colour = max(0, 0.5 + sum_k Y_k sh_k): where the clamp bit, nothing flows;
+ * bit c of `unclamped` is set where channel c was not clamped). */
+INLINE void flush_point_gradients(const GradTargets *out, int point, float4 position,
+                                  float weight, float sigma, float4 colour, int unclamped,
+                                  const float *basis) {  // [SH_K] of the ray's direction
+    size_t id = (size_t)point;
+    atomic_add_fixed(&out->points[4 * id + 0], position.x, out->status);
+    atomic_add_fixed(&out->points[4 * id + 1], position.y, out->status);
+    atomic_add_fixed(&out->points[4 * id + 2], position.z, out->status);
+    atomic_add_fixed(&out->points[4 * id + 3], weight, out->status);
+    atomic_add_fixed(&out->sigma[id], sigma, out->status);
+    float gr = (unclamped & 1) ? colour.x : 0.0f;
+    float gg = (unclamped & 2) ? colour.y : 0.0f;
+    float gb = (unclamped & 4) ? colour.z : 0.0f;
+    __global long *sh_grad = out->sh + id * (SH_K * 3);
+    for (int k = 0; k < SH_K; ++k) {
+        atomic_add_fixed(&sh_grad[3 * k + 0], basis[k] * gr, out->status);
+        atomic_add_fixed(&sh_grad[3 * k + 1], basis[k] * gg, out->status);
+        atomic_add_fixed(&sh_grad[3 * k + 2], basis[k] * gb, out->status);
+    }
+}
+
+/* A forward pass's result for ray `gid`: rgb with the background behind what is left
+ * of the transmittance, and that transmittance in w. */
+INLINE void store_ray_output(int gid, float4 colour, float transmittance, float depth,
+                             float depth_sq, int steps, float4 background,
+                             __global float4 *out_colour,  // [R]
+                             __global float *out_depth,    // [R]
+                             __global float *out_depth_sq, // [R]
+                             __global int *out_steps) {    // [R]
+    float4 result = colour + transmittance * background;
+    result.w = transmittance;
+    out_colour[gid] = result;
+    out_depth[gid] = depth;
+    out_depth_sq[gid] = depth_sq;
+    out_steps[gid] = steps;
+}
+
 /* Softplus, the density activation: log(1 + e^x), linear past 20. */
 INLINE float softplus(float x) { return x > 20.0f ? x : log1p(exp(x)); }
 

@@ -476,12 +476,8 @@ __kernel void tet_trace_forward(const int n_rays,
             ++steps;
         }
     }
-    float4 colour = px.colour + px.transmittance * background;
-    colour.w = px.transmittance;
-    out_colour[gid] = colour;
-    out_depth[gid] = px.depth;
-    out_depth_sq[gid] = px.depth_sq;
-    out_steps[gid] = steps;
+    store_ray_output(gid, px.colour, px.transmittance, px.depth, px.depth_sq, steps, background,
+                     out_colour, out_depth, out_depth_sq, out_steps);
 }
 
 /* ---- Backward ----------------------------------------------------------------------
@@ -510,31 +506,10 @@ INLINE VertexGrad zero_grad(void) {
     return g;
 }
 
-typedef struct {
-    __global long *points;  // [N, 4] fixed point; w: compositing weight received
-    __global long *sigma;   // [N]
-    __global long *sh;      // [N, SH_K, 3]
-    __global int *status;   // [2]
-} GradTargets;
-
 INLINE void flush_vertex(const GradTargets *out, const RayVertex *v, const VertexGrad *g,
                          const Ray *ray) {
-    size_t id = (size_t)v->id;
-    atomic_add_fixed(&out->points[4 * id + 0], g->position.x, out->status);
-    atomic_add_fixed(&out->points[4 * id + 1], g->position.y, out->status);
-    atomic_add_fixed(&out->points[4 * id + 2], g->position.z, out->status);
-    atomic_add_fixed(&out->points[4 * id + 3], g->weight, out->status);
-    atomic_add_fixed(&out->sigma[id], g->sigma, out->status);
-    /* Colour = max(0, 0.5 + sum_k Y_k sh_k): where the clamp bit, nothing flows. */
-    float gr = (v->unclamped & 1) ? g->colour.x : 0.0f;
-    float gg = (v->unclamped & 2) ? g->colour.y : 0.0f;
-    float gb = (v->unclamped & 4) ? g->colour.z : 0.0f;
-    __global long *sh_grad = out->sh + id * (SH_K * 3);
-    for (int k = 0; k < SH_K; ++k) {
-        atomic_add_fixed(&sh_grad[3 * k + 0], ray->basis[k] * gr, out->status);
-        atomic_add_fixed(&sh_grad[3 * k + 1], ray->basis[k] * gg, out->status);
-        atomic_add_fixed(&sh_grad[3 * k + 2], ray->basis[k] * gb, out->status);
-    }
+    flush_point_gradients(out, v->id, g->position, g->weight, g->sigma, g->colour,
+                          v->unclamped, ray->basis);
 }
 
 INLINE float4 vec2_to_world(const Ray *ray, float gx, float gy, float gz) {

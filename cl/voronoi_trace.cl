@@ -163,12 +163,8 @@ __kernel void voronoi_trace_forward(const int n_rays,
         t_in = t_out;
         ++steps;
     }
-    float4 colour = px.colour + px.transmittance * background;
-    colour.w = px.transmittance;
-    out_colour[gid] = colour;
-    out_depth[gid] = px.depth;
-    out_depth_sq[gid] = px.depth_sq;
-    out_steps[gid] = steps;
+    store_ray_output(gid, px.colour, px.transmittance, px.depth, px.depth_sq, steps, background,
+                     out_colour, out_depth, out_depth_sq, out_steps);
 }
 
 /* ---- Backward ----------------------------------------------------------------------
@@ -197,27 +193,9 @@ INLINE CellGrad zero_cell_grad(void) {
     return g;
 }
 
-INLINE void flush_cell(int id, const CellGrad *g, const CellRay *ray,
-                       __global long *grad_points,  // [N, 4] w: weight received
-                       __global long *grad_sigma,   // [N]
-                       __global long *grad_sh,      // [N, SH_K, 3]
-                       __global int *status) {      // [2]
-    size_t i = (size_t)id;
-    atomic_add_fixed(&grad_points[4 * i + 0], g->position.x, status);
-    atomic_add_fixed(&grad_points[4 * i + 1], g->position.y, status);
-    atomic_add_fixed(&grad_points[4 * i + 2], g->position.z, status);
-    atomic_add_fixed(&grad_points[4 * i + 3], g->weight, status);
-    atomic_add_fixed(&grad_sigma[i], g->sigma, status);
-    float gr = (g->unclamped & 1) ? g->colour.x : 0.0f;
-    float gg = (g->unclamped & 2) ? g->colour.y : 0.0f;
-    float gb = (g->unclamped & 4) ? g->colour.z : 0.0f;
-    if (gr == 0.0f && gg == 0.0f && gb == 0.0f) return;
-    __global long *coeffs = grad_sh + i * (SH_K * 3);
-    for (int k = 0; k < SH_K; ++k) {
-        atomic_add_fixed(&coeffs[3 * k + 0], ray->basis[k] * gr, status);
-        atomic_add_fixed(&coeffs[3 * k + 1], ray->basis[k] * gg, status);
-        atomic_add_fixed(&coeffs[3 * k + 2], ray->basis[k] * gb, status);
-    }
+INLINE void flush_cell(const GradTargets *out, int id, const CellGrad *g, const CellRay *ray) {
+    flush_point_gradients(out, id, g->position, g->weight, g->sigma, g->colour, g->unclamped,
+                          ray->basis);
 }
 
 /* A plane the ray crosses at an angle whose cosine is below this counts as crossed at
@@ -282,6 +260,7 @@ __kernel void voronoi_trace_backward(const int n_rays,
     if (cell < 0) return;
     CellRay ray;
     init_cell_ray(&ray, ray_origins, ray_dirs, gid);
+    GradTargets out = {grad_points, grad_sigma, grad_sh, status};
     float4 g_in = grad_colour[gid] * grad_scale;
     float4 grad_rgb = (float4)(g_in.x, g_in.y, g_in.z, 0.0f);
     float grad_d = grad_depth[gid] * grad_scale;
@@ -341,7 +320,7 @@ __kernel void voronoi_trace_backward(const int n_rays,
             if (pending_moves)
                 crossing_backward(pending_t + grad_t_in, t_in, pending_denom, p_previous, site,
                                   &ray, &g_previous, &g);
-            flush_cell(previous, &g_previous, &ray, grad_points, grad_sigma, grad_sh, status);
+            flush_cell(&out, previous, &g_previous, &ray);
         }
         /* A clamped exit (rounding put the plane behind the entry) does not move: its
          * distance is the entry's, not the plane's. */
@@ -363,7 +342,7 @@ __kernel void voronoi_trace_backward(const int n_rays,
         if (pending_moves)
             crossing_backward(pending_t, t_in, pending_denom, p_previous, site, &ray,
                               &g_previous, &g_last);
-        flush_cell(previous, &g_previous, &ray, grad_points, grad_sigma, grad_sh, status);
-        flush_cell(cell, &g_last, &ray, grad_points, grad_sigma, grad_sh, status);
+        flush_cell(&out, previous, &g_previous, &ray);
+        flush_cell(&out, cell, &g_last, &ray);
     }
 }

@@ -529,10 +529,10 @@ def trace_camera(
     n_rays = camera.n_pixels if window is None else window[2] * window[3]
     # Every pixel shares the camera centre: one point location for the whole image.
     start = int(locate_starts(foam, camera.centre[None])[0])
-    inside_tet = np.full(n_rays, start, dtype=np.int32)
+    located = np.full(n_rays, start, dtype=np.int32)
     outside = foam.field == "tet" and start < 0
     hull_faces = front_facing_hull_faces(foam, camera.centre) if outside else None
-    traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config, hull_faces)
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, hull_faces)
     traced.kernel_seconds["rays"] = ray_seconds
     traced.forward()
     return traced
@@ -567,8 +567,8 @@ def trace_windows(
         write_camera_rays(camera, device, window, origins_buf, dirs_buf, int(start))
     # One point location per camera: its window's rays share its centre.
     starts = locate_starts(foam, np.array([c.centre for c in cameras]))
-    inside_tet = np.repeat(np.asarray(starts, dtype=np.int32), counts)
-    traced = _start_rays(foam, device, origins_buf, dirs_buf, inside_tet, config)
+    located = np.repeat(np.asarray(starts, dtype=np.int32), counts)
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config)
     traced.forward()
     return traced
 

@@ -520,15 +520,19 @@ class Trainer:
         )
         return traced, self.patch_target, views, windows
 
+    def _background(self):
+        """This iteration's background: a random colour for opaque datasets (see
+        TrainConfig.random_background), else None (the render config's)."""
+        if self.config.random_background and self.dataset.opaque:
+            return tuple(float(c) for c in self.state.rng.uniform(0.0, 1.0, 3))
+        return None
+
     def step(self) -> None:
         state = self.state
         level = self._level()
-        background = None
         side = self._patch_side(level)
         if side:
-            if self.config.random_background and self.dataset.opaque:
-                background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
-            traced, target, views, _ = self._trace_patches(level, side, background)
+            traced, target, views, _ = self._trace_patches(level, side, self._background())
             w, h = side, side * len(views)
             grad = self.loss.compute(traced.colour_buf, target, w, h, w, block_height=side)
         else:
@@ -536,8 +540,7 @@ class Trainer:
             camera = level.cameras[index]
             window = self._window(camera)
             x0, y0, w, h = window
-            if self.config.random_background and self.dataset.opaque:
-                background = tuple(float(c) for c in state.rng.uniform(0.0, 1.0, 3))
+            background = self._background()  # drawn after the window: seeded runs keep it
             traced = self.trace_window(camera, window, background)
             grad = self.loss.compute(
                 traced.colour_buf, level.targets[index], w, h, camera.width, (x0, y0)
