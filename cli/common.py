@@ -1,4 +1,5 @@
-"""Shared pieces of the commands: turning library errors into one-line messages."""
+"""Shared pieces of the commands: turning library errors into one-line messages, and
+the exit status of an interrupted command."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import contextlib
 import click
 
 from radfoam_cl.device import DeviceError, KernelBuildError
+
+from .entry import EXIT_INTERRUPTED
 
 
 @contextlib.contextmanager
@@ -18,3 +21,14 @@ def user_errors():
         raise click.ClickException(str(exc)) from exc
     except KernelBuildError as exc:
         raise click.ClickException(f"kernel build failed (please report): {exc}") from exc
+
+
+class Group(click.Group):
+    """The command group; Ctrl-C anywhere (start-up included) ends quietly with 130."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            raise click.exceptions.Exit(EXIT_INTERRUPTED) from None

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import click
 
-from .common import user_errors
+from .common import EXIT_INTERRUPTED, user_errors
+from .options import quiet_option
 
 DEMO_ITERATIONS = 4000
 
@@ -39,16 +40,13 @@ DEMO_ITERATIONS = 4000
     show_default=True,
     help="Training views (plus 8 test views); with few views the foam overfits.",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
     """Generate the built-in scene, train a foam on it, print its test PSNR, and render
     an orbit of novel views to OUT/orbit."""
+    from radfoam_cl.config import TrainConfig
     from radfoam_cl.data.synthetic import SceneSpec, write_scene
-    from radfoam_cl.train import TrainConfig
-
-    from .eval import evaluate_run
-    from .render import render_run
-    from .train import run_training
+    from radfoam_cl.run import evaluate_run, render_run, train_run
 
     with user_errors():
         t0 = time.perf_counter()
@@ -57,7 +55,7 @@ def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
             click.echo(f"rendering the built-in scene ({views} + 8 views, {size}x{size}) ...")
             write_scene(scene, SceneSpec(n_train=views, n_test=8, width=size, height=size))
         run = out_dir / "run"
-        if (run / "checkpoint.h5").exists():
+        if run.exists():  # the demo's own folder: each demo trains afresh
             import shutil
 
             shutil.rmtree(run)
@@ -69,9 +67,12 @@ def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
             "target_points": defaults.target_points,
             "init_points": defaults.init_points,
         }
-        run_training(scene, run, values, resume=False, stop_after=None, quiet=quiet)
+        outcome = train_run(scene, run, values, progress=not quiet)
+        if outcome.stopped_by:
+            click.echo(f"{outcome.stopped_by}: the demo stopped", err=True)
+            raise SystemExit(EXIT_INTERRUPTED)
         result = evaluate_run(run, None, "test", progress=not quiet)
-        paths = render_run(run, out_dir / "orbit", None, None, 8, depth=False)
+        paths = render_run(run, out_dir / "orbit", orbit=8, overwrite=True)
         click.echo(
             f"test PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.4f} over "
             f"{result['n_images']} novel views; {result['fps']:.1f} FPS; "

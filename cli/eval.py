@@ -3,21 +3,17 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import click
 
 from .common import user_errors
+from .options import data_option
 
 
 @click.command("eval")
 @click.argument("run", type=click.Path(path_type=Path))
-@click.option(
-    "--data",
-    type=click.Path(path_type=Path),
-    help="Dataset folder (default: the one the run was trained on).",
-)
+@data_option
 @click.option(
     "--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"])
 )
@@ -28,6 +24,8 @@ def eval_command(run, data, split, as_json):
     SSIM is the 3DGS definition (full map, zero padding); ssim_skimage is
     skimage.metrics.structural_similarity with the same window (5 px border cropped)."""
     with user_errors():
+        from radfoam_cl.run import evaluate_run
+
         result = evaluate_run(run, data, split, progress=not as_json)
     if as_json:
         click.echo(json.dumps(result))
@@ -42,28 +40,3 @@ def eval_command(run, data, split, as_json):
         f"SSIM {result['ssim']:.4f} (3DGS), {result['ssim_skimage']:.4f} (skimage); "
         f"{result['fps']:.1f} FPS on {result['device']}"
     )
-
-
-def evaluate_run(run: Path, data: Path | None, split: str, progress: bool = False) -> dict:
-    from radfoam_cl import get_device
-    from radfoam_cl.checkpoint import load_foam
-    from radfoam_cl.data.dataset import load_dataset
-    from radfoam_cl.evaluate import evaluate
-    from radfoam_cl.run import checkpoint_path, data_path
-    from radfoam_cl.train import TrainConfig
-
-    foam, meta = load_foam(checkpoint_path(run))
-    config = TrainConfig.from_dict(json.loads(meta["config"]))
-    dataset = load_dataset(
-        data_path(run, data), split, config.background, meta["normalization"], config.downsample
-    )
-    device = get_device()
-    with click.progressbar(
-        length=len(dataset),
-        label=f"evaluating {split}",
-        hidden=not progress,
-        file=sys.stderr,
-    ) as bar:
-        result = evaluate(foam, dataset, device, progress=lambda done, total: bar.update(1))
-    result["split"] = split
-    return result

@@ -6,6 +6,7 @@ import click
 
 from radfoam_cl import __version__
 
+from .common import Group
 from .demo import demo
 from .devices import devices
 from .eval import eval_command
@@ -14,7 +15,7 @@ from .render import render_command
 from .train import train
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="radfoam")
 def cli():
     """radfoam_cl: differentiable volumetric ray tracing of Delaunay foams in OpenCL.
@@ -33,4 +34,6 @@ cli.add_command(demo)
 
 
 if __name__ == "__main__":
-    cli()
+    from .entry import main
+
+    main()

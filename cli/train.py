@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from .common import user_errors
+from .common import EXIT_INTERRUPTED, user_errors
+from .options import given_on_command_line, quiet_option
 
 
 @click.command()
@@ -60,14 +61,26 @@ from .common import user_errors
     help="COLMAP data: train on images at 1/K resolution (images_K/, built when missing).",
 )
 @click.option("--no-densify", is_flag=True, help="Keep the point count fixed.")
-@click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.h5.")
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue from RUN/checkpoint.h5 with its stored config (only --iterations, to "
+    "extend it, --stop-after and --quiet apply).",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="With --resume: continue even if DATA differs from the run's dataset.",
+)
 @click.option(
     "--stop-after",
     type=click.IntRange(min=1),
     help="Save and stop at this iteration (resume later with --resume).",
 )
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
+@click.pass_context
 def train(
+    ctx,
     data,
     run,
     iterations,
@@ -81,17 +94,30 @@ def train(
     downsample,
     no_densify,
     resume,
+    force,
     stop_after,
     quiet,
 ):
     """Train a foam on DATA (a NeRF-synthetic or COLMAP folder) into the run folder RUN.
 
+    Ctrl-C (or SIGTERM) stops after the current iteration and saves a checkpoint to
+    resume from (exit status 130); a second Ctrl-C aborts at once.
+
     Example: radfoam train scene/ --out runs/scene --iterations 3000"""
     with user_errors():
-        from radfoam_cl.train import load_config_values
+        from radfoam_cl.config import load_config_values
+        from radfoam_cl.run import train_run
 
+        if resume:
+            ignored = given_on_command_line(ctx, RESUME_IGNORES)
+            if ignored:
+                raise click.UsageError(
+                    f"{', '.join(ignored)} cannot change a resumed run (it keeps its stored "
+                    "config): drop them, or train a new run"
+                )
+        elif force:
+            raise click.UsageError("--force applies to --resume only")
         overrides = {
-            "iterations": iterations,
             "seed": seed,
             "init_points": init_points,
             "target_points": target_points,
@@ -100,83 +126,43 @@ def train(
             "downsample": int(downsample) if downsample else None,
             "densify": False if no_densify else None,
         }
-        values = load_config_values(config_file, overrides)
-        run_training(data, run, values, resume, stop_after, quiet, overrides, preset)
-
-
-def run_training(
-    data: Path,
-    run: Path,
-    values: dict,
-    resume: bool,
-    stop_after,
-    quiet: bool,
-    overrides: dict | None = None,
-    preset: str = "default",
-) -> dict:
-    """The train command's work (also used by the demo): returns the last log record.
-    ``values``: TrainConfig values to put on top of the preset's for this dataset
-    (a resumed run keeps its stored config)."""
-    import dataclasses
-    import json
-
-    from radfoam_cl import get_device
-    from radfoam_cl.checkpoint import load_train_state, save_checkpoint
-    from radfoam_cl.data.dataset import load_dataset
-    from radfoam_cl.run import checkpoint_path, write_json_atomic
-    from radfoam_cl.train import TrainConfig, Trainer
-
-    device = get_device()
-    state = None
-    if resume:
-        state, stored, normalization = load_train_state(checkpoint_path(run), device)
-        extend_to = (overrides or {}).get("iterations")  # the only option a resume changes
-        config = dataclasses.replace(stored, iterations=extend_to) if extend_to else stored
-        dataset = load_dataset(
-            data, "train", config.background, normalization, config.downsample, not quiet
+        values = {} if resume else load_config_values(config_file, overrides)
+        outcome = train_run(
+            data,
+            run,
+            values,
+            preset=preset,
+            resume=resume,
+            iterations=iterations,
+            stop_after=stop_after,
+            force=force,
+            progress=not quiet,
         )
-    else:
-        if (run / "checkpoint.h5").exists():
-            raise click.ClickException(
-                f"{run} already holds a run: use --resume to continue it, or choose another --out"
-            )
-        from radfoam_cl.presets import config_for_dataset
-
-        downsample = values.get("downsample", TrainConfig.downsample)
-        background = values.get("background", TrainConfig.background)
-        dataset = load_dataset(data, "train", background, None, downsample, not quiet)
-        config = config_for_dataset(dataset, preset, values)
-    run.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(run / "config.json", json.loads(config.to_json()))
-    write_json_atomic(run / "run.json", {"data": str(Path(data).resolve())})
-    click.echo(f"device: {device.name}", err=True)
-    click.echo(
-        f"{len(dataset)} training images of {dataset.cameras[0].width}x"
-        f"{dataset.cameras[0].height} from {data}",
-        err=True,
-    )
-    trainer = Trainer(config, dataset, device, state)
-    log_file = (run / "log.jsonl").open("a")
-
-    def on_check(record):
-        log_file.write(json.dumps(record) + "\n")
-        log_file.flush()
-
-    def on_checkpoint(train_state):
-        save_checkpoint(run / "checkpoint.h5", train_state, config, dataset.normalization)
-
-    try:
-        trainer.train(
-            until=stop_after, progress=not quiet, on_check=on_check, on_checkpoint=on_checkpoint
+    state, config, last = outcome.state, outcome.config, outcome.last_record
+    if outcome.stopped_by:
+        click.echo(
+            f"{outcome.stopped_by} at iteration {state.iteration}/{config.iterations}: "
+            f"checkpoint saved to {outcome.checkpoint}; resume with: radfoam train {data} "
+            f"--out {run} --resume",
+            err=True,
         )
-    finally:
-        log_file.close()
-    state = trainer.state
-    save_checkpoint(run / "checkpoint.h5", state, config, dataset.normalization)
-    last = state.log[-1] if state.log else {}
+        ctx.exit(EXIT_INTERRUPTED)
+    psnr = f"training PSNR {last['psnr']:.2f} dB, " if "psnr" in last else ""
     click.echo(
-        f"iteration {state.iteration}/{config.iterations}: training PSNR "
-        f"{last.get('psnr', float('nan')):.2f} dB, {state.foam.n_points} points, "
-        f"{trainer.timings['train_seconds']:.0f} s; checkpoint {run / 'checkpoint.h5'}"
+        f"iteration {state.iteration}/{config.iterations}: {psnr}{state.foam.n_points} "
+        f"points, {outcome.seconds:.0f} s; checkpoint {outcome.checkpoint}"
     )
-    return last
+
+
+# Options that define a new run; a resumed one keeps its stored values.
+RESUME_IGNORES = (
+    "seed",
+    "config_file",
+    "init_points",
+    "target_points",
+    "sh_degree",
+    "field",
+    "preset",
+    "downsample",
+    "no_densify",
+)

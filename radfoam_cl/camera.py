@@ -10,6 +10,28 @@ import numpy as np
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+# Largest |R^T R - I| entry accepted as a rotation (float32 round trips of a rotation
+# stay near 1e-7; a scaled or sheared pose is far above).
+ORTHONORMAL_TOLERANCE = 1e-3
+
+
+def pose_problem(c2w) -> str | None:
+    """What is wrong with a camera-to-world matrix as a rigid pose, or None."""
+    c2w = np.asarray(c2w, dtype=np.float64)
+    if c2w.shape != (4, 4):
+        return f"camera-to-world matrix must be 4x4, got shape {c2w.shape}"
+    if not np.isfinite(c2w).all():
+        return "camera-to-world matrix has non-finite entries"
+    rotation = c2w[:3, :3]
+    if np.abs(rotation.T @ rotation - np.eye(3)).max() > ORTHONORMAL_TOLERANCE:
+        return "rotation part is not orthonormal (singular, scaled or sheared)"
+    if np.linalg.det(rotation) < 0:
+        return "rotation part is a reflection (determinant -1)"
+    if np.abs(c2w[3] - [0.0, 0.0, 0.0, 1.0]).max() > ORTHONORMAL_TOLERANCE:
+        return f"last row of the camera-to-world matrix is {c2w[3].tolist()}, not [0, 0, 0, 1]"
+    return None
+
+
 @dataclass(frozen=True)
 class Camera:
     width: int
@@ -26,11 +48,10 @@ class Camera:
 
     @classmethod
     def pinhole(cls, width, height, fx, fy, cx, cy, c2w) -> Camera:
+        problem = pose_problem(c2w)
+        if problem:
+            raise ValueError(problem)
         c2w = np.asarray(c2w, dtype=np.float64)
-        if c2w.shape != (4, 4):
-            raise ValueError(f"c2w must be 4x4, got {c2w.shape}")
-        if not np.isfinite(c2w).all():
-            raise ValueError("c2w has non-finite entries")
         if int(width) <= 0 or int(height) <= 0:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         if not (fx > 0 and fy > 0):
@@ -81,3 +102,51 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     c2w = np.eye(4)
     c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, forward, eye
     return c2w
+
+
+def focus_point(cameras) -> tuple[np.ndarray, float]:
+    """Least-squares intersection of the cameras' optical axes, and the median camera
+    distance to it (the centroid of the cameras when their axes are near parallel)."""
+    centres = np.array([c.centre for c in cameras])
+    axes = np.array([c.c2w[:3, 2] for c in cameras])
+    projectors = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
+    lhs = projectors.sum(axis=0)
+    rhs = np.einsum("nij,nj->i", projectors, centres)
+    if np.linalg.cond(lhs) > 1e6:
+        focus = centres.mean(axis=0)
+    else:
+        focus = np.linalg.solve(lhs, rhs)
+    distance = float(np.median(np.linalg.norm(centres - focus, axis=1)))
+    return focus, max(distance, 1e-6)
+
+
+def orbit_cameras(cameras, n_views: int):
+    """N cameras on a circle around the training cameras' focus point (where their
+    optical axes meet), at their mean distance and height, with the first camera's
+    intrinsics."""
+    focus, _ = focus_point(cameras)
+    # The scene's up: opposite the mean image-down axis of the training cameras.
+    up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
+    up /= np.linalg.norm(up)
+    offsets = np.array([c.centre for c in cameras]) - focus
+    height = float((offsets @ up).mean())
+    radius = float(np.linalg.norm(offsets - np.outer(offsets @ up, up), axis=1).mean())
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    first = cameras[0]
+    out = []
+    for angle in np.linspace(0.0, 2.0 * np.pi, n_views, endpoint=False):
+        eye = focus + radius * (np.cos(angle) * e1 + np.sin(angle) * e2) + height * up
+        out.append(
+            Camera.pinhole(
+                first.width,
+                first.height,
+                first.fx,
+                first.fy,
+                first.cx,
+                first.cy,
+                look_at(eye, focus, up),
+            )
+        )
+    return out

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,6 @@ from . import __version__
 from .data.dataset import Normalization
 from .foam import Foam
 from .mesh import build_mesh
-from .optim import Adam, AdamState
 
 FORMAT_VERSION = 1
 REQUIRED = ("points", "density_raw", "sh", "tets", "neighbors", "mesh_points", "normalization")
@@ -32,7 +33,17 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be loaded; the message names the file."""
 
 
-def save_checkpoint(path, state, config, normalization: Normalization) -> Path:
+# Test hook: seconds to pause inside a checkpoint write, after part of the file is
+# written (tests/test_faults.py kills the process there). Never set it otherwise.
+PAUSE_ENV = "RADFOAM_CL_TEST_PAUSE_IN_CHECKPOINT"
+
+
+def save_checkpoint(
+    path, state, config, normalization: Normalization, fingerprint: str | None = None
+) -> Path:
+    """Write the training state atomically (a temporary file renamed over ``path``):
+    a reader, or a kill at any moment, sees the previous checkpoint or this one.
+    ``fingerprint``: of the dataset (data/dataset.py), checked when resuming."""
     import h5py
 
     path = Path(path)
@@ -51,7 +62,10 @@ def save_checkpoint(path, state, config, normalization: Normalization) -> Path:
             f.attrs["config"] = config.to_json()
             f.attrs["rng_state"] = json.dumps(state.rng.bit_generator.state)
             f.attrs["adam_step"] = int(adam_state.step)
+            if fingerprint is not None:
+                f.attrs["dataset_fingerprint"] = fingerprint
             f["points"] = foam.points
+            _test_pause(f)
             f["density_raw"] = foam.density_raw
             f["sh"] = foam.sh
             f["tets"] = foam.mesh.tets
@@ -70,6 +84,21 @@ def save_checkpoint(path, state, config, normalization: Normalization) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def _test_pause(f) -> None:
+    seconds = float(os.environ.get(PAUSE_ENV, "0") or 0)
+    if seconds > 0:
+        f.flush()
+        print("checkpoint write paused (test hook)", file=sys.stderr, flush=True)
+        time.sleep(seconds)
+
+
+def read_fingerprint(path) -> str | None:
+    """The dataset fingerprint stored with a checkpoint (None: saved before they were)."""
+    with _open(Path(path)) as f:
+        value = f.attrs.get("dataset_fingerprint")
+    return None if value is None else str(value)
 
 
 def _open(path: Path):
@@ -117,32 +146,3 @@ def load_foam(path) -> tuple[Foam, dict]:
         raise CheckpointError(f"{path}: stored mesh does not match its points")
     meta["mesh_points"] = mesh_points
     return Foam(points, density, sh, field=str(meta["field"]), mesh=mesh), meta
-
-
-def load_train_state(path, device):
-    """(TrainState, TrainConfig, Normalization) to resume training from ``path``."""
-    from .train import TrainConfig, TrainState
-
-    foam, meta = load_foam(path)
-    try:
-        values = json.loads(meta["config"])
-        # Runs saved before coarse to fine existed trained at full resolution throughout:
-        # resume them so (the new default would switch them to reduced resolution).
-        values.setdefault("coarse_until", 0.0)
-        config = TrainConfig.from_dict(values)
-    except (ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path}: bad stored config ({exc})") from exc
-    rng = np.random.default_rng()
-    rng.bit_generator.state = json.loads(meta["rng_state"])
-    adam = Adam(device, eps=config.adam_eps)
-    adam.load_state(AdamState(int(meta["adam_step"]), meta["adam"]))
-    state = TrainState(
-        foam,
-        int(meta["n_shell"]),
-        int(meta["iteration"]),
-        adam,
-        rng,
-        meta["mesh_points"],
-        point_stats=meta.get("point_stats"),
-    )
-    return state, config, meta["normalization"]

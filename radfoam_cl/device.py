@@ -186,6 +186,16 @@ class Device:
     def name(self) -> str:
         return self.choice.info.description
 
+    @property
+    def global_memory(self) -> int:
+        """Bytes of device memory (CL_DEVICE_GLOBAL_MEM_SIZE)."""
+        return int(self.cl_device.global_mem_size)
+
+    @property
+    def max_allocation(self) -> int:
+        """Largest single buffer in bytes (CL_DEVICE_MAX_MEM_ALLOC_SIZE)."""
+        return int(self.cl_device.max_mem_alloc_size)
+
     def event_seconds(self, event) -> float:
         """A kernel's device time when profiling (waiting for it), else 0 at once."""
         if event is None or not self.profiling:

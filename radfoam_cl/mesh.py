@@ -101,6 +101,23 @@ class TetMesh:
         return int(candidates[best]) if lam[best].min() >= -1e-9 else -1
 
 
+# The float32 kernels reproduce the float64 reference for foams (and ray origins) with
+# coordinates within +-COORDINATE_LIMIT and spanning at least MIN_SPAN (measured at
+# 1e-12 .. 1e12 across; at 1e15 the walk's cubic terms overflow, at 1e-20 they
+# underflow): outside that, renders would be wrong without a word.
+COORDINATE_LIMIT = 1e10
+MIN_SPAN = 1e-10
+
+
+def check_coordinate_range(values: np.ndarray, what: str) -> None:
+    largest = float(np.abs(values).max()) if values.size else 0.0
+    if largest > COORDINATE_LIMIT:
+        raise ValueError(
+            f"{what} reach {largest:.3g}: coordinates must lie within +-{COORDINATE_LIMIT:g} "
+            "(the float32 kernels are exact there); rescale the scene"
+        )
+
+
 def validate_points(points: np.ndarray) -> np.ndarray:
     """Check points are usable for a Delaunay mesh; ValueError naming the problem."""
     points = np.asarray(points)
@@ -112,6 +129,13 @@ def validate_points(points: np.ndarray) -> np.ndarray:
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise ValueError(f"{int(bad.sum())} point(s) have non-finite coordinates (NaN or inf)")
+    check_coordinate_range(points, "points")
+    span = float((points.max(axis=0) - points.min(axis=0)).max())
+    if span < MIN_SPAN:
+        raise ValueError(
+            f"points span only {span:.3g}: a foam must be at least {MIN_SPAN:g} across "
+            "(the float32 kernels are exact there); rescale the scene"
+        )
     n_unique = len(np.unique(points, axis=0))
     if n_unique < len(points):
         raise ValueError(

@@ -11,6 +11,7 @@ import numpy as np
 from .camera import Camera
 from .device import Device, as_float4, get_device
 from .foam import FIXED_POINT_SCALE, Foam, Gradients
+from .mesh import check_coordinate_range
 
 DEFAULT_MAX_STEPS = 100_000
 
@@ -362,6 +363,7 @@ def _prepare_rays(foam, origins, directions, config, device):
         )
     if not (np.isfinite(origins).all() and np.isfinite(directions).all()):
         raise ValueError("origins and directions must be finite")
+    check_coordinate_range(origins, "ray origins")
     norms = np.linalg.norm(directions, axis=1, keepdims=True)
     if (norms == 0).any():
         raise ValueError(f"{int((norms == 0).sum())} ray direction(s) have zero length")

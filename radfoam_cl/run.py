@@ -1,13 +1,33 @@
-"""A training run's folder: config.json, run.json (where its data is), log.jsonl and
-checkpoint.h5. Shared by the train, eval and render commands."""
+"""A training run's folder (config.json, run.json: where its data is, log.jsonl,
+checkpoint.h5) and the three workflows on it: train, evaluate, render. The commands
+and the demo call these; they write nothing until every check has passed, and a
+training stopped by Ctrl-C or SIGTERM saves a checkpoint it can resume from."""
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import os
+import signal
+import sys
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 CHECKPOINT = "checkpoint.h5"
+RUN_FILES = ("config.json", "run.json", "log.jsonl", CHECKPOINT)
+# What an interrupted write of ours can leave behind (save_checkpoint's mkstemp names,
+# write_json_atomic's): removed when a run starts in that folder, nothing else is.
+TEMPORARY_PATTERNS = (f".{CHECKPOINT}.*.tmp", ".config.json.tmp", ".run.json.tmp", ".log.jsonl.tmp")
+
+
+class RunError(ValueError):
+    """A run folder, or a request on one, that cannot be honoured; one line."""
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
 
 
 def write_json_atomic(path: Path, payload) -> None:
@@ -34,3 +54,303 @@ def data_path(run: Path, override: Path | None) -> Path:
     if override is not None:
         return Path(override)
     return Path(run_info(run)["data"])
+
+
+def remove_stale_temporaries(run: Path) -> list[Path]:
+    """Delete the temporary files of ours that a killed process left in ``run``."""
+    run = Path(run)
+    if not run.is_dir():
+        return []
+    stale = sorted({p for pattern in TEMPORARY_PATTERNS for p in run.glob(pattern)})
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
+# -- stopping a training cleanly -------------------------------------------------------
+
+
+class StopRequest:
+    """Set by the first SIGINT / SIGTERM; the trainer polls it between iterations."""
+
+    def __init__(self):
+        self.signal_name: str | None = None
+
+    def __call__(self) -> bool:
+        return self.signal_name is not None
+
+
+@contextlib.contextmanager
+def stop_on_signals(report=_stderr):
+    """While inside, the first Ctrl-C (or SIGTERM) asks the training to stop after the
+    current iteration; a second one aborts at once (KeyboardInterrupt; the last
+    checkpoint is intact, as checkpoints are written atomically)."""
+    request = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request  # signal handlers can only be installed from the main thread
+        return
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def abort(signum, frame):
+        raise KeyboardInterrupt
+
+    def first(signum, frame):
+        request.signal_name = signal.Signals(signum).name
+        for sig in previous:
+            signal.signal(sig, abort)
+        report(
+            f"{request.signal_name}: stopping after this iteration to save a checkpoint "
+            "(Ctrl-C again to abort at once)"
+        )
+
+    for sig in previous:
+        signal.signal(sig, first)
+    try:
+        yield request
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+# -- train -------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainOutcome:
+    state: object  # TrainState
+    config: object  # TrainConfig
+    last_record: dict
+    seconds: float
+    stopped_by: str | None  # signal name when a signal stopped the run early
+    checkpoint: Path
+
+
+def _read_log(run: Path) -> list[str]:
+    path = run / "log.jsonl"
+    return path.read_text().splitlines() if path.is_file() else []
+
+
+def _truncate_log(run: Path, iteration: int) -> None:
+    """Drop log records past ``iteration`` (a killed run logged beyond its checkpoint;
+    the resumed run logs those iterations again)."""
+    kept = []
+    for line in _read_log(run):
+        try:
+            if json.loads(line)["iteration"] <= iteration:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue  # a line cut short by the kill
+    tmp = run / ".log.jsonl.tmp"
+    tmp.write_text("".join(line + "\n" for line in kept))
+    os.replace(tmp, run / "log.jsonl")
+
+
+def _check_fresh_folder(run: Path) -> None:
+    if (run / CHECKPOINT).exists():
+        raise RunError(
+            f"{run} already holds a run: use --resume to continue it, or choose another --out"
+        )
+    present = [name for name in RUN_FILES if (run / name).exists()]
+    if present:
+        raise RunError(
+            f"{run} holds a run's files ({', '.join(present)}) but no checkpoint (it stopped "
+            "before its first one): remove the folder or choose another --out"
+        )
+
+
+def _resume_config(run: Path, stored, iteration: int, iterations: int | None):
+    if iterations is not None and iterations <= iteration:
+        raise RunError(
+            f"{run} is at iteration {iteration}: --iterations {iterations} would not train; "
+            f"give more than {iteration}"
+        )
+    if iterations is None and iteration >= stored.iterations:
+        raise RunError(
+            f"{run} already finished ({iteration} of {stored.iterations} iterations): "
+            f"give --iterations N with N > {iteration} to train further"
+        )
+    return dataclasses.replace(stored, iterations=iterations) if iterations else stored
+
+
+def train_run(
+    data: Path,
+    run: Path,
+    values: dict | None = None,
+    *,
+    preset: str = "default",
+    resume: bool = False,
+    iterations: int | None = None,
+    stop_after: int | None = None,
+    force: bool = False,
+    progress: bool = True,
+    report=_stderr,
+) -> TrainOutcome:
+    """Train (or, with ``resume``, continue) the run in ``run`` on the dataset ``data``.
+
+    ``values``: TrainConfig values on top of the preset's for this dataset (a new run
+    only; a resumed run keeps its stored config, except ``iterations`` to extend it).
+    ``force``: resume even though the dataset differs from the one the run was trained
+    on. Every check (config, dataset, device memory, the folder) runs before the
+    first file is written."""
+    from .checkpoint import read_fingerprint, save_checkpoint
+    from .data.dataset import dataset_fingerprint, load_dataset
+    from .device import get_device
+    from .presets import config_for_dataset
+    from .train import TrainConfig, Trainer, check_device_memory, load_train_state
+
+    run, data = Path(run), Path(data)
+    remove_stale_temporaries(run)
+    device = get_device()
+    state = None
+    if resume:
+        path = checkpoint_path(run)
+        state, stored, normalization = load_train_state(path, device)
+        config = _resume_config(run, stored, state.iteration, iterations)
+        dataset = load_dataset(
+            data, "train", config.background, normalization, config.downsample, progress
+        )
+        stored_fingerprint = read_fingerprint(path)
+        if (
+            stored_fingerprint is not None
+            and stored_fingerprint != dataset_fingerprint(dataset)
+            and not force
+        ):
+            raise RunError(
+                f"{data} is not the dataset {run} was trained on (its images or camera "
+                "files differ): give the run's own data, or --force to resume anyway"
+            )
+    else:
+        _check_fresh_folder(run)
+        values = dict(values or {})
+        if iterations is not None:
+            values["iterations"] = iterations
+        downsample = values.get("downsample", TrainConfig.downsample)
+        background = values.get("background", TrainConfig.background)
+        dataset = load_dataset(data, "train", background, None, downsample, progress)
+        config = config_for_dataset(dataset, preset, values)
+    for note in dataset.notes:
+        report(f"note: {note}")
+    check_device_memory(device, config, dataset)
+    trainer = Trainer(config, dataset, device, state)
+    fingerprint = dataset_fingerprint(dataset)
+
+    def on_checkpoint(train_state):
+        save_checkpoint(run / CHECKPOINT, train_state, config, dataset.normalization, fingerprint)
+
+    with stop_on_signals(report) as stop:
+        run.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run / "config.json", json.loads(config.to_json()))
+        write_json_atomic(run / "run.json", {"data": str(data.resolve())})
+        if resume:
+            _truncate_log(run, trainer.state.iteration)
+        report(f"device: {device.name}")
+        camera = dataset.cameras[0]
+        report(f"{len(dataset)} training images of {camera.width}x{camera.height} from {data}")
+        with (run / "log.jsonl").open("a") as log_file:
+
+            def on_check(record):
+                log_file.write(json.dumps(record) + "\n")
+                log_file.flush()
+
+            trainer.train(
+                until=stop_after,
+                progress=progress,
+                on_check=on_check,
+                on_checkpoint=on_checkpoint,
+                should_stop=stop,
+            )
+        on_checkpoint(trainer.state)
+    state = trainer.state
+    return TrainOutcome(
+        state=state,
+        config=config,
+        last_record=state.log[-1] if state.log else {},
+        seconds=trainer.timings["train_seconds"],
+        stopped_by=stop.signal_name,
+        checkpoint=run / CHECKPOINT,
+    )
+
+
+# -- evaluate and render --------------------------------------------------------------------
+
+
+def load_run(run: Path, data: Path | None, split: str):
+    """(foam, checkpoint metadata, the split's dataset in the run's frame)."""
+    from .checkpoint import load_foam
+    from .config import TrainConfig
+    from .data.dataset import load_dataset
+
+    foam, meta = load_foam(checkpoint_path(run))
+    config = TrainConfig.from_dict(json.loads(meta["config"]))
+    dataset = load_dataset(
+        data_path(run, data), split, config.background, meta["normalization"], config.downsample
+    )
+    return foam, meta, dataset
+
+
+def evaluate_run(run: Path, data: Path | None = None, split: str = "test", progress=False) -> dict:
+    """Image metrics of the run's foam on a split of its (or another) dataset."""
+    from tqdm import tqdm
+
+    from .device import get_device
+    from .evaluate import evaluate
+
+    foam, _, dataset = load_run(run, data, split)
+    device = get_device()
+    with tqdm(total=len(dataset), desc=f"evaluating {split}", disable=not progress) as bar:
+        result = evaluate(foam, dataset, device, progress=lambda done, total: bar.update(1))
+    result["split"] = split
+    return result
+
+
+def render_run(
+    run: Path,
+    out_dir: Path,
+    data: Path | None = None,
+    split: str | None = None,
+    orbit: int | None = None,
+    depth: bool = False,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> list[Path]:
+    """PNG images (and EXR depth, in dataset units) of a split's cameras or of ``orbit``
+    views on a circle around the scene. Refuses to replace existing files unless
+    ``overwrite``; checks that before writing any."""
+    from tqdm import tqdm
+
+    from .camera import orbit_cameras
+    from .data.images import write_image
+    from .device import get_device
+    from .render import render
+
+    if (split is None) == (orbit is None):
+        raise RunError("give exactly one of a split or an orbit")
+    foam, meta, dataset = load_run(run, data, split or "train")
+    if orbit:
+        cameras = orbit_cameras(dataset.cameras, orbit)
+        names = [f"orbit_{i:03d}" for i in range(orbit)]
+    else:
+        cameras = dataset.cameras
+        names = [Path(n).stem for n in dataset.image_names]
+    out_dir = Path(out_dir)
+    targets = [out_dir / f"{name}.png" for name in names]
+    if depth:
+        targets += [out_dir / f"{name}_depth.exr" for name in names]
+    existing = [p for p in targets if p.exists()]
+    if existing and not overwrite:
+        more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
+        raise RunError(f"{existing[0]} exists{more}: pass --overwrite to replace")
+    device = get_device()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scale = meta["normalization"].scale
+    paths = []
+    for camera, name in tqdm(
+        list(zip(cameras, names, strict=True)), desc="rendering", disable=not progress
+    ):
+        image = render(foam, camera, device=device)
+        path = out_dir / f"{name}.png"
+        write_image(path, image.rgb)
+        paths.append(path)
+        if depth:
+            write_image(out_dir / f"{name}_depth.exr", image.depth / scale)
+    return paths

@@ -9,201 +9,23 @@ Delaunay mesh on a schedule or when a tet inverts.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from .camera import focus_point  # noqa: F401 (re-exported)
+from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (re-exported)
 from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask, split_points
 from .device import Device, as_float4, get_device
-from .foam import FIELDS, Foam
+from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss
 from .mesh import build_mesh
-from .optim import Adam, Schedule
+from .optim import Adam
 from .render import RenderConfig, trace_camera, trace_windows
-
-
-@dataclass
-class TrainConfig:
-    """Everything that defines a run (saved as config.json beside the checkpoint)."""
-
-    iterations: int = 4000
-    seed: int = 0
-    # The field the foam's values define: "tet" (linear in the Delaunay tets) or
-    # "voronoi" (constant per Voronoi cell: the published Radiant Foam model).
-    field: str = "tet"
-    sh_degree: int = 1
-    init_points: int = 4000  # SfM points sampled when the dataset has them, else random
-    # Added to SfM points (at least this many; more when there are fewer SfM points than
-    # init_points, to make up the count), placed as random init is.
-    init_random_points: int = 1000
-    init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
-    # of this fraction of the median camera distance to it ...
-    # ... except this share of them, which lie on the rays of random training pixels
-    # (what the cameras see), log-uniform in distance from init_near (a fraction of the
-    # median camera distance to the focus) to where the ray leaves 0.9 x shell_radius:
-    # a floor or a background that reaches far beyond the focus gets points too.
-    init_frustum_share: float = 0.5
-    init_near: float = 0.3
-    init_density: float = -3.0  # raw density of the initial points (nearly transparent)
-    # Training rays composite the field from this distance on (a fraction of the median
-    # camera distance to the focus, as init_near), so that a camera's own neighbourhood
-    # cannot explain its pixels. 0: from the camera centre. 0.25 cost 1.6 dB on
-    # checker360's validation views (benchmarks/README.md): the cells a camera no longer
-    # sees are left to views that see them from afar, and new views look through them.
-    train_near: float = 0.0
-    outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
-    shell_points: int = 600  # far bounding shell: every camera is inside the mesh
-    # In units of the scene's extent (scene_extent: the cameras' bounding radius, 1 after
-    # normalization, or farther when the cameras look at something farther away, as
-    # forward-facing ones do).
-    shell_radius: float = 4.0
-    # Raw density of the shell at init. Transparent like the inner points: an opaque
-    # shell's density is interpolated into the long tets between it and the scene (fog);
-    # measured 3.4 dB worse on the built-in scene (benchmarks/README.md).
-    shell_density: float = -3.0
-    crop_size: int = 64  # square random crops; 0 = whole images
-    # Each iteration's crop_size^2 rays as square patches of this side from as many
-    # random views (16: sixteen 16x16 patches of sixteen views), SSIM per patch; 0: one
-    # crop of one view. Spreading a step's rays over the scene gives every point more,
-    # less correlated gradient steps (NeRF trains on rays drawn from all images).
-    patch_size: int = 0
-    ssim_weight: float = 0.2
-    # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
-    # the compositing weights' spread along each ray relative to its depth. It pulls
-    # haze spread through free space onto the surfaces behind it; 0 turns it off (on
-    # checker360's validation views 0.01 gave +0.2 dB, within noise, and 0.1 -1.2 dB).
-    distortion_weight: float = 0.0
-    distortion_eps: float = 0.05  # depth floor in its denominator (normalized units)
-    lr_positions: tuple[float, float] = (2e-4, 1e-5)
-    # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
-    # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
-    # radius is 1). Adam moves a parameter by about lr per step it is seen in, and a
-    # point is seen in a fraction of the steps: with plain steps at 5e-2 a run could
-    # not get there; relative steps (below) at 0.1 do. (Relative steps at 0.3 diverged:
-    # the cells around a camera went opaque; benchmarks/README.md.)
-    lr_density: tuple[float, float] = (0.1, 0.01)
-    # Above this raw density, density steps are relative (the rate times raw / this;
-    # cl/adam.cl): sigma grows geometrically toward the ~5 / cell-size a surface needs,
-    # whatever the cells' scale. 0 turns it off (plain Adam).
-    density_relative_above: float = 1.0
-    # Each step also lowers raw density by lr x this (relative above the threshold, so
-    # sigma shrinks by a fixed factor): density fades unless the loss keeps it (cl/adam.cl).
-    # 0.05 cost 0.3 dB on checker360's validation views (within noise); off.
-    density_decay: float = 0.0
-    lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
-    lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
-    lr_decay: str = "cosine"
-    warmup: int = 50
-    adam_eps: float = 1e-15
-    rebuild_every: int = 100
-    rebuild_on_inversion: bool = True  # also rebuild when a check finds inverted tets ...
-    # ... more than this share of all tets. A few slivers invert under the smallest moves
-    # at nearly every check; a rebuild each time (scipy Delaunay on the host while the
-    # device idles) took over half of the training time at 10k-40k points. A ray crossing
-    # a barely inverted sliver sees a segment of almost zero length; until the next
-    # rebuild (at most rebuild_every iterations) those few stay in the mesh.
-    inverted_rebuild_share: float = 1e-3
-    check_every: int = 10
-    checkpoint_every: int = 0  # 0: only at the end
-    transmittance_threshold: float = 1e-4
-    max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted tet
-    background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
-    downsample: int = 1  # COLMAP datasets: train on images at 1/K resolution (1, 2, 4, 8)
-    inverted_tolerance: float = 1e-3  # a tet counts as inverted below -tol * edge^3
-    # Opaque datasets (no alpha in any image) are trained on a random background colour
-    # per iteration: any transparency left in the foam then costs loss, so it cannot
-    # stand in for a darker colour (with a fixed black background it can: fog).
-    random_background: bool = True
-    # Coarse to fine: this fraction of the iterations (the first) trains on the images
-    # at reduced resolution (2x2 box averages, intrinsics halved, ray tables averaged),
-    # split evenly over coarse_levels halvings (2: 1/4 resolution, then 1/2). A crop of
-    # the same pixel count then covers 4x (16x) the image area while the foam is still
-    # coarse. 0 turns it off. On checker360's validation views at the quick preset
-    # (benchmarks/README.md): off 18.6 / 19.0 dB (two seeds), 0.4 of the run at 1/2:
-    # 20.05 / 20.04, 0.7: 20.59, 0.85: 20.75, 0.7 over 1/4 then 1/2: 21.25.
-    coarse_until: float = 0.7
-    coarse_levels: int = 2
-    # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
-    # from densify_from through densify_until, prune negligible points and split where
-    # the position gradients are large, growing the inner count linearly to target_points.
-    # The three are fractions of `iterations`, so the schedule stretches with the run.
-    densify: bool = True
-    densify_from: float = 0.125
-    densify_until: float = 0.625
-    densify_every: float = 0.0625
-    target_points: int = 12000
-    prune_threshold: float = 0.02  # of the mean weight an inner point receives
-    split_shell_tets: bool = False  # also split tets that touch the shell (densify.py)
-
-    def __post_init__(self):
-        for name in ("iterations", "init_points", "shell_points", "rebuild_every", "check_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
-        if not 0 <= self.sh_degree <= 3:
-            raise ValueError("sh_degree must be 0..3")
-        if self.field not in FIELDS:
-            raise ValueError(f"field must be one of {', '.join(FIELDS)}, got {self.field!r}")
-        if self.coarse_levels not in (1, 2, 3):
-            raise ValueError("coarse_levels must be 1, 2 or 3")
-        if self.downsample not in (1, 2, 4, 8):
-            raise ValueError("downsample must be 1, 2, 4 or 8")
-        if self.crop_size < 0 or self.patch_size < 0:
-            raise ValueError("crop_size and patch_size must be >= 0")
-        for name in ("densify_from", "densify_until", "densify_every"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be a fraction of the iterations in (0, 1]")
-        for name in (
-            "init_frustum_share",
-            "init_near",
-            "train_near",
-            "inverted_rebuild_share",
-            "coarse_until",
-        ):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1]")
-        if self.distortion_weight < 0 or not self.distortion_eps > 0:
-            raise ValueError("distortion_weight must be >= 0 and distortion_eps > 0")
-        if self.target_points < 1 or self.prune_threshold < 0:
-            raise ValueError("target_points must be >= 1 and prune_threshold >= 0")
-        for name in ("lr_positions", "lr_density", "lr_sh_dc", "lr_sh_rest", "background"):
-            setattr(self, name, tuple(float(v) for v in getattr(self, name)))
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=1)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown config option(s): {', '.join(sorted(unknown))}")
-        return cls(**values)
-
-    def densify_steps(self) -> list[int]:
-        """The iterations after which the foam is split and pruned."""
-        if not self.densify:
-            return []
-        first = max(1, round(self.densify_from * self.iterations))
-        every = max(1, round(self.densify_every * self.iterations))
-        last = min(round(self.densify_until * self.iterations), self.iterations - 1)
-        return list(range(first, last + 1, every))
-
-    def schedules(self) -> dict[str, Schedule]:
-        def make(pair):
-            return Schedule(pair[0], pair[1], self.lr_decay, self.warmup, self.iterations)
-
-        return {
-            "positions": make(self.lr_positions),
-            "density": make(self.lr_density),
-            "sh_dc": make(self.lr_sh_dc),
-            "sh_rest": make(self.lr_sh_rest),
-        }
 
 
 def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
@@ -223,22 +45,6 @@ def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
         for axis in range(3):
             code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
     return np.argsort(code, kind="stable")
-
-
-def focus_point(cameras) -> tuple[np.ndarray, float]:
-    """Least-squares intersection of the cameras' optical axes, and the median camera
-    distance to it (the centroid of the cameras when their axes are near parallel)."""
-    centres = np.array([c.centre for c in cameras])
-    axes = np.array([c.c2w[:3, 2] for c in cameras])
-    projectors = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
-    lhs = projectors.sum(axis=0)
-    rhs = np.einsum("nij,nj->i", projectors, centres)
-    if np.linalg.cond(lhs) > 1e6:
-        focus = centres.mean(axis=0)
-    else:
-        focus = np.linalg.solve(lhs, rhs)
-    distance = float(np.median(np.linalg.norm(centres - focus, axis=1)))
-    return focus, max(distance, 1e-6)
 
 
 def scene_extent(dataset: Dataset) -> float:
@@ -688,9 +494,17 @@ class Trainer:
         return record
 
     def train(
-        self, until: int | None = None, progress: bool = True, on_check=None, on_checkpoint=None
+        self,
+        until: int | None = None,
+        progress: bool = True,
+        on_check=None,
+        on_checkpoint=None,
+        should_stop=None,
     ) -> TrainState:
-        """Run to iteration ``until`` (default: config.iterations)."""
+        """Run to iteration ``until`` (default: config.iterations), or until
+        ``should_stop()`` turns true (polled after each iteration). Stopping early does
+        nothing an uninterrupted run would not do at that iteration, so a checkpoint
+        taken there resumes to the same parameters, bit for bit."""
         from tqdm import tqdm
 
         until = self.config.iterations if until is None else min(until, self.config.iterations)
@@ -708,7 +522,11 @@ class Trainer:
         while self.state.iteration < until:
             self.step()
             it = self.state.iteration
-            if it % self.config.check_every == 0 or it == until or it in self.densify_steps:
+            if (
+                it % self.config.check_every == 0
+                or it == self.config.iterations
+                or it in self.densify_steps
+            ):
                 record = self.check()
                 splits += record["added"]
                 prunes += record["pruned"]
@@ -730,6 +548,8 @@ class Trainer:
                 self.sync_host()
                 on_checkpoint(self.state)
             bar.update(1)
+            if should_stop is not None and should_stop():
+                break
         bar.close()
         self.device.queue.finish()
         self.timings["train_seconds"] = time.perf_counter() - t0
@@ -784,21 +604,84 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
     return points
 
 
-def load_config(path: Path | None, overrides: dict) -> TrainConfig:
-    return TrainConfig.from_dict(load_config_values(path, overrides))
+# Device bytes per point beyond its SH values: position (float4), density, sigma,
+# contribution and statistics, their fixed-point gradients and Adam moments, and ~6.5
+# tets per point (tets and neighbours, int4 each) or its Voronoi adjacency.
+BYTES_PER_POINT = 16 + 4 + 4 + 4 + 16 + 8 * 5 + 2 * 4 * 4 + 7 * 32
+# Per SH value (float32 parameter, int64 gradient, float32 gradient, two Adam moments).
+BYTES_PER_SH_VALUE = 4 + 8 + 4 + 2 * 4
+# Per ray of a training step: rays, outputs, loss planes and gradients (loss.py).
+BYTES_PER_RAY = 48 + 32 + 4 * (15 + 15 + 9) + 64
 
 
-def load_config_values(path: Path | None, overrides: dict) -> dict:
-    """The JSON object in ``path`` with ``overrides`` (None values ignored) on top,
-    checked against TrainConfig (so a bad value fails before anything is loaded)."""
-    values = {}
-    if path is not None:
-        try:
-            values = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read config ({exc})") from exc
-        if not isinstance(values, dict):
-            raise ValueError(f"{path}: config must be a JSON object")
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    TrainConfig.from_dict(values)
-    return values
+def memory_estimate(config: TrainConfig, dataset: Dataset) -> dict[str, int]:
+    """Upper estimates of the device memory a run needs: total bytes, the largest
+    single buffer, and the parts (images with their reduced-resolution copies, the
+    foam at its final point count)."""
+    pixels = sum(camera.n_pixels for camera in dataset.cameras)
+    coarse = sum(0.25**k for k in range(1, config.coarse_levels + 1)) if config.coarse_until else 0
+    images = int(16 * pixels * (1 + coarse))
+    points = max(config.target_points, config.init_points) + config.shell_points
+    sh_values = 3 * (config.sh_degree + 1) ** 2
+    foam = points * (BYTES_PER_POINT + BYTES_PER_SH_VALUE * sh_values)
+    largest_image = max(camera.n_pixels for camera in dataset.cameras)
+    rays = BYTES_PER_RAY * max(largest_image, 2 * config.crop_size**2)
+    return {
+        "total": int(1.2 * (images + foam + rays)),
+        "largest": max(16 * largest_image, 8 * sh_values * points, 32 * 7 * points),
+        "images": images,
+        "foam": foam,
+        "points": points,
+    }
+
+
+def check_device_memory(device: Device, config: TrainConfig, dataset: Dataset) -> None:
+    """DeviceError before anything is written when the run cannot fit the device."""
+    from .device import DeviceError
+
+    need = memory_estimate(config, dataset)
+    total, largest = device.global_memory, device.max_allocation
+    gib = 2.0**30
+    if need["total"] > total:
+        raise DeviceError(
+            f"this run needs about {need['total'] / gib:.2f} GiB of device memory (images "
+            f"{need['images'] / gib:.2f} GiB, foam of {need['points']} points "
+            f"{need['foam'] / gib:.2f} GiB) but {device.name} has {total / gib:.2f} GiB: "
+            "train on fewer or smaller images (--downsample) or fewer points"
+        )
+    if need["largest"] > largest:
+        raise DeviceError(
+            f"this run needs a device buffer of about {need['largest'] / gib:.2f} GiB but "
+            f"{device.name} allocates at most {largest / gib:.2f} GiB at once: train on "
+            "smaller images or fewer points"
+        )
+
+
+def load_train_state(path, device):
+    """(TrainState, TrainConfig, Normalization) to resume training from ``path``."""
+    from .checkpoint import CheckpointError, load_foam
+    from .optim import AdamState
+
+    foam, meta = load_foam(path)
+    try:
+        values = json.loads(meta["config"])
+        # Runs saved before coarse to fine existed trained at full resolution throughout:
+        # resume them so (the new default would switch them to reduced resolution).
+        values.setdefault("coarse_until", 0.0)
+        config = TrainConfig.from_dict(values)
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad stored config ({exc})") from exc
+    rng = np.random.default_rng()
+    rng.bit_generator.state = json.loads(meta["rng_state"])
+    adam = Adam(device, eps=config.adam_eps)
+    adam.load_state(AdamState(int(meta["adam_step"]), meta["adam"]))
+    state = TrainState(
+        foam,
+        int(meta["n_shell"]),
+        int(meta["iteration"]),
+        adam,
+        rng,
+        meta["mesh_points"],
+        point_stats=meta.get("point_stats"),
+    )
+    return state, config, meta["normalization"]

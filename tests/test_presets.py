@@ -66,7 +66,7 @@ def test_densification_schedule_is_a_fraction_of_the_run():
     long = dataclasses.replace(short, iterations=10_000)
     assert short.densify_steps() == [100, 200, 300, 400, 500]
     assert long.densify_steps() == [1000, 2000, 3000, 4000, 5000]
-    with pytest.raises(ValueError, match="fraction"):
+    with pytest.raises(ValueError, match=r"densify_until: must be > 0 and <= 1, got 1.5"):
         TrainConfig(densify_until=1.5)
 
 

@@ -7,9 +7,9 @@ import pyopencl as cl
 import pytest
 from conftest import tiny_config
 
-from radfoam_cl.checkpoint import CheckpointError, load_foam, load_train_state, save_checkpoint
+from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import Trainer
+from radfoam_cl.train import Trainer, load_train_state
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ def test_voronoi_field_trains_and_its_checkpoint_renders_it(device, dataset, tmp
     np.testing.assert_array_equal(
         render(foam, camera, device=device).rgb, render(state.foam, camera, device=device).rgb
     )
-    with pytest.raises(ValueError, match="field must be one of"):
+    with pytest.raises(ValueError, match="field: expected one of"):
         tiny_config(field="cubes")
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, pose_problem
 from .dataset import Dataset, DatasetError, Normalization, camera_normalization
 from .images import has_transparency, read_image, to_rgb, write_image
 
@@ -68,9 +68,28 @@ def _resize_image(source: Path, target: Path, factor: int) -> None:
     write_image(target, np.clip(straight.get_pixels(oiio.FLOAT), 0.0, 1.0))
 
 
-def image_folder(root: Path, downsample: int, names: list[str], progress: bool = False) -> Path:
+def cache_root() -> Path:
+    """Where radfoam_cl keeps what it derives from read-only datasets."""
+    base = os.environ.get("RADFOAM_CL_CACHE_DIR") or os.environ.get("XDG_CACHE_HOME")
+    return Path(base) / "radfoam_cl" if base else Path.home() / ".cache" / "radfoam_cl"
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        probe = Path(tempfile.mkdtemp(prefix=".radfoam_cl_probe.", dir=folder))
+    except OSError:
+        return False
+    probe.rmdir()
+    return True
+
+
+def image_folder(
+    root: Path, downsample: int, names: list[str], progress: bool = False, notes=None
+) -> Path:
     """The folder of images at ``1/downsample`` resolution; builds ``images_K`` from
-    ``images`` once (in a temporary folder renamed at the end) when it is missing."""
+    ``images`` once (in a temporary folder renamed at the end, so a user's dataset is
+    never left half-written) when it is missing. A dataset folder we cannot write to
+    gets its ``images_K`` in our cache folder instead (said in ``notes``)."""
     if downsample not in DOWNSAMPLE_FACTORS:
         raise DatasetError(f"downsample must be one of {DOWNSAMPLE_FACTORS}, got {downsample}")
     full = root / "images"
@@ -83,9 +102,28 @@ def image_folder(root: Path, downsample: int, names: list[str], progress: bool =
         return small
     if not full.is_dir():
         raise DatasetError(f"{full}: no such folder (needed to build {small.name})")
+    parent = root
+    if not _writable(root):
+        import hashlib
+
+        key = hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16]
+        parent = cache_root() / "downsampled" / f"{root.name}-{key}"
+        small = parent / small.name
+        if notes is not None:
+            notes.append(f"{root} is read-only: {small.name} is in {parent}")
+        if small.is_dir():
+            return small
+        parent.mkdir(parents=True, exist_ok=True)
+    for stale in parent.glob(f".{small.name}.*"):  # from a killed earlier build
+        shutil.rmtree(stale, ignore_errors=True)
+    _build_downsampled(full, small, downsample, names, progress)
+    return small
+
+
+def _build_downsampled(full: Path, small: Path, downsample: int, names, progress) -> None:
     from tqdm import tqdm
 
-    work = Path(tempfile.mkdtemp(prefix=f".{small.name}.", dir=root))
+    work = Path(tempfile.mkdtemp(prefix=f".{small.name}.", dir=small.parent))
     try:
         for name in tqdm(names, desc=f"building {small.name}", disable=not progress, unit="img"):
             source = full / name
@@ -98,7 +136,6 @@ def image_folder(root: Path, downsample: int, names: list[str], progress: bool =
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
-    return small
 
 
 def _find_image(folder: Path, name: str) -> Path:
@@ -189,15 +226,22 @@ def load_colmap(
     chosen = [im for im in registered if (im.name in test) == (split == "test")]
     if not chosen:
         raise DatasetError(f"{root}: the {split} split is empty")
-    images_dir = image_folder(root, downsample, names, progress)
+    notes = []
+    images_dir = image_folder(root, downsample, names, progress, notes)
     if normalization is None:
         train_c2w = [_c2w(im) for im in registered if im.name not in test]
         normalization = camera_normalization(train_c2w or [_c2w(im) for im in registered])
 
+    for image in registered:
+        problem = pose_problem(_c2w(image))
+        if problem:
+            raise DatasetError(f"{folder}: image {image.name!r}: {problem}")
     cameras, pixels_list, table_cache = [], [], {}
     opaque = True
+    files = []
     for image in chosen:
         path = _find_image(images_dir, image.name)
+        files.append(path)
         try:
             pixels = read_image(path)
         except OSError as exc:
@@ -220,8 +264,14 @@ def load_colmap(
     if model.num_points3D():
         xyz = np.array([p.xyz for p in model.points3D.values()], dtype=np.float64)
         rgb = np.array([p.color for p in model.points3D.values()], dtype=np.float64) / 255.0
-        points = normalization.scale * (xyz - normalization.centre)
-        colours = rgb
+        finite = np.isfinite(xyz).all(axis=1)
+        if not finite.all():
+            notes.append(
+                f"{folder}: dropped {int((~finite).sum())} of {len(xyz)} points3D with "
+                "non-finite coordinates"
+            )
+        points = normalization.scale * (xyz[finite] - normalization.centre)
+        colours = rgb[finite]
     return Dataset(
         name=root.name,
         root=root,
@@ -233,4 +283,8 @@ def load_colmap(
         points=points,
         point_colours=colours,
         opaque=opaque,
+        notes=notes,
+        camera_files=sorted(p for p in folder.iterdir() if p.is_file())
+        + [p for p in (root / "test_list.txt",) if p.is_file()],
+        image_files=files,
     )

@@ -56,9 +56,30 @@ class Dataset:
     # No image had transparent pixels: the foam must be opaque everywhere, and the
     # trainer may composite on any background (it draws a random one per iteration).
     opaque: bool = True
+    # What the loader had to fix and the user should hear about (one line each).
+    notes: list[str] = field(default_factory=list)
+    # The files it was read from: camera files (fingerprinted by content) and images
+    # (by name and size), for dataset_fingerprint.
+    camera_files: list[Path] = field(default_factory=list)
+    image_files: list[Path] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.cameras)
+
+
+def dataset_fingerprint(dataset: Dataset) -> str:
+    """A hash of what defines a dataset for training: its camera files' contents and
+    its images' names and sizes (stored with checkpoints; resuming on other data is
+    refused). Cheap: images are not read."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for path in sorted(dataset.camera_files):
+        digest.update(f"camera {path.name}\n".encode())
+        digest.update(hashlib.sha256(Path(path).read_bytes()).digest())
+    for path in sorted(dataset.image_files):
+        digest.update(f"image {Path(path).name} {Path(path).stat().st_size}\n".encode())
+    return digest.hexdigest()
 
 
 def camera_normalization(c2ws: list[np.ndarray], target_radius: float = 1.0) -> Normalization:

@@ -9,6 +9,7 @@ Layout written: ``images/`` (copies), ``sparse/0/`` (binary model), ``images_{2,
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -62,6 +63,8 @@ def list_photos(photos: Path) -> list[str]:
         raise IngestError(
             f"{photos}: no photos (expected files ending in {', '.join(PHOTO_SUFFIXES)})"
         )
+    if len(names) < 2:
+        raise IngestError(f"{photos}: one photo; SfM needs at least two overlapping photos")
     return names
 
 
@@ -92,20 +95,66 @@ def ingest(
 
     previous_level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if colmap_log else 2
+    quiet = contextlib.nullcontext() if colmap_log else native_stderr_silenced()
     try:
-        return _ingest(
-            photos,
-            out,
-            matcher,
-            camera_model,
-            single_camera,
-            pyramid,
-            peak_threshold,
-            stage,
-            progress,
-        )
+        with quiet:
+            return _ingest(
+                photos,
+                out,
+                matcher,
+                camera_model,
+                single_camera,
+                pyramid,
+                peak_threshold,
+                stage,
+                progress,
+            )
     finally:
         pycolmap.logging.minloglevel = previous_level
+
+
+@contextlib.contextmanager
+def native_stderr_silenced():
+    """COLMAP's C++ logging writes to file descriptor 2 whatever its log level (its
+    errors about a failed reconstruction come before ours): send fd 2 to a scratch file
+    while pycolmap runs, and keep Python's own stderr (progress bars, messages) on the
+    real one."""
+    import sys
+
+    try:
+        sys.stderr.flush()
+        original = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2 (e.g. embedded): nothing to silence
+        yield
+        return
+    python_stderr = sys.stderr
+    uses_fd2 = getattr(python_stderr, "fileno", None) is not None
+    try:
+        uses_fd2 = uses_fd2 and python_stderr.fileno() == 2
+    except (OSError, ValueError):
+        uses_fd2 = False
+    with tempfile.TemporaryFile() as scratch:
+        os.dup2(scratch.fileno(), 2)
+        if uses_fd2:
+            sys.stderr = os.fdopen(os.dup(original), "w", buffering=1)
+        try:
+            yield
+        finally:
+            if uses_fd2:
+                sys.stderr.flush()
+                sys.stderr.close()
+                sys.stderr = python_stderr
+            os.dup2(original, 2)
+            os.close(original)
+
+
+def _created_parents(folder: Path) -> list[Path]:
+    """The folders ``folder.mkdir(parents=True)`` would create, deepest first."""
+    missing = []
+    while not folder.exists():
+        missing.append(folder)
+        folder = folder.parent
+    return missing
 
 
 def _ingest(
@@ -126,7 +175,10 @@ def _ingest(
     tell = stage or (lambda message: None)
     tell(f"checking {len(names)} photos")
     _check_readable(photos, names)
+    created = _created_parents(out.parent)
     out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f".{out.name}.ingest.*"):  # a killed earlier ingest's
+        shutil.rmtree(stale, ignore_errors=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.ingest.", dir=out.parent))
     seconds = {}
     try:
@@ -185,6 +237,9 @@ def _ingest(
         os.replace(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
+        for folder in created:  # the parents this call made, if still empty
+            with contextlib.suppress(OSError):
+                folder.rmdir()
         raise
     return result
 

@@ -1,0 +1,239 @@
+"""TrainConfig: everything that defines a training run, saved as config.json beside
+its checkpoint and checked field by field when loaded (radfoam_cl/validation.py).
+Kept apart from the trainer so that checkpoints, eval and render read a run's config
+without loading training code."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from .foam import FIELDS
+from .optim import Schedule
+from .validation import AT_LEAST_0, AT_LEAST_1, FRACTION, POSITIVE, Range, check_fields
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run (saved as config.json beside the checkpoint)."""
+
+    iterations: int = 4000
+    seed: int = 0
+    # The field the foam's values define: "tet" (linear in the Delaunay tets) or
+    # "voronoi" (constant per Voronoi cell: the published Radiant Foam model).
+    field: str = "tet"
+    sh_degree: int = 1
+    init_points: int = 4000  # SfM points sampled when the dataset has them, else random
+    # Added to SfM points (at least this many; more when there are fewer SfM points than
+    # init_points, to make up the count), placed as random init is.
+    init_random_points: int = 1000
+    init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
+    # of this fraction of the median camera distance to it ...
+    # ... except this share of them, which lie on the rays of random training pixels
+    # (what the cameras see), log-uniform in distance from init_near (a fraction of the
+    # median camera distance to the focus) to where the ray leaves 0.9 x shell_radius:
+    # a floor or a background that reaches far beyond the focus gets points too.
+    init_frustum_share: float = 0.5
+    init_near: float = 0.3
+    init_density: float = -3.0  # raw density of the initial points (nearly transparent)
+    # Training rays composite the field from this distance on (a fraction of the median
+    # camera distance to the focus, as init_near), so that a camera's own neighbourhood
+    # cannot explain its pixels. 0: from the camera centre. 0.25 cost 1.6 dB on
+    # checker360's validation views (benchmarks/README.md): the cells a camera no longer
+    # sees are left to views that see them from afar, and new views look through them.
+    train_near: float = 0.0
+    outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
+    shell_points: int = 600  # far bounding shell: every camera is inside the mesh
+    # In units of the scene's extent (scene_extent: the cameras' bounding radius, 1 after
+    # normalization, or farther when the cameras look at something farther away, as
+    # forward-facing ones do).
+    shell_radius: float = 4.0
+    # Raw density of the shell at init. Transparent like the inner points: an opaque
+    # shell's density is interpolated into the long tets between it and the scene (fog);
+    # measured 3.4 dB worse on the built-in scene (benchmarks/README.md).
+    shell_density: float = -3.0
+    crop_size: int = 64  # square random crops; 0 = whole images
+    # Each iteration's crop_size^2 rays as square patches of this side from as many
+    # random views (16: sixteen 16x16 patches of sixteen views), SSIM per patch; 0: one
+    # crop of one view. Spreading a step's rays over the scene gives every point more,
+    # less correlated gradient steps (NeRF trains on rays drawn from all images).
+    patch_size: int = 0
+    ssim_weight: float = 0.2
+    # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
+    # the compositing weights' spread along each ray relative to its depth. It pulls
+    # haze spread through free space onto the surfaces behind it; 0 turns it off (on
+    # checker360's validation views 0.01 gave +0.2 dB, within noise, and 0.1 -1.2 dB).
+    distortion_weight: float = 0.0
+    distortion_eps: float = 0.05  # depth floor in its denominator (normalized units)
+    lr_positions: tuple[float, float] = (2e-4, 1e-5)
+    # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
+    # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
+    # radius is 1). Adam moves a parameter by about lr per step it is seen in, and a
+    # point is seen in a fraction of the steps: with plain steps at 5e-2 a run could
+    # not get there; relative steps (below) at 0.1 do. (Relative steps at 0.3 diverged:
+    # the cells around a camera went opaque; benchmarks/README.md.)
+    lr_density: tuple[float, float] = (0.1, 0.01)
+    # Above this raw density, density steps are relative (the rate times raw / this;
+    # cl/adam.cl): sigma grows geometrically toward the ~5 / cell-size a surface needs,
+    # whatever the cells' scale. 0 turns it off (plain Adam).
+    density_relative_above: float = 1.0
+    # Each step also lowers raw density by lr x this (relative above the threshold, so
+    # sigma shrinks by a fixed factor): density fades unless the loss keeps it (cl/adam.cl).
+    # 0.05 cost 0.3 dB on checker360's validation views (within noise); off.
+    density_decay: float = 0.0
+    lr_sh_dc: tuple[float, float] = (2e-2, 2e-3)
+    lr_sh_rest: tuple[float, float] = (1e-3, 1e-4)
+    lr_decay: str = "cosine"
+    warmup: int = 50
+    adam_eps: float = 1e-15
+    rebuild_every: int = 100
+    rebuild_on_inversion: bool = True  # also rebuild when a check finds inverted tets ...
+    # ... more than this share of all tets. A few slivers invert under the smallest moves
+    # at nearly every check; a rebuild each time (scipy Delaunay on the host while the
+    # device idles) took over half of the training time at 10k-40k points. A ray crossing
+    # a barely inverted sliver sees a segment of almost zero length; until the next
+    # rebuild (at most rebuild_every iterations) those few stay in the mesh.
+    inverted_rebuild_share: float = 1e-3
+    check_every: int = 10
+    checkpoint_every: int = 0  # 0: only at the end
+    transmittance_threshold: float = 1e-4
+    max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted tet
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
+    downsample: int = 1  # COLMAP datasets: train on images at 1/K resolution (1, 2, 4, 8)
+    inverted_tolerance: float = 1e-3  # a tet counts as inverted below -tol * edge^3
+    # Opaque datasets (no alpha in any image) are trained on a random background colour
+    # per iteration: any transparency left in the foam then costs loss, so it cannot
+    # stand in for a darker colour (with a fixed black background it can: fog).
+    random_background: bool = True
+    # Coarse to fine: this fraction of the iterations (the first) trains on the images
+    # at reduced resolution (2x2 box averages, intrinsics halved, ray tables averaged),
+    # split evenly over coarse_levels halvings (2: 1/4 resolution, then 1/2). A crop of
+    # the same pixel count then covers 4x (16x) the image area while the foam is still
+    # coarse. 0 turns it off. On checker360's validation views at the quick preset
+    # (benchmarks/README.md): off 18.6 / 19.0 dB (two seeds), 0.4 of the run at 1/2:
+    # 20.05 / 20.04, 0.7: 20.59, 0.85: 20.75, 0.7 over 1/4 then 1/2: 21.25.
+    coarse_until: float = 0.7
+    coarse_levels: int = 2
+    # Adaptive density control (radfoam_cl/densify.py): every densify_every iterations
+    # from densify_from through densify_until, prune negligible points and split where
+    # the position gradients are large, growing the inner count linearly to target_points.
+    # The three are fractions of `iterations`, so the schedule stretches with the run.
+    densify: bool = True
+    densify_from: float = 0.125
+    densify_until: float = 0.625
+    densify_every: float = 0.0625
+    target_points: int = 12000
+    prune_threshold: float = 0.02  # of the mean weight an inner point receives
+    split_shell_tets: bool = False  # also split tets that touch the shell (densify.py)
+
+    def __post_init__(self):
+        check_fields(self, CONFIG_RANGES, CONFIG_CHOICES)
+        if self.densify_from > self.densify_until:
+            raise ValueError("densify_from must not be after densify_until")
+        self.schedules()  # an exponential decay to or from 0 fails here
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown config option(s): {', '.join(sorted(unknown))}")
+        return cls(**values)
+
+    def densify_steps(self) -> list[int]:
+        """The iterations after which the foam is split and pruned."""
+        if not self.densify:
+            return []
+        first = max(1, round(self.densify_from * self.iterations))
+        every = max(1, round(self.densify_every * self.iterations))
+        last = min(round(self.densify_until * self.iterations), self.iterations - 1)
+        return list(range(first, last + 1, every))
+
+    def schedules(self) -> dict[str, Schedule]:
+        def make(pair):
+            return Schedule(pair[0], pair[1], self.lr_decay, self.warmup, self.iterations)
+
+        return {
+            "positions": make(self.lr_positions),
+            "density": make(self.lr_density),
+            "sh_dc": make(self.lr_sh_dc),
+            "sh_rest": make(self.lr_sh_rest),
+        }
+
+
+# What each TrainConfig option admits (types come from the annotations).
+CONFIG_RANGES = {
+    "iterations": AT_LEAST_1,
+    "seed": AT_LEAST_0,
+    "sh_degree": Range(0, 3),
+    "init_points": AT_LEAST_1,
+    "init_random_points": AT_LEAST_0,
+    "init_radius": POSITIVE,
+    "init_frustum_share": FRACTION,
+    "init_near": FRACTION,
+    "train_near": FRACTION,
+    "outer_points": AT_LEAST_0,
+    "shell_points": AT_LEAST_1,
+    "shell_radius": POSITIVE,
+    "crop_size": AT_LEAST_0,
+    "patch_size": AT_LEAST_0,
+    "ssim_weight": FRACTION,
+    "distortion_weight": AT_LEAST_0,
+    "distortion_eps": POSITIVE,
+    "lr_positions": AT_LEAST_0,
+    "lr_density": AT_LEAST_0,
+    "density_relative_above": AT_LEAST_0,
+    "density_decay": AT_LEAST_0,
+    "lr_sh_dc": AT_LEAST_0,
+    "lr_sh_rest": AT_LEAST_0,
+    "warmup": AT_LEAST_0,
+    "adam_eps": POSITIVE,
+    "rebuild_every": AT_LEAST_1,
+    "inverted_rebuild_share": FRACTION,
+    "check_every": AT_LEAST_1,
+    "checkpoint_every": AT_LEAST_0,
+    "transmittance_threshold": Range(0, 1, high_open=True),
+    "max_steps": AT_LEAST_1,
+    "background": FRACTION,
+    "inverted_tolerance": AT_LEAST_0,
+    "coarse_until": FRACTION,
+    "densify_from": Range(0, 1, low_open=True),
+    "densify_until": Range(0, 1, low_open=True),
+    "densify_every": Range(0, 1, low_open=True),
+    "target_points": AT_LEAST_1,
+    "prune_threshold": AT_LEAST_0,
+}
+CONFIG_CHOICES = {
+    "field": FIELDS,
+    "lr_decay": ("cosine", "exponential", "constant"),
+    "downsample": (1, 2, 4, 8),
+    "coarse_levels": (1, 2, 3),
+}
+
+
+def load_config(path: Path | None, overrides: dict) -> TrainConfig:
+    return TrainConfig.from_dict(load_config_values(path, overrides))
+
+
+def load_config_values(path: Path | None, overrides: dict) -> dict:
+    """The JSON object in ``path`` with ``overrides`` (None values ignored) on top,
+    checked against TrainConfig (so a bad value fails before anything is loaded)."""
+    values = {}
+    if path is not None:
+        try:
+            values = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: cannot read config ({exc})") from exc
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: config must be a JSON object")
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        TrainConfig.from_dict(values)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}" if path is not None else str(exc)) from exc
+    return values
