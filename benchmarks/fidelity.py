@@ -39,7 +39,7 @@ from radfoam_cl.data.dataset import load_dataset  # noqa: E402
 from radfoam_cl.data.images import write_image  # noqa: E402
 from radfoam_cl.evaluate import evaluate  # noqa: E402
 from radfoam_cl.presets import config_for_dataset  # noqa: E402
-from radfoam_cl.render import render  # noqa: E402
+from radfoam_cl.rendering import render  # noqa: E402
 from radfoam_cl.train import Trainer  # noqa: E402
 
 

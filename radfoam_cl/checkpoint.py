@@ -33,8 +33,9 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be loaded; the message names the file."""
 
 
-# Test hook: seconds to pause inside a checkpoint write, after part of the file is
-# written (tests/test_faults.py kills the process there). Never set it otherwise.
+# Test hook: the checkpoint of this iteration pauses for a minute inside its write,
+# after part of the file is written (tests/test_faults.py kills the process there).
+# Never set it otherwise.
 PAUSE_ENV = "RADFOAM_CL_TEST_PAUSE_IN_CHECKPOINT"
 
 
@@ -65,7 +66,7 @@ def save_checkpoint(
             if fingerprint is not None:
                 f.attrs["dataset_fingerprint"] = fingerprint
             f["points"] = foam.points
-            _test_pause(f)
+            _test_pause(f, int(state.iteration))
             f["density_raw"] = foam.density_raw
             f["sh"] = foam.sh
             f["tets"] = foam.mesh.tets
@@ -86,12 +87,11 @@ def save_checkpoint(
     return path
 
 
-def _test_pause(f) -> None:
-    seconds = float(os.environ.get(PAUSE_ENV, "0") or 0)
-    if seconds > 0:
+def _test_pause(f, iteration: int) -> None:
+    if os.environ.get(PAUSE_ENV) == str(iteration):
         f.flush()
         print("checkpoint write paused (test hook)", file=sys.stderr, flush=True)
-        time.sleep(seconds)
+        time.sleep(60)
 
 
 def read_fingerprint(path) -> str | None:

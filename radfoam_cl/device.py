@@ -180,7 +180,7 @@ class Device:
         self.profiling = os.environ.get("RADFOAM_CL_PROFILE", "") not in ("", "0")
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
-        self.ray_tables: dict[int, tuple] = {}  # id(table) -> (table, buffer), render.py
+        self.ray_tables: dict[int, tuple] = {}  # id(table) -> (table, buffer), rendering.py
 
     @property
     def name(self) -> str:

@@ -9,7 +9,7 @@ import numpy as np
 from .data.dataset import Dataset
 from .foam import Foam
 from .loss import photometric_loss
-from .render import render
+from .rendering import render
 
 
 def evaluate(foam: Foam, dataset: Dataset, device, progress=None) -> dict:

@@ -243,6 +243,11 @@ def train_run(
         write_json_atomic(run / "run.json", {"data": str(data.resolve())})
         if resume:
             _truncate_log(run, trainer.state.iteration)
+        else:
+            # From here on the folder always holds a checkpoint to resume from, even if
+            # the process is killed before the first scheduled one.
+            trainer.sync_host()
+            on_checkpoint(trainer.state)
         report(f"device: {device.name}")
         camera = dataset.cameras[0]
         report(f"{len(dataset)} training images of {camera.width}x{camera.height} from {data}")
@@ -321,7 +326,7 @@ def render_run(
     from .camera import orbit_cameras
     from .data.images import write_image
     from .device import get_device
-    from .render import render
+    from .rendering import render
 
     if (split is None) == (orbit is None):
         raise RunError("give exactly one of a split or an orbit")

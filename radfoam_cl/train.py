@@ -25,7 +25,7 @@ from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss
 from .mesh import build_mesh
 from .optim import Adam
-from .render import RenderConfig, trace_camera, trace_windows
+from .rendering import RenderConfig, trace_camera, trace_windows
 
 
 def fibonacci_sphere(n: int, radius: float) -> np.ndarray:

@@ -153,6 +153,34 @@ def one_photo(data):
     shutil.copy(data / "test" / "r_0.png", data.parent / "photos")
 
 
+def colmap_dataset(data):
+    from test_colmap import write_colmap
+
+    write_colmap(data.parent / "colmap", n_images=4)
+    return data.parent / "colmap"
+
+
+def colmap_missing_image(data):
+    (colmap_dataset(data) / "images" / "img_002.png").unlink()
+
+
+def colmap_unknown_camera_model(data):
+    import pycolmap
+
+    root = colmap_dataset(data)
+    sparse = root / "sparse" / "0"
+    pycolmap.Reconstruction(str(sparse)).write_text(str(sparse))
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        (sparse / name).unlink()
+    text = (sparse / "cameras.txt").read_text()
+    (sparse / "cameras.txt").write_text(text.replace("SIMPLE_RADIAL", "NO_SUCH_MODEL"))
+
+
+def colmap_truncated_model(data):
+    path = colmap_dataset(data) / "sparse" / "0" / "images.bin"
+    path.write_bytes(path.read_bytes()[:50])
+
+
 def colmap_without_model(data):
     (data.parent / "colmap" / "sparse").mkdir(parents=True)
 
@@ -160,6 +188,7 @@ def colmap_without_model(data):
 TRAIN = ["train", "{data}", "--out", "{tmp}/run", "--quiet"]
 WITH_CONFIG = TRAIN + ["--config", "{tmp}/config.json"]
 RESUME = ["train", "{data}", "--out", "{tmp}/run", "--resume", "--quiet"]
+COLMAP = ["train", "{tmp}/colmap", "--out", "{tmp}/run", "--quiet"]
 
 # (id, setup of the dataset folder, setup needing the trained run, command, env,
 #  exit status, message)
@@ -207,6 +236,12 @@ CASES = [
      "COLMAP datasets only"),
     ("colmap-without-model", colmap_without_model, None,
      ["train", "{tmp}/colmap", "--out", "{tmp}/run"], {}, 1, "no COLMAP model"),
+    ("colmap-missing-image", colmap_missing_image, None, COLMAP, {}, 1,
+     "img_002.png: image referenced by the model is missing"),
+    ("colmap-unknown-camera-model", colmap_unknown_camera_model, None, COLMAP, {}, 1,
+     "cannot read the COLMAP model"),
+    ("colmap-truncated-model", colmap_truncated_model, None, COLMAP, {}, 1,
+     "cannot read the COLMAP model"),
     ("folder-without-checkpoint", run_files_without_checkpoint, None, TRAIN, {}, 1,
      "holds a run's files (config.json, log.jsonl) but no checkpoint"),
     ("train-over-run", None, copy_run, TRAIN, {}, 1, "already holds a run: use --resume"),

@@ -169,7 +169,7 @@ def test_render_camera_matches_render_rays(device, rng):
 def test_windows_of_several_cameras_trace_as_each_camera_alone(device, rng):
     """trace_windows: the rays of each window, in order, as trace_camera traces them
     (one camera inside the hull, one outside)."""
-    from radfoam_cl.render import trace_camera, trace_windows
+    from radfoam_cl.rendering import trace_camera, trace_windows
 
     foam = random_foam(rng, n_points=300, sh_degree=1)
     cameras = [

@@ -3,7 +3,7 @@
 import numpy as np
 
 from radfoam_cl.reference.tet_render import segment_psi
-from radfoam_cl.render import segment_integral
+from radfoam_cl.rendering import segment_integral
 
 
 def test_segment_integral_matches_quadrature_on_log_grid(device):

@@ -62,7 +62,7 @@ def test_voronoi_field_trains_and_its_checkpoint_renders_it(device, dataset, tmp
     """field="voronoi": the same trainer (densification, rebuilds, patches) on the
     Voronoi kernels; the checkpoint keeps the field, so what loads renders the same."""
     from radfoam_cl.evaluate import evaluate
-    from radfoam_cl.render import render
+    from radfoam_cl.rendering import render
 
     config = tiny_config(iterations=150, field="voronoi", rebuild_every=50)
     trainer = Trainer(config, dataset, device)
