@@ -33,7 +33,5 @@ cli.add_command(render_command, name="render")
 cli.add_command(demo)
 
 
-if __name__ == "__main__":
-    from .entry import main
-
-    main()
+if __name__ == "__main__":  # `python -m radfoam_cl.cli.entry` also guards imports
+    cli()
