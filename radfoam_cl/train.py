@@ -9,6 +9,7 @@ Delaunay mesh on a schedule or when a tet inverts.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -161,6 +162,43 @@ class TrainState:
     point_stats: np.ndarray | None = None  # (N, 4) densification statistics, host copy
 
 
+class StageTimes:
+    """The trainer's profiling hook: seconds and calls per stage ("forward", "loss",
+    "backward", "adam" of each step; "rebuild" and "densify" on the host), the rays
+    traced, and the last step's traced rays. With ``drain`` the device queue is
+    finished around every stage so each one's time is its own (slower: the host waits);
+    without it only the host stages wait, as they must anyway, and the per-step stages
+    measure enqueue time."""
+
+    HOST_STAGES = ("rebuild", "densify")
+
+    def __init__(self, device: Device, drain: bool = False):
+        self.device, self.drain = device, drain
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self.rays = 0
+        self.last_traced = None
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        drain = self.drain or name in self.HOST_STAGES
+        if drain:
+            self.device.queue.finish()
+        start = time.perf_counter()
+        yield
+        if drain:
+            self.device.queue.finish()
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+        self.calls[name] = self.calls.get(name, 0) + 1
+
+    def traced(self, traced) -> None:
+        self.rays += traced.n_rays
+        self.last_traced = traced
+
+    def host_seconds(self) -> float:
+        return sum(self.seconds.get(name, 0.0) for name in self.HOST_STAGES)
+
+
 class Trainer:
     def __init__(
         self,
@@ -168,10 +206,14 @@ class Trainer:
         dataset: Dataset,
         device: Device | None = None,
         state: TrainState | None = None,
+        profiler: StageTimes | None = None,
     ):
+        """``profiler``: a StageTimes (or anything with its two methods) that times each
+        stage of every step and the host's mesh work, and counts the traced rays."""
         import pyopencl as cl
 
         self.config, self.dataset = config, dataset
+        self.profiler = profiler
         self.device = device or get_device()
         if len(dataset) == 0:
             raise ValueError("the training split has no images")
@@ -333,37 +375,49 @@ class Trainer:
             return tuple(float(c) for c in self.state.rng.uniform(0.0, 1.0, 3))
         return None
 
+    def _stage(self, name: str):
+        """Context of one stage of a step, timed when a profiler is attached."""
+        return contextlib.nullcontext() if self.profiler is None else self.profiler.stage(name)
+
     def step(self) -> None:
         state = self.state
         level = self._level()
         side = self._patch_side(level)
         if side:
-            traced, target, views, _ = self._trace_patches(level, side, self._background())
+            with self._stage("forward"):
+                traced, target, views, _ = self._trace_patches(level, side, self._background())
             w, h = side, side * len(views)
-            grad = self.loss.compute(traced.colour_buf, target, w, h, w, block_height=side)
+            with self._stage("loss"):
+                grad = self.loss.compute(traced.colour_buf, target, w, h, w, block_height=side)
         else:
             index = int(state.rng.integers(len(self.dataset)))
             camera = level.cameras[index]
             window = self._window(camera)
             x0, y0, w, h = window
             background = self._background()  # drawn after the window: seeded runs keep it
-            traced = self.trace_window(camera, window, background)
-            grad = self.loss.compute(
-                traced.colour_buf, level.targets[index], w, h, camera.width, (x0, y0)
+            with self._stage("forward"):
+                traced = self.trace_window(camera, window, background)
+            with self._stage("loss"):
+                grad = self.loss.compute(
+                    traced.colour_buf, level.targets[index], w, h, camera.width, (x0, y0)
+                )
+        if self.profiler is not None:
+            self.profiler.traced(traced)
+        with self._stage("backward"):
+            grad_depth = grad_depth_sq = self.zero_depth
+            if self.config.distortion_weight > 0:
+                grad_depth, grad_depth_sq = self.distortion.add(
+                    traced, grad, self.config.distortion_weight
+                )
+            # Loss gradients are O(1 / pixels): scaling by the pixel count keeps the
+            # fixed-point sums in range without reading anything back.
+            traced.backward_device(
+                grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq
             )
-        grad_depth = grad_depth_sq = self.zero_depth
-        if self.config.distortion_weight > 0:
-            grad_depth, grad_depth_sq = self.distortion.add(
-                traced, grad, self.config.distortion_weight
-            )
-        # Loss gradients are O(1 / pixels): scaling by the pixel count keeps the
-        # fixed-point sums in range without reading anything back.
-        traced.backward_device(
-            grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq
-        )
-        self.stats.accumulate(state.foam)
-        rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
-        state.adam.step(self._param_groups(), rates)
+            self.stats.accumulate(state.foam)
+        with self._stage("adam"):
+            rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
+            state.adam.step(self._param_groups(), rates)
         state.iteration += 1
 
     # -- checks and mesh maintenance ------------------------------------------------
@@ -470,13 +524,15 @@ class Trainer:
         rebuilt = False
         changes = {"pruned": 0, "added": 0}
         if self.state.iteration in self.densify_steps:
-            changes = self.densify()
+            with self._stage("densify"):
+                changes = self.densify()
             rebuilt = True
         elif self.state.iteration % self.config.rebuild_every == 0 or (
             self.config.rebuild_on_inversion
             and inverted > self.config.inverted_rebuild_share * self.state.foam.mesh.n_tets
         ):
-            self.rebuild_mesh()
+            with self._stage("rebuild"):
+                self.rebuild_mesh()
             rebuilt = True
         record = {
             "iteration": self.state.iteration,

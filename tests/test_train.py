@@ -9,7 +9,7 @@ from conftest import tiny_config
 
 from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import Trainer, load_train_state
+from radfoam_cl.train import StageTimes, Trainer, load_train_state
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +81,19 @@ def test_voronoi_field_trains_and_its_checkpoint_renders_it(device, dataset, tmp
     )
     with pytest.raises(ValueError, match="field: expected one of"):
         tiny_config(field="cubes")
+
+
+def test_profiling_hook_times_every_stage_and_changes_nothing(device, dataset):
+    config = tiny_config(iterations=20)
+    plain = Trainer(config, dataset, device).train(progress=False)
+    for drain in (False, True):
+        profile = StageTimes(device, drain=drain)
+        profiled = Trainer(config, dataset, device, profiler=profile).train(progress=False)
+        np.testing.assert_array_equal(profiled.foam.points, plain.foam.points)
+        np.testing.assert_array_equal(profiled.foam.sh, plain.foam.sh)
+        assert {profile.calls[k] for k in ("forward", "loss", "backward", "adam")} == {20}
+        assert profile.calls["rebuild"] >= 1 and profile.host_seconds() > 0
+        assert 0 < profile.rays <= 20 * 24 * 24  # crops, smaller at coarse levels
 
 
 def test_same_seed_same_run(device, dataset):
