@@ -81,7 +81,9 @@ def sfm_dataset(folder: Path) -> tuple[Path, dict]:
     return out, info
 
 
-def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eval_split) -> dict:
+def run_scene(
+    name, folder, layout, preset, overrides, device, out_dir, tag, eval_split, eval_samples=1
+) -> dict:
     meta = json.loads((folder / "scene.json").read_text())
     extra = {}
     if layout == "sfm":
@@ -96,7 +98,7 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eva
     trainer = Trainer(config, train, device)
     state = trainer.train(progress=True)
     seconds = time.perf_counter() - t0
-    result = evaluate(state.foam, test, device)
+    result = evaluate(state.foam, test, device, samples=eval_samples)
     save_previews(state.foam, test, device, out_dir / f"{tag}_previews" / f"{name}_{layout}")
     last = state.log[-1] if state.log else {}
     log_dir = out_dir / f"{tag}_logs"
@@ -109,6 +111,7 @@ def run_scene(name, folder, layout, preset, overrides, device, out_dir, tag, eva
         "scene": name,
         "layout": layout,
         "eval_split": eval_split,
+        "eval_samples": eval_samples,
         "preset": preset,
         "overrides": overrides,
         "psnr": result["psnr"],
@@ -157,6 +160,12 @@ def main() -> None:
         default="test",
         help="val (blender layout): the validation views, for tuning; the table is test",
     )
+    parser.add_argument(
+        "--eval-samples",
+        type=int,
+        default=1,
+        help="rays per pixel side when evaluating (render(..., samples=K))",
+    )
     args = parser.parse_args()
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     folders = ensure_scenes([s for s in args.scenes.split(",") if s])
@@ -179,6 +188,7 @@ def main() -> None:
                 out_dir,
                 args.tag,
                 args.eval_split,
+                args.eval_samples,
             )
             rows.append(row)
             results_file.write_text(json.dumps(rows, indent=1))

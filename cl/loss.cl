@@ -182,3 +182,26 @@ __kernel void distortion_gradient(const int n,
     grad_depth[gid] = weight * (-2.0f * e1 * (1.0f + spread * inv) * inv);
     grad_colour[gid].w += weight * e2 * inv;
 }
+
+/* Pixel footprint sampling: a crop traced with S rays per pixel (S consecutive blocks
+ * of n rays, block s at sub-pixel offset s) is compared to the target through the
+ * mean of its S colours, as a box-filtered photograph integrates its pixel; the
+ * gradient of that mean reaches each of the S rays divided by S. */
+__kernel void mean_of_samples(const int n, const int n_samples,
+                              __global const float4 *colours,  // [S*n] rgb (+ w)
+                              __global float4 *mean) {         // [n]
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    float4 sum = (float4)(0.0f);
+    for (int s = 0; s < n_samples; ++s) sum += colours[(size_t)s * n + gid];
+    mean[gid] = sum / (float)n_samples;
+}
+
+__kernel void spread_to_samples(const int n, const int n_samples,
+                                __global const float4 *grad_mean,  // [n] dL/dmean
+                                __global float4 *grad_colours) {   // [S*n] dL/dcolour
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    float4 g = grad_mean[gid] / (float)n_samples;
+    for (int s = 0; s < n_samples; ++s) grad_colours[(size_t)s * n + gid] = g;
+}

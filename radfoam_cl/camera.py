@@ -66,6 +66,16 @@ class Camera:
             raise ValueError(f"ray table must be finite, shaped ({base.n_pixels}, 3)")
         return cls(base.width, base.height, fx, fy, cx, cy, base.c2w, model, table)
 
+    def shifted(self, dx: float, dy: float) -> Camera:
+        """The camera whose ray for pixel (x, y) passes through image point
+        (x + 0.5 + dx, y + 0.5 + dy) instead of the pixel centre: one sample of a
+        pixel's footprint (pinhole cameras only)."""
+        if self.ray_table is not None:
+            raise ValueError(f"sub-pixel samples need pinhole cameras; this one is {self.model!r}")
+        return Camera.pinhole(
+            self.width, self.height, self.fx, self.fy, self.cx - dx, self.cy - dy, self.c2w
+        )
+
     @property
     def centre(self) -> np.ndarray:
         return self.c2w[:3, 3].copy()

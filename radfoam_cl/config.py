@@ -55,6 +55,13 @@ class TrainConfig:
     # measured 3.4 dB worse on the built-in scene (benchmarks/README.md).
     shell_density: float = -3.0
     crop_size: int = 64  # square random crops; 0 = whole images
+    # Pixel footprints: each training pixel is the mean of pixel_samples^2 rays at
+    # stratified sub-pixel offsets (jittered each step with pixel_jitter), as a
+    # photograph integrates its pixel's area. One ray at the centre (1, false) sees
+    # a fine texture far away as whatever the centre hits, where the image holds its
+    # average: no field is consistent with both near and far views.
+    pixel_samples: int = 1
+    pixel_jitter: bool = False
     # Each iteration's crop_size^2 rays as square patches of this side from as many
     # random views (16: sixteen 16x16 patches of sixteen views), SSIM per patch; 0: one
     # crop of one view. Spreading a step's rays over the scene gives every point more,
@@ -181,6 +188,7 @@ CONFIG_RANGES = {
     "shell_points": AT_LEAST_1,
     "shell_radius": POSITIVE,
     "crop_size": AT_LEAST_0,
+    "pixel_samples": Range(1, 4),
     "patch_size": AT_LEAST_0,
     "ssim_weight": FRACTION,
     "distortion_weight": AT_LEAST_0,

@@ -12,18 +12,19 @@ from .loss import photometric_loss
 from .rendering import render
 
 
-def evaluate(foam: Foam, dataset: Dataset, device, progress=None) -> dict:
+def evaluate(foam: Foam, dataset: Dataset, device, progress=None, samples: int = 1) -> dict:
     """PSNR, SSIM (3DGS definition: full map, zero padding) and skimage's SSIM (5 px
     border cropped), per image and mean, rendering FPS, and the rendered alpha over all
-    pixels (mean and share below 0.99: fog, for opaque images)."""
+    pixels (mean and share below 0.99: fog, for opaque images). ``samples``: rays per
+    pixel side (rendering.render)."""
     from skimage.metrics import structural_similarity
 
     per_image, seconds, alpha_sum, alpha_low, n_pixels = [], [], 0.0, 0, 0
     for i, (camera, target) in enumerate(zip(dataset.cameras, dataset.images, strict=True)):
         if i == 0:
-            render(foam, camera, device=device)  # compile outside the timing
+            render(foam, camera, device=device, samples=samples)  # compile outside timing
         t0 = time.perf_counter()
-        out = render(foam, camera, device=device)
+        out = render(foam, camera, device=device, samples=samples)
         seconds.append(time.perf_counter() - t0)
         alpha_sum += float(out.alpha.sum(dtype=np.float64))
         alpha_low += int((out.alpha < 0.99).sum())

@@ -151,6 +151,42 @@ class PhotometricLoss:
         return LossValues(float(loss), float(l1), float(ssim), float(sse))
 
 
+class PixelSamples:
+    """Several rays per pixel (cl/loss.cl mean_of_samples / spread_to_samples): the
+    mean colour of a pixel's samples for the loss, and the loss gradient spread back to
+    them. Buffers are kept per size."""
+
+    def __init__(self, device: Device):
+        self.device = device
+        self._size = None
+
+    def _allocate(self, n: int, n_samples: int):
+        import pyopencl as cl
+
+        if self._size == (n, n_samples):
+            return
+        ctx, rw = self.device.context, cl.mem_flags.READ_WRITE
+        self.mean = cl.Buffer(ctx, rw, size=16 * n)
+        self.grad_samples = cl.Buffer(ctx, rw, size=16 * n * n_samples)
+        self._size = (n, n_samples)
+
+    def mean_colour(self, colour_buf, n: int, n_samples: int):
+        """float4 [n] mean of the n_samples consecutive blocks of n colours."""
+        self._allocate(n, n_samples)
+        dev = self.device
+        kernel = dev.kernel("loss", "mean_of_samples")
+        dev.launch(kernel, n, np.int32(n), np.int32(n_samples), colour_buf, self.mean)
+        return self.mean
+
+    def spread(self, grad_mean_buf, n: int, n_samples: int):
+        """float4 [n_samples * n]: each sample's share of the gradient of its mean."""
+        self._allocate(n, n_samples)
+        dev = self.device
+        kernel = dev.kernel("loss", "spread_to_samples")
+        dev.launch(kernel, n, np.int32(n), np.int32(n_samples), grad_mean_buf, self.grad_samples)
+        return self.grad_samples
+
+
 class DistortionLoss:
     """The distortion regularizer (cl/loss.cl ``distortion_gradient``): per ray, the
     spread of the compositing weights along it relative to their mean depth. ``add``

@@ -582,12 +582,42 @@ def render(
     transmittance_threshold: float = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
+    samples: int = 1,
 ) -> RenderOutput:
-    """Render a camera's image; fields shaped (H, W, ...)."""
+    """Render a camera's image; fields shaped (H, W, ...). ``samples``: each pixel the
+    mean of samples x samples rays at stratified offsets over its area (pinhole
+    cameras), as a box-filtered photograph; 1: one ray through the pixel centre."""
     start = time.perf_counter()
-    out = trace_camera(
-        foam, camera, background, transmittance_threshold, max_steps, device
-    ).output()
+    if samples == 1:
+        out = trace_camera(
+            foam, camera, background, transmittance_threshold, max_steps, device
+        ).output()
+    else:
+        offsets = [((i + 0.5) / samples - 0.5, (j + 0.5) / samples - 0.5)
+                   for j in range(samples) for i in range(samples)]  # fmt: skip
+        window = (0, 0, camera.width, camera.height)
+        traced = trace_windows(
+            foam,
+            [camera.shifted(dx, dy) for dx, dy in offsets],
+            [window] * len(offsets),
+            background,
+            transmittance_threshold,
+            max_steps,
+            device,
+        ).output()
+        n = camera.n_pixels
+
+        def mean(values):
+            return values.reshape(len(offsets), n, *values.shape[1:]).mean(axis=0)
+
+        out = RenderOutput(
+            mean(traced.rgb),
+            mean(traced.alpha),
+            mean(traced.depth),
+            traced.steps.reshape(len(offsets), n).sum(axis=0).astype(np.int32),
+            traced.kernel_seconds,
+            depth_sq=mean(traced.depth_sq),
+        )
     out.total_seconds = time.perf_counter() - start
     return out.reshape(camera.height, camera.width)
 

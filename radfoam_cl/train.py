@@ -23,7 +23,7 @@ from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask, split_points
 from .device import Device, as_float4, get_device
 from .foam import Foam
-from .loss import DistortionLoss, PhotometricLoss
+from .loss import DistortionLoss, PhotometricLoss, PixelSamples
 from .mesh import build_mesh
 from .optim import Adam
 from .rendering import RenderConfig, trace_camera, trace_windows
@@ -234,6 +234,15 @@ class Trainer:
         self.schedules = config.schedules()
         self.loss = PhotometricLoss(self.device, config.ssim_weight)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
+        self.samples = PixelSamples(self.device)
+        if config.pixel_samples > 1 or config.pixel_jitter:
+            if config.distortion_weight > 0 or config.patch_size > 0:
+                raise ValueError(
+                    "pixel_samples / pixel_jitter do not combine with distortion_weight "
+                    "or patch_size yet"
+                )
+            if any(c.ray_table is not None for c in dataset.cameras):
+                raise ValueError("pixel_samples / pixel_jitter need pinhole cameras")
         ctx, ro = self.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
 
         def upload(images):
@@ -252,6 +261,7 @@ class Trainer:
         self.patch_target = None  # device buffer of the stacked patch targets
         # Rays per step: a crop, an image, or patches (up to ~crop_size^2 + a patch).
         largest = max(max(c.n_pixels for c in dataset.cameras), 2 * config.crop_size**2)
+        largest *= config.pixel_samples**2
         self.zero_depth = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * largest)
         cl.enqueue_fill_buffer(
             self.device.queue, self.zero_depth, np.float32(0), 0, self.zero_depth.size
@@ -368,6 +378,29 @@ class Trainer:
         )
         return traced, self.patch_target, views, windows
 
+    def _sample_offsets(self):
+        """This step's sub-pixel offsets (dx, dy) of the rays of each pixel, or None
+        for one ray at the centre (TrainConfig.pixel_samples / pixel_jitter)."""
+        k, jitter = self.config.pixel_samples, self.config.pixel_jitter
+        if k == 1 and not jitter:
+            return None
+        u, v = self.state.rng.uniform(0.0, 1.0, 2) if jitter else (0.5, 0.5)
+        return [((i + u) / k - 0.5, (j + v) / k - 0.5) for j in range(k) for i in range(k)]
+
+    def _trace_samples(self, camera, window, background, offsets):
+        """The window traced once per offset, the blocks of rays one after another."""
+        cfg = self.render_config
+        return trace_windows(
+            self.state.foam,
+            [camera.shifted(dx, dy) for dx, dy in offsets],
+            [window] * len(offsets),
+            cfg.background if background is None else background,
+            cfg.transmittance_threshold,
+            cfg.max_steps,
+            self.device,
+            cfg.near,
+        )
+
     def _background(self):
         """This iteration's background: a random colour for opaque datasets (see
         TrainConfig.random_background), else None (the render config's)."""
@@ -395,12 +428,18 @@ class Trainer:
             window = self._window(camera)
             x0, y0, w, h = window
             background = self._background()  # drawn after the window: seeded runs keep it
+            samples = self._sample_offsets()
             with self._stage("forward"):
-                traced = self.trace_window(camera, window, background)
+                if samples is None:
+                    traced = self.trace_window(camera, window, background)
+                    colour = traced.colour_buf
+                else:
+                    traced = self._trace_samples(camera, window, background, samples)
+                    colour = self.samples.mean_colour(traced.colour_buf, w * h, len(samples))
             with self._stage("loss"):
-                grad = self.loss.compute(
-                    traced.colour_buf, level.targets[index], w, h, camera.width, (x0, y0)
-                )
+                grad = self.loss.compute(colour, level.targets[index], w, h, camera.width, (x0, y0))
+                if samples is not None:
+                    grad = self.samples.spread(grad, w * h, len(samples))
         if self.profiler is not None:
             self.profiler.traced(traced)
         with self._stage("backward"):
@@ -681,7 +720,7 @@ def memory_estimate(config: TrainConfig, dataset: Dataset) -> dict[str, int]:
     sh_values = 3 * (config.sh_degree + 1) ** 2
     foam = points * (BYTES_PER_POINT + BYTES_PER_SH_VALUE * sh_values)
     largest_image = max(camera.n_pixels for camera in dataset.cameras)
-    rays = BYTES_PER_RAY * max(largest_image, 2 * config.crop_size**2)
+    rays = BYTES_PER_RAY * max(largest_image, 2 * config.crop_size**2) * config.pixel_samples**2
     return {
         "total": int(1.2 * (images + foam + rays)),
         "largest": max(16 * largest_image, 8 * sh_values * points, 32 * 7 * points),
