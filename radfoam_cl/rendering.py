@@ -211,7 +211,7 @@ class TracedRays:
         unscale = np.float32(1.0 / (grad_scale * FIXED_POINT_SCALE))
         b = foam.device_buffers(device)
         ev = device.launch(
-            device.kernel("tet_trace", "finalize_gradients", **self._defines()),
+            device.kernel("point_gradients", "finalize_gradients", **self._defines()),
             foam.n_points,
             np.int32(foam.n_points),
             b["density_raw"],
