@@ -23,8 +23,7 @@ sys.path.insert(0, str(HERE))
 from fidelity import ensure_scenes, run_scene  # noqa: E402
 
 from radfoam_cl import get_device  # noqa: E402
-
-FIELDS = ("tet", "voronoi")
+from radfoam_cl.fields import FIELD_NAMES as FIELDS  # noqa: E402
 
 
 def table(rows) -> str:

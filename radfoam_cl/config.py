@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from .foam import FIELDS
+from .fields import FIELD_NAMES
 from .optim import Schedule
 from .validation import AT_LEAST_0, AT_LEAST_1, FRACTION, POSITIVE, Range, check_fields
 
@@ -133,6 +133,12 @@ class TrainConfig:
     densify_every: float = 0.0625
     target_points: int = 12000
     prune_threshold: float = 0.02  # of the mean weight an inner point receives
+    # Split where the error is in the images, not in space: a point's position gradient
+    # shrinks with its distance from the cameras (moving it by d moves its image by
+    # ~d / distance), so far surfaces (a floor to the horizon) would never be split.
+    # With this, each point's error is its gradient norm times its median distance to
+    # the training cameras.
+    screen_space_error: bool = False
     split_shell_tets: bool = False  # also split tets that touch the shell (densify.py)
 
     def __post_init__(self):
@@ -217,7 +223,7 @@ CONFIG_RANGES = {
     "prune_threshold": AT_LEAST_0,
 }
 CONFIG_CHOICES = {
-    "field": FIELDS,
+    "field": FIELD_NAMES,
     "lr_decay": ("cosine", "exponential", "constant"),
     "downsample": (1, 2, 4, 8),
     "coarse_levels": (1, 2, 3),

@@ -36,7 +36,9 @@ class PointStats:
         """Add the gradients of the last backward pass (the foam's gradient buffers)."""
         grads = foam.gradient_buffers(self.device)
         self.device.launch(
-            self.device.kernel("point_gradients", "accumulate_point_stats", SH_DEGREE=foam.sh_degree),
+            self.device.kernel(
+                "point_gradients", "accumulate_point_stats", SH_DEGREE=foam.sh_degree
+            ),
             foam.n_points,
             np.int32(foam.n_points),
             grads["points"],

@@ -6,11 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .fields import Field, field_for
 from .mesh import TetMesh, build_mesh
 
-# "tet": linear interpolation of the points' values in the Delaunay tets (DESIGN.md 4);
-# "voronoi": constant values in the points' Voronoi cells (the published model, 5).
-FIELDS = ("tet", "voronoi")
 # Gradients are summed on the device in fixed point with this many units per 1.0
 # (FIXED_POINT_SCALE in cl/common.h).
 FIXED_POINT_SCALE = 2.0**30
@@ -57,8 +55,7 @@ class Foam:
     def __init__(self, points, density_raw, sh, field: str = "tet", mesh: TetMesh | None = None):
         """``mesh``: reuse these tables instead of tetrahedralizing (the caller vouches
         that they belong to ``points``)."""
-        if field not in FIELDS:
-            raise ValueError(f"unknown field {field!r}; available: {', '.join(FIELDS)}")
+        self.field_model: Field = field_for(field)
         points = np.asarray(points)
         density_raw = np.asarray(density_raw)
         sh = np.asarray(sh)
@@ -108,19 +105,12 @@ class Foam:
                 "points": upload(as_float4(self.points)),
                 "density_raw": upload(self.density_raw),
                 "sh": upload(self.sh.reshape(self.n_points, -1)),
-                "tets": upload(self.mesh.tets),
-                "neighbors": upload(self.mesh.neighbors),
-                "hull_faces": upload(
-                    self.mesh.hull_faces
-                    if len(self.mesh.hull_faces)
-                    else np.zeros((1, 4), np.int32)
-                ),
                 "sigma": cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * self.n_points),
+                # The Delaunay tets, for every field: training checks them for inversions
+                # (the mesh, and the adjacency built from it, are then stale).
+                "tets": upload(self.mesh.tets),
+                **self.field_model.upload_topology(self.mesh, upload),
             }
-            if self.field == "voronoi":
-                start, neighbours = self.mesh.adjacency()
-                state["adjacency_start"] = upload(start)
-                state["adjacency"] = upload(neighbours)
             self._device_state[key] = state
         return state
 

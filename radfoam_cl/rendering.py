@@ -1,5 +1,5 @@
-"""Forward rendering: ray generation, start-cell finding and the traversal kernels of
-both fields (cl/tet_trace.cl, cl/voronoi_trace.cl), chosen by ``foam.field``."""
+"""Forward and backward launches: ray generation, where rays start, and the traversal
+kernels of the foam's field (radfoam_cl/fields/ says which kernels and arguments)."""
 
 from __future__ import annotations
 
@@ -71,19 +71,18 @@ class TracedRays:
         device: Device,
         origins_buf,
         dirs_buf,
-        start_cell,
-        start_face,
+        start_args: list,
         n_rays: int,
         config: RenderConfig,
         timings: dict,
     ):
-        """``start_cell``: per ray, the tet (with ``start_face``, -1 for an origin
-        inside it) or the Voronoi cell (``start_face`` None) its walk starts in."""
+        """``start_args``: where each ray's walk starts, the buffers the field's kernels
+        take for it (Field.start)."""
         import pyopencl as cl
 
         self.foam, self.device, self.config, self.n_rays = foam, device, config, n_rays
         self.origins_buf, self.dirs_buf = origins_buf, dirs_buf
-        self.start_cell, self.start_face = start_cell, start_face
+        self.start_args = start_args
         self.kernel_seconds = timings
         mf = cl.mem_flags
         self.colour_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * max(n_rays, 1))
@@ -106,21 +105,16 @@ class TracedRays:
         return {"SH_DEGREE": self.foam.sh_degree}
 
     def _kernel(self, direction: str):
-        stage = f"{self.foam.field}_trace"
+        stage = self.foam.field_model.stage
         return self.device.kernel(stage, f"{stage}_{direction}", **self._defines())
 
     def _foam_args(self):
         b = self.foam.device_buffers(self.device)
-        if self.foam.field == "voronoi":
-            return [b["points"], b["sigma"], b["sh"], b["adjacency_start"], b["adjacency"]]
-        return [b["points"], b["sigma"], b["sh"], b["tets"], b["neighbors"]]
+        return [b["points"], b["sigma"], b["sh"], *self.foam.field_model.walk_arguments(b)]
 
     def _start_args(self):
-        """Where each ray starts: (tet, entry face) for the tet field, the cell of the
-        nearest site for the Voronoi field."""
-        if self.foam.field == "voronoi":
-            return [self.start_cell]
-        return [self.start_cell, self.start_face]
+        """Where each ray starts, as the field's kernels take it (fields/)."""
+        return self.start_args
 
     def forward(self):
         background = np.array([*self.config.background, 0.0], dtype=np.float32)
@@ -268,11 +262,8 @@ def _as_ray_array(values, shape, name) -> np.ndarray:
 
 
 def locate_starts(foam: Foam, positions: np.ndarray) -> np.ndarray:
-    """Per position, the cell a ray from it starts in: the tet holding it (-1 outside
-    the mesh) for the tet field, the nearest site for the Voronoi field."""
-    if foam.field == "voronoi":
-        return foam.mesh.nearest(positions)
-    return foam.mesh.locate(positions)
+    """Per position, the cell a ray from it starts in (Field.locate)."""
+    return foam.field_model.locate(foam.mesh, positions)
 
 
 def _start_rays(
@@ -282,11 +273,11 @@ def _start_rays(
     dirs_buf,
     located: np.ndarray,
     config: RenderConfig,
-    hull_faces: np.ndarray | None = None,
+    entry_faces: np.ndarray | None = None,
 ) -> TracedRays:
     """Activate the density, find every ray's start from ``located`` (locate_starts of
-    its origin), and return the (not yet traced) rays. ``hull_faces`` restricts the tet
-    field's hull-entry search (default: all hull faces, which every ray may need)."""
+    its origin), and return the (not yet traced) rays. ``entry_faces`` restricts where
+    rays from outside may enter the field (Field.entry_faces; default: anywhere)."""
     import pyopencl as cl
 
     ctx = device.context
@@ -308,40 +299,10 @@ def _start_rays(
         mf.READ_ONLY | mf.COPY_HOST_PTR,
         hostbuf=np.ascontiguousarray(located, dtype=np.int32),
     )
-    if foam.field == "voronoi":
-        # Voronoi cells cover all of space: the nearest site's cell is the start.
-        return TracedRays(
-            foam, device, origins_buf, dirs_buf, located_buf, None, n_rays, config, timings
-        )
-    start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
-    start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
-    if hull_faces is None:
-        hull_buf, n_hull = buffers["hull_faces"], len(foam.mesh.hull_faces)
-    else:
-        n_hull = len(hull_faces)
-        hull_buf = cl.Buffer(
-            ctx,
-            mf.READ_ONLY | mf.COPY_HOST_PTR,
-            hostbuf=np.ascontiguousarray(hull_faces if n_hull else np.zeros((1, 4), np.int32)),
-        )
-    ev = device.launch(
-        device.kernel("tet_trace", "hull_entry", SH_DEGREE=foam.sh_degree),
-        n_rays,
-        np.int32(n_rays),
-        np.int32(n_hull),
-        buffers["points"],
-        buffers["tets"],
-        hull_buf,
-        origins_buf,
-        dirs_buf,
-        located_buf,
-        start_tet,
-        start_face,
+    start_args = foam.field_model.start(
+        foam, device, buffers, (origins_buf, dirs_buf, n_rays), located_buf, entry_faces, timings
     )
-    timings["hull_entry"] = device.event_seconds(ev)
-    return TracedRays(
-        foam, device, origins_buf, dirs_buf, start_tet, start_face, n_rays, config, timings
-    )
+    return TracedRays(foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings)
 
 
 def _config(background, transmittance_threshold, max_steps, near=0.0) -> RenderConfig:
@@ -501,18 +462,6 @@ def write_camera_rays(camera: Camera, device: Device, window, origins_buf, dirs_
     )
 
 
-def front_facing_hull_faces(foam: Foam, eye: np.ndarray) -> np.ndarray:
-    """Hull faces a ray from ``eye`` (outside the hull) could enter: those whose outer
-    side faces it. A margin keeps faces whose plane passes (nearly) through the eye."""
-    faces = foam.mesh.hull_faces
-    points = foam.mesh.delaunay.points
-    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
-    normal = np.cross(b - a, c - a)  # outward
-    side = np.einsum("ij,ij->i", normal, eye - a)
-    scale = np.linalg.norm(normal, axis=1) * (np.linalg.norm(eye - a, axis=1) + 1.0)
-    return faces[side > -1e-6 * scale]
-
-
 def trace_camera(
     foam: Foam,
     camera: Camera,
@@ -532,9 +481,9 @@ def trace_camera(
     # Every pixel shares the camera centre: one point location for the whole image.
     start = int(locate_starts(foam, camera.centre[None])[0])
     located = np.full(n_rays, start, dtype=np.int32)
-    outside = foam.field == "tet" and start < 0
-    hull_faces = front_facing_hull_faces(foam, camera.centre) if outside else None
-    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, hull_faces)
+    outside = foam.field_model.outside(start)
+    entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry)
     traced.kernel_seconds["rays"] = ray_seconds
     traced.forward()
     return traced

@@ -48,6 +48,17 @@ def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def camera_distances(points: np.ndarray, cameras) -> np.ndarray:
+    """(N,) median distance from each point to the cameras' centres."""
+    centres = np.array([c.centre for c in cameras])
+    distances = np.empty(len(points))
+    for start in range(0, len(points), 8192):  # (chunk, cameras) at a time
+        chunk = np.asarray(points[start : start + 8192], dtype=np.float64)
+        d = np.linalg.norm(chunk[:, None, :] - centres[None], axis=2)
+        distances[start : start + 8192] = np.median(d, axis=1)
+    return distances
+
+
 def scene_extent(dataset: Dataset) -> float:
     """Radius (normalized frame) of what the cameras look at: at least their bounding
     radius (1), the median distance from the focus of their optical axes to the origin
@@ -535,6 +546,8 @@ class Trainer:
         remaining = sum(1 for it in self.densify_steps if it >= state.iteration)
         n_add = count_to_add(len(kept), config.target_points, remaining)
         error = stats[:, 0] / np.maximum(stats[:, 2], 1.0)
+        if config.screen_space_error:
+            error = error * camera_distances(foam.points, self.dataset.cameras)
         new_points, new_density, new_sh = split_points(
             foam.points,
             foam.density_raw,

@@ -1,0 +1,53 @@
+"""The field seam: what a field (a way of turning the points' values into density and
+colour along a ray) tells the rest of radfoam_cl. Both fields live on the points'
+Delaunay tetrahedralization (radfoam_cl/mesh.py); they differ in which of its tables
+the kernels walk, where a ray starts and how it starts there.
+
+The renderer asks a Field for its kernels' stage, the topology arguments they take
+after the points' own buffers, the start cell of each ray (and the kernels' start
+arguments), and which topology arrays to upload. Nothing outside ``fields/`` decides
+by a field's name."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+
+class Field(ABC):
+    #: the name users choose it by (TrainConfig.field, rf.Foam(..., field=...))
+    name: str
+    #: its kernels: cl/<stage>.cl holds <stage>_forward and <stage>_backward
+    stage: str
+
+    @abstractmethod
+    def upload_topology(self, mesh, upload) -> dict:
+        """The device buffers of the topology the kernels walk: ``upload(array)``
+        makes one; returns {name: buffer}, kept with the foam's buffers."""
+
+    @abstractmethod
+    def walk_arguments(self, buffers: dict) -> list:
+        """The topology buffers the forward and backward kernels take after points,
+        sigma and SH (in the kernels' order)."""
+
+    @abstractmethod
+    def locate(self, mesh, positions: np.ndarray) -> np.ndarray:
+        """(P,) int32: per position, the cell a ray from there starts in (-1 where a
+        ray must first enter the field from outside)."""
+
+    def outside(self, located: int) -> bool:
+        """Whether a camera located in ``located`` sees the field from outside."""
+        return located < 0
+
+    def entry_faces(self, mesh, eye: np.ndarray):
+        """Where rays from ``eye``, outside the field, may enter it (a subset that
+        Field.start searches; None: anywhere)."""
+        return None
+
+    @abstractmethod
+    def start(self, foam, device, buffers: dict, rays, located_buf, entry_faces, timings):
+        """The kernels' start arguments for rays (origins_buf, dirs_buf, n_rays) whose
+        origins were located in ``located_buf`` (device int32 per ray): a list of
+        buffers, [start cell] or [start cell, entry face]. ``entry_faces``: from
+        entry_faces, or None; ``timings``: kernel seconds are added to it."""
