@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from .common import user_errors
-from .options import data_option
+from .options import data_option, samples_option
 
 
 @click.command("eval")
@@ -18,7 +18,8 @@ from .options import data_option
     "--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"])
 )
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
-def eval_command(run, data, split, as_json):
+@samples_option
+def eval_command(run, data, split, as_json, samples):
     """Render every image of a split and report PSNR, SSIM and rendering FPS.
 
     SSIM is the 3DGS definition (full map, zero padding); ssim_skimage is
@@ -26,7 +27,7 @@ def eval_command(run, data, split, as_json):
     with user_errors():
         from radfoam_cl.run import evaluate_run
 
-        result = evaluate_run(run, data, split, progress=not as_json)
+        result = evaluate_run(run, data, split, progress=not as_json, samples=samples)
     if as_json:
         click.echo(json.dumps(result))
         return

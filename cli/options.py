@@ -12,6 +12,15 @@ data_option = click.option(
     help="Dataset folder (default: the one the run was trained on).",
 )
 quiet_option = click.option("--quiet", is_flag=True, help="No progress bars.")
+samples_option = click.option(
+    "--samples",
+    type=click.IntRange(1, 8),
+    default=1,
+    show_default=True,
+    help="Rays per pixel side: each pixel the mean of K x K rays over its area "
+    "(anti-aliased, as a photograph integrates its pixels; K^2 times the work). "
+    "Pinhole cameras.",
+)
 
 
 USER_SOURCES = (click.core.ParameterSource.COMMANDLINE, click.core.ParameterSource.ENVIRONMENT)

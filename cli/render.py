@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from .common import user_errors
-from .options import data_option, quiet_option
+from .options import data_option, quiet_option, samples_option
 
 
 @click.command()
@@ -30,8 +30,9 @@ from .options import data_option, quiet_option
 )
 @click.option("--depth", is_flag=True, help="Also write depth (dataset units) as EXR.")
 @click.option("--overwrite", is_flag=True, help="Replace images that already exist in OUT.")
+@samples_option
 @quiet_option
-def render_command(run, out_dir, data, split, orbit, depth, overwrite, quiet):
+def render_command(run, out_dir, data, split, orbit, depth, overwrite, samples, quiet):
     """Render a split's cameras (--split) or an orbit (--orbit N) to PNG images.
 
     Existing files in OUT are never replaced unless --overwrite is given."""
@@ -40,5 +41,7 @@ def render_command(run, out_dir, data, split, orbit, depth, overwrite, quiet):
     with user_errors():
         from radfoam_cl.run import render_run
 
-        paths = render_run(run, out_dir, data, split, orbit, depth, overwrite, not quiet)
+        paths = render_run(
+            run, out_dir, data, split, orbit, depth, overwrite, not quiet, samples=samples
+        )
     click.echo(f"wrote {len(paths)} image(s) to {out_dir}/")

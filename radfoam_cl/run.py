@@ -293,8 +293,11 @@ def load_run(run: Path, data: Path | None, split: str):
     return foam, meta, dataset
 
 
-def evaluate_run(run: Path, data: Path | None = None, split: str = "test", progress=False) -> dict:
-    """Image metrics of the run's foam on a split of its (or another) dataset."""
+def evaluate_run(
+    run: Path, data: Path | None = None, split: str = "test", progress=False, samples: int = 1
+) -> dict:
+    """Image metrics of the run's foam on a split of its (or another) dataset;
+    ``samples``: rays per pixel side (rendering.render)."""
     from tqdm import tqdm
 
     from .device import get_device
@@ -303,8 +306,11 @@ def evaluate_run(run: Path, data: Path | None = None, split: str = "test", progr
     foam, _, dataset = load_run(run, data, split)
     device = get_device()
     with tqdm(total=len(dataset), desc=f"evaluating {split}", disable=not progress) as bar:
-        result = evaluate(foam, dataset, device, progress=lambda done, total: bar.update(1))
+        result = evaluate(
+            foam, dataset, device, progress=lambda done, total: bar.update(1), samples=samples
+        )
     result["split"] = split
+    result["samples"] = samples
     return result
 
 
@@ -317,6 +323,7 @@ def render_run(
     depth: bool = False,
     overwrite: bool = False,
     progress: bool = False,
+    samples: int = 1,
 ) -> list[Path]:
     """PNG images (and EXR depth, in dataset units) of a split's cameras or of ``orbit``
     views on a circle around the scene. Refuses to replace existing files unless
@@ -352,7 +359,7 @@ def render_run(
     for camera, name in tqdm(
         list(zip(cameras, names, strict=True)), desc="rendering", disable=not progress
     ):
-        image = render(foam, camera, device=device)
+        image = render(foam, camera, device=device, samples=samples)
         path = out_dir / f"{name}.png"
         write_image(path, image.rgb)
         paths.append(path)

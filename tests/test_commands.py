@@ -95,6 +95,21 @@ def test_eval_json(trained_run):
     assert 0 <= report["alpha_mean"] <= 1 and 0 <= report["alpha_below_099"] <= 1
 
 
+def test_eval_and_render_with_several_rays_per_pixel(trained_run, tmp_path):
+    runner = CliRunner()
+    one = json.loads(runner.invoke(cli, ["eval", str(trained_run), "--json"]).stdout)
+    result = runner.invoke(cli, ["eval", str(trained_run), "--json", "--samples", "2"])
+    assert result.exit_code == 0, result.output
+    four = json.loads(result.stdout)
+    assert four["samples"] == 2 and np.isfinite(four["psnr"]) and four["psnr"] != one["psnr"]
+    out = tmp_path / "aa"
+    result = runner.invoke(
+        cli, ["render", str(trained_run), "--orbit", "2", "--out", str(out), "--samples", "2"]
+    )
+    assert result.exit_code == 0, result.output
+    assert read_image(out / "orbit_000.png").shape == (32, 32, 3)
+
+
 def test_eval_text(trained_run):
     result = CliRunner().invoke(cli, ["eval", str(trained_run), "--split", "train"])
     assert result.exit_code == 0, result.output
