@@ -131,7 +131,8 @@ def main():
         )
         parts = "  ".join(f"{k} {v * 1e3:.1f}" for k, v in best.kernel_seconds.items())
         print(
-            f"          whole call {best.total_seconds * 1e3:.1f} ms, kernels "
+            f"          {1.0 / best.total_seconds:.1f} FPS, whole call "
+            f"{best.total_seconds * 1e3:.1f} ms, kernels "
             f"{kernel * 1e3:.1f} ms ({parts} ms)"
         )
 

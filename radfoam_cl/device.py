@@ -180,6 +180,7 @@ class Device:
         self.profiling = os.environ.get("RADFOAM_CL_PROFILE", "") not in ("", "0")
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
+        self._local_sizes: dict[tuple, int] = {}
         self.ray_tables: dict[int, tuple] = {}  # id(table) -> (table, buffer), rendering.py
 
     @property
@@ -222,11 +223,34 @@ class Device:
             self._kernels[key] = kernel
         return kernel
 
-    def launch(self, kernel, n_items: int, *args, local_size: int = LOCAL_SIZE):
+    def local_size(self, kernel, wanted: int = LOCAL_SIZE) -> int:
+        """The work-group size for ``kernel`` on this device: ``wanted``, but no more
+        than the kernel may use here (CL_KERNEL_WORK_GROUP_SIZE: a kernel heavy in
+        registers gets less on a GPU), rounded down to a multiple of the kernel's
+        preferred size (CL_KERNEL_PREFERRED_WORK_GROUP_SIZE_MULTIPLE, a GPU's warp or
+        wavefront) where possible. Queried once per kernel."""
+        key = (id(kernel), wanted)
+        size = self._local_sizes.get(key)
+        if size is None:
+            cl = _cl()
+            info = cl.kernel_work_group_info
+            limit = int(kernel.get_work_group_info(info.WORK_GROUP_SIZE, self.cl_device))
+            multiple = int(
+                kernel.get_work_group_info(info.PREFERRED_WORK_GROUP_SIZE_MULTIPLE, self.cl_device)
+            )
+            size = max(1, min(wanted, limit))
+            if multiple > 1 and size >= multiple:
+                size -= size % multiple
+            self._local_sizes[key] = size
+        return size
+
+    def launch(self, kernel, n_items: int, *args, local_size: int | None = None):
         """Launch over ``n_items`` work-items (padded to the local size, as PoCL rejects
-        non-uniform work-groups); nothing is launched for zero items."""
+        non-uniform work-groups); nothing is launched for zero items. ``local_size``:
+        default local_size(kernel)."""
         if n_items <= 0:
             return None
+        local_size = self.local_size(kernel) if local_size is None else local_size
         global_size = -(-n_items // local_size) * local_size
         return kernel(self.queue, (global_size,), (local_size,), *args)
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .device import LOCAL_SIZE, Device, get_device
+from .device import Device, get_device
 
 SSIM_WINDOW = 11
 SSIM_SIGMA = 1.5
@@ -64,7 +64,10 @@ class PhotometricLoss:
         self.gradient_planes = cl.Buffer(ctx, rw, size=4 * 9 * n)
         self.pixel_terms = cl.Buffer(ctx, rw, size=16 * n)
         self.grad_colour = cl.Buffer(ctx, rw, size=16 * n)
-        self.n_groups = -(-n // LOCAL_SIZE)
+        # The tree reduction of partial_sums needs a power-of-two work-group size.
+        sums = self.device.kernel("loss", "partial_sums")
+        self.sums_local = 1 << (self.device.local_size(sums).bit_length() - 1)
+        self.n_groups = -(-n // self.sums_local)
         self.partials = cl.Buffer(ctx, rw, size=16 * self.n_groups)
         self._size = (width, height)
 
@@ -141,8 +144,9 @@ class PhotometricLoss:
             n,
             np.int32(n),
             self.pixel_terms,
-            cl.LocalMemory(16 * LOCAL_SIZE),
+            cl.LocalMemory(16 * self.sums_local),
             self.partials,
+            local_size=self.sums_local,
         )
         partials = np.empty((self.n_groups, 4), dtype=np.float32)
         cl.enqueue_copy(dev.queue, partials, self.partials)

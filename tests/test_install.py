@@ -91,3 +91,19 @@ def test_installed_devices_command(installed):
         [str(script), "devices"], cwd=work, env=env, capture_output=True, text=True, check=True
     )
     assert "* = chosen" in result.stdout
+
+
+def test_gpu_benchmark_script_runs_at_a_tiny_size():
+    """benchmarks/bench_gpu.sh (the figures issue 10 asks of a GPU) on PoCL, tiny."""
+    env = {**os.environ, "PYTHON": sys.executable, "POINTS": "2000", "SIZE": "24",
+           "TRAIN_SIZE": "24", "ITERATIONS": "2"}  # fmt: skip
+    result = subprocess.run(
+        ["bash", str(ROOT / "benchmarks" / "bench_gpu.sh")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "FPS" in result.stdout and "tet-steps/s" in result.stdout
+    assert "ms/iteration" in result.stdout and "backward" in result.stdout
