@@ -30,10 +30,14 @@ class Preset:
 
 # Points and iterations grow together: on checker360 (benchmarks/README.md) 40k points
 # in 2,344 iterations scored 17.6 dB where 12.6k points in 4,000 scored 18.9 dB: each
-# point needs enough steps in which it is seen.
+# point needs enough steps in which it is seen. The default's 16 epochs (8 before
+# session 6) spend the ~25 minutes a 200x200, 80-view scene may take on this 2-core
+# CPU: twice the iterations gave +1 dB on checker360's validation views.
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=200),
-    "default": Preset(epochs=8.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100),
+    "default": Preset(
+        epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100
+    ),
     "high": Preset(epochs=20.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
 }
 
