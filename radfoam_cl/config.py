@@ -142,6 +142,12 @@ class TrainConfig:
     # With this, each point's error is its gradient norm times its median distance to
     # the training cameras.
     screen_space_error: bool = False
+    # This share of each densification's new points goes onto random training rays, at
+    # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
+    # ray's pixel colour: surfaces the foam paints in front of where they are (a far
+    # floor, at half its distance) get points where they are. 0: all split in tets.
+    ray_insert_share: float = 0.0
+    ray_insert_reach: float = 2.5
     split_shell_tets: bool = False  # also split tets that touch the shell (densify.py)
 
     def __post_init__(self):
@@ -224,6 +230,8 @@ CONFIG_RANGES = {
     "densify_every": Range(0, 1, low_open=True),
     "target_points": AT_LEAST_1,
     "prune_threshold": AT_LEAST_0,
+    "ray_insert_share": FRACTION,
+    "ray_insert_reach": AT_LEAST_1,
 }
 CONFIG_CHOICES = {
     "field": FIELD_NAMES,

@@ -26,7 +26,7 @@ from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss, PixelSamples
 from .mesh import build_mesh
 from .optim import Adam
-from .rendering import RenderConfig, trace_camera, trace_windows
+from .rendering import RenderConfig, render_rays, trace_camera, trace_windows
 
 
 def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
@@ -246,6 +246,7 @@ class Trainer:
         self.loss = PhotometricLoss(self.device, config.ssim_weight)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
         self.samples = PixelSamples(self.device)
+        self.shell_radius = config.shell_radius * scene_extent(dataset)
         if config.pixel_samples > 1 or config.pixel_jitter:
             if config.distortion_weight > 0 or config.patch_size > 0:
                 raise ValueError(
@@ -548,6 +549,7 @@ class Trainer:
         error = stats[:, 0] / np.maximum(stats[:, 2], 1.0)
         if config.screen_space_error:
             error = error * camera_distances(foam.points, self.dataset.cameras)
+        n_rays = int(round(config.ray_insert_share * n_add))
         new_points, new_density, new_sh = split_points(
             foam.points,
             foam.density_raw,
@@ -555,10 +557,15 @@ class Trainer:
             foam.mesh.tets,
             error,
             n_inner,
-            n_add,
+            n_add - n_rays,
             state.rng,
             shell_tets=config.split_shell_tets,
         )
+        if n_rays:
+            ray_points, ray_density, ray_sh = self._points_on_rays(n_rays)
+            new_points = np.concatenate([new_points, ray_points])
+            new_density = np.concatenate([new_density, ray_density])
+            new_sh = np.concatenate([new_sh, ray_sh])
         self._replace_inner(
             np.concatenate([foam.points[kept], new_points]),
             np.concatenate([foam.density_raw[kept], new_density]),
@@ -567,6 +574,47 @@ class Trainer:
             keep_stats=False,
         )
         return {"pruned": int(n_inner - len(kept)), "added": len(new_points)}
+
+    def _points_on_rays(self, count: int):
+        """``count`` points on the rays of random training pixels, each at a random
+        1..ray_insert_reach times the depth where the foam stops that ray now (rays it
+        does not stop yet: anywhere out to 0.9 x the shell), with the pixel's colour as
+        SH DC and the initial (transparent) density."""
+        state, dataset = self.state, self.dataset
+        views = state.rng.integers(len(dataset), size=count)
+        origins, directions, colours = [], [], []
+        for view in np.unique(views):
+            camera, image = dataset.cameras[view], dataset.images[view]
+            pixels = state.rng.integers(camera.n_pixels, size=int((views == view).sum()))
+            o, d = camera.rays()
+            origins.append(o[pixels])
+            directions.append(d[pixels])
+            colours.append(image.reshape(-1, 3)[pixels])
+        origins, directions = np.concatenate(origins), np.concatenate(directions)
+        cfg = self.render_config
+        out = render_rays(
+            state.foam,
+            origins,
+            directions,
+            cfg.background,
+            cfg.transmittance_threshold,
+            cfg.max_steps,
+            self.device,
+        )
+        # Where each ray leaves the ball of 0.9 x the shell radius (origins inside it).
+        radius = 0.9 * self.shell_radius
+        along = np.einsum("ij,ij->i", origins, directions)
+        leave = -along + np.sqrt(np.maximum(along**2 - (origins**2).sum(axis=1) + radius**2, 0))
+        stopped = out.alpha > 0.5
+        depth = out.depth / np.maximum(out.alpha, 1e-3)
+        reach = state.rng.uniform(1.0, self.config.ray_insert_reach, count)
+        anywhere = state.rng.uniform(0.1, 1.0, count)  # rays the foam does not stop yet
+        distance = np.where(stopped, depth * reach, leave * anywhere)
+        points = origins + directions * np.minimum(distance, 0.999 * leave)[:, None]
+        k = state.foam.sh.shape[1]
+        sh = np.zeros((count, k, 3))
+        sh[:, 0] = (np.concatenate(colours) - 0.5) / 0.28209479
+        return points, np.full(count, self.config.init_density), sh
 
     def check(self) -> dict:
         """Read back loss, gradient status and inversions; rebuild when needed."""

@@ -160,3 +160,29 @@ def test_densification_raises_psnr_over_the_same_budget(device, dataset):
     (fixed, n_fixed), (grown, n_grown) = results[False], results[True]
     assert n_fixed == 200 + 200 and n_grown == 1200 + 200
     assert grown > fixed + 1.0, results
+
+
+def test_points_on_rays_lie_on_training_rays_with_their_pixel_colour(device, dataset):
+    """ray_insert_share: new points on training pixels' rays, at or behind where the
+    foam now stops them, coloured like their pixels; the schedule's count still holds."""
+    config = tiny_config(
+        iterations=20,
+        densify_from=0.5,
+        densify_every=0.5,
+        densify_until=0.5,
+        target_points=2000,
+        prune_threshold=0.0,
+        ray_insert_share=1.0,
+    )
+    trainer = Trainer(config, dataset, device)
+    trainer.train(until=9, progress=False)
+    count = 300
+    points, density, sh = trainer._points_on_rays(count)
+    assert len(points) == count and np.isfinite(points).all()
+    assert (np.linalg.norm(points, axis=1) < 0.9 * trainer.shell_radius).all()
+    assert (density == config.init_density).all()
+    colours = 0.5 + 0.28209479 * sh[:, 0]
+    assert (colours >= -1e-6).all() and (colours <= 1 + 1e-6).all()
+    state = trainer.train(progress=False)
+    added = [r["added"] for r in state.log if r["added"]]
+    assert added and 0 < added[0] <= 500
