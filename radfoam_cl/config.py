@@ -101,11 +101,10 @@ class TrainConfig:
     # at nearly every check; a rebuild each time (scipy Delaunay on the host while the
     # device idles) took over half of the training time at 10k-40k points. A ray crossing
     # a barely inverted sliver sees a segment of almost zero length; until the next
-    # rebuild (at most rebuild_every iterations) those few stay in the mesh. 1e-2 rather
-    # than 1e-3: 40% of the rebuilds and 15% less training time at the quick preset on
-    # checker360, text and glossy, PSNR within noise (+0.25, -0.12, -0.12 dB;
-    # benchmarks/README.md).
-    inverted_rebuild_share: float = 1e-2
+    # rebuild (at most rebuild_every iterations) those few stay in the mesh. 1e-2 would
+    # save 15% of the time at the quick preset (PSNR within noise on three scenes) and
+    # 21% at the default one, but cost checker360 0.65 dB there (benchmarks/README.md).
+    inverted_rebuild_share: float = 1e-3
     check_every: int = 10
     checkpoint_every: int = 0  # 0: only at the end
     transmittance_threshold: float = 1e-4
