@@ -199,3 +199,20 @@ def test_a_killed_ingests_temporary_folder_goes_at_the_next_ingest(tmp_path):
     with pytest.raises(IngestError, match="SfM registered no images"):
         ingest(photos, tmp_path / "out" / "d", progress=False)
     assert not stale.exists() and list((tmp_path / "out").iterdir()) == []
+
+
+def test_a_second_ctrl_c_aborts_at_once_and_keeps_a_complete_checkpoint(
+    tiny_scene, config_path, uninterrupted, tmp_path
+):
+    run = tmp_path / "run"
+    paused_at = 2 * CHECKPOINT_EVERY  # the first Ctrl-C lands inside this write's pause
+    child = start_training(tiny_scene, run, config_path, {PAUSE_ENV: str(paused_at)})
+    wait_for(lambda: "checkpoint write paused" in _peek(child))
+    child.send_signal(signal.SIGINT)  # asks to stop after the iteration ...
+    time.sleep(0.5)
+    child.send_signal(signal.SIGINT)  # ... and the second aborts at once
+    _, stderr = child.communicate(timeout=120)
+    assert child.returncode == 130, stderr
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr
+    assert checkpoint_iteration(run) == CHECKPOINT_EVERY  # the previous, complete one
+    resume_and_compare(tiny_scene, run, uninterrupted)
