@@ -524,6 +524,17 @@ def trace_windows(
     return traced
 
 
+def subpixel_offsets(samples: int, jitter=(0.5, 0.5)) -> list[tuple[float, float]]:
+    """samples x samples stratified offsets (dx, dy) within a pixel, each at ``jitter``
+    (fractions in [0, 1)) of its stratum; (0.5, 0.5): the strata's centres."""
+    u, v = jitter
+    return [
+        ((i + u) / samples - 0.5, (j + v) / samples - 0.5)
+        for j in range(samples)
+        for i in range(samples)
+    ]
+
+
 def render(
     foam: Foam,
     camera: Camera,
@@ -542,8 +553,7 @@ def render(
             foam, camera, background, transmittance_threshold, max_steps, device
         ).output()
     else:
-        offsets = [((i + 0.5) / samples - 0.5, (j + 0.5) / samples - 0.5)
-                   for j in range(samples) for i in range(samples)]  # fmt: skip
+        offsets = subpixel_offsets(samples)
         window = (0, 0, camera.width, camera.height)
         traced = trace_windows(
             foam,

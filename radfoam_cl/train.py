@@ -26,7 +26,13 @@ from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss, PixelSamples
 from .mesh import build_mesh
 from .optim import Adam
-from .rendering import RenderConfig, render_rays, trace_camera, trace_windows
+from .rendering import (
+    RenderConfig,
+    render_rays,
+    subpixel_offsets,
+    trace_camera,
+    trace_windows,
+)
 
 
 def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
@@ -396,8 +402,7 @@ class Trainer:
         k, jitter = self.config.pixel_samples, self.config.pixel_jitter
         if k == 1 and not jitter:
             return None
-        u, v = self.state.rng.uniform(0.0, 1.0, 2) if jitter else (0.5, 0.5)
-        return [((i + u) / k - 0.5, (j + v) / k - 0.5) for j in range(k) for i in range(k)]
+        return subpixel_offsets(k, self.state.rng.uniform(0.0, 1.0, 2) if jitter else (0.5, 0.5))
 
     def _trace_samples(self, camera, window, background, offsets):
         """The window traced once per offset, the blocks of rays one after another."""
