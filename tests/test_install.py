@@ -64,6 +64,11 @@ def installed(tmp_path_factory):
 
 def test_wheel_contains_kernels_and_commands(installed):
     _, target, _ = installed
+    # The editable install of this venv would serve a package the wheel left out, so
+    # compare the wheel with the source tree rather than only importing from it.
+    for init in sorted((ROOT / "radfoam_cl").rglob("__init__.py")):
+        package = init.parent.relative_to(ROOT)
+        assert (target / package / "__init__.py").is_file(), f"wheel lacks {package}"
     assert (target / "radfoam_cl" / "kernels" / "tet_trace.cl").is_file()
     assert (target / "radfoam_cl" / "kernels" / "common.h").is_file()
     assert (target / "radfoam_cl" / "cli" / "main.py").is_file()
