@@ -152,6 +152,11 @@ def train(
         f"iteration {state.iteration}/{config.iterations}: {psnr}{state.foam.n_points} "
         f"points, {outcome.seconds:.0f} s; checkpoint {outcome.checkpoint}"
     )
+    if outcome.curves:
+        click.echo(
+            f"curves: {outcome.curves}; `radfoam eval {run}` writes per-image pictures "
+            f"to {run / 'eval'}/"
+        )
 
 
 # Options that define a new run; a resumed one keeps its stored values.

@@ -21,6 +21,7 @@ _EXPORTS = {
     "list_devices": "device",
     "Foam": "foam",
     "Gradients": "foam",
+    "lpips": "perceptual",
     "RenderConfig": "rendering",
     "RenderOutput": "rendering",
     "TracedRays": "rendering",

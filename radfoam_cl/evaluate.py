@@ -12,13 +12,34 @@ from .loss import photometric_loss
 from .rendering import render
 
 
-def evaluate(foam: Foam, dataset: Dataset, device, progress=None, samples: int = 1) -> dict:
-    """PSNR, SSIM (3DGS definition: full map, zero padding) and skimage's SSIM (5 px
-    border cropped), per image and mean, rendering FPS, and the rendered alpha over all
-    pixels (mean and share below 0.99: fog, for opaque images). ``samples``: rays per
-    pixel side (rendering.render)."""
+def lpips_unavailable_reason(dataset: Dataset) -> str | None:
+    """Why LPIPS cannot be computed on this dataset (None: it can)."""
+    from . import perceptual
+
+    try:
+        perceptual.load_weights()
+    except perceptual.LpipsUnavailable as error:
+        return str(error)
+    smallest = min(min(camera.height, camera.width) for camera in dataset.cameras)
+    if smallest < perceptual.MIN_SIDE:
+        return f"LPIPS needs images of at least {perceptual.MIN_SIDE} px a side"
+    return None
+
+
+def evaluate(
+    foam: Foam, dataset: Dataset, device, progress=None, samples: int = 1, images_out=None
+) -> dict:
+    """PSNR, SSIM (3DGS definition: full map, zero padding), skimage's SSIM (5 px
+    border cropped) and LPIPS (AlexNet, v0.1; None where the weights are not installed,
+    with the reason in ``lpips_note``), per image and mean, rendering FPS, and the
+    rendered alpha over all pixels (mean and share below 0.99: fog, for opaque images).
+    ``samples``: rays per pixel side (rendering.render). ``images_out(index, rgb)``,
+    if given, receives each render."""
     from skimage.metrics import structural_similarity
 
+    from .perceptual import lpips
+
+    lpips_note = lpips_unavailable_reason(dataset)
     per_image, seconds, alpha_sum, alpha_low, n_pixels = [], [], 0.0, 0, 0
     for i, (camera, target) in enumerate(zip(dataset.cameras, dataset.images, strict=True)):
         if i == 0:
@@ -45,14 +66,19 @@ def evaluate(foam: Foam, dataset: Dataset, device, progress=None, samples: int =
                 "psnr": values.psnr,
                 "ssim": values.ssim,
                 "ssim_skimage": float(ssim_sk),
+                "lpips": None if lpips_note else lpips(np.clip(out.rgb, 0, 1), target),
             }
         )
+        if images_out:
+            images_out(i, out.rgb)
         if progress:
             progress(i + 1, len(dataset))
     return {
         "psnr": float(np.mean([p["psnr"] for p in per_image])),
         "ssim": float(np.mean([p["ssim"] for p in per_image])),
         "ssim_skimage": float(np.mean([p["ssim_skimage"] for p in per_image])),
+        "lpips": None if lpips_note else float(np.mean([p["lpips"] for p in per_image])),
+        "lpips_note": lpips_note,
         "fps": float(len(seconds) / np.sum(seconds)),
         "alpha_mean": alpha_sum / max(n_pixels, 1),
         "alpha_below_099": alpha_low / max(n_pixels, 1),

@@ -123,6 +123,7 @@ class TrainOutcome:
     seconds: float
     stopped_by: str | None  # signal name when a signal stopped the run early
     checkpoint: Path
+    curves: Path | None = None  # RUN/curves.png, when the log had records
 
 
 def _read_log(run: Path) -> list[str]:
@@ -267,6 +268,7 @@ def train_run(
         on_checkpoint(trainer.state)
     state = trainer.state
     return TrainOutcome(
+        curves=write_run_curves(run),
         state=state,
         config=config,
         last_record=state.log[-1] if state.log else {},
@@ -274,6 +276,14 @@ def train_run(
         stopped_by=stop.signal_name,
         checkpoint=run / CHECKPOINT,
     )
+
+
+def write_run_curves(run: Path) -> Path | None:
+    """RUN/curves.png from RUN/log.jsonl (None without records)."""
+    from .pictures import write_curves
+
+    log = Path(run) / "log.jsonl"
+    return write_curves(log, Path(run) / "curves.png") if log.is_file() else None
 
 
 # -- evaluate and render --------------------------------------------------------------------
@@ -294,23 +304,48 @@ def load_run(run: Path, data: Path | None, split: str):
 
 
 def evaluate_run(
-    run: Path, data: Path | None = None, split: str = "test", progress=False, samples: int = 1
+    run: Path,
+    data: Path | None = None,
+    split: str = "test",
+    progress=False,
+    samples: int = 1,
+    pictures: bool = True,
 ) -> dict:
     """Image metrics of the run's foam on a split of its (or another) dataset;
-    ``samples``: rays per pixel side (rendering.render)."""
+    ``samples``: rays per pixel side (rendering.render). With ``pictures``, writes
+    RUN/eval/SPLIT/NAME.png (ground truth | render | error map) per image and refreshes
+    RUN/curves.png; the result names them (``pictures``, ``curves``)."""
     from tqdm import tqdm
 
+    from .data.images import write_image
     from .device import get_device
     from .evaluate import evaluate
+    from .pictures import comparison_image
 
     foam, _, dataset = load_run(run, data, split)
     device = get_device()
+    picture_dir = Path(run) / "eval" / split
+    if pictures:
+        picture_dir.mkdir(parents=True, exist_ok=True)
+
+    def write_comparison(index, rgb):
+        name = Path(dataset.image_names[index]).stem
+        write_image(picture_dir / f"{name}.png", comparison_image(dataset.images[index], rgb))
+
     with tqdm(total=len(dataset), desc=f"evaluating {split}", disable=not progress) as bar:
         result = evaluate(
-            foam, dataset, device, progress=lambda done, total: bar.update(1), samples=samples
+            foam,
+            dataset,
+            device,
+            progress=lambda done, total: bar.update(1),
+            samples=samples,
+            images_out=write_comparison if pictures else None,
         )
     result["split"] = split
     result["samples"] = samples
+    result["pictures"] = str(picture_dir) if pictures else None
+    curves = write_run_curves(run) if pictures else None
+    result["curves"] = str(curves) if curves else None
     return result
 
 

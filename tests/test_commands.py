@@ -21,6 +21,7 @@ def trained_run(tiny_scene, tmp_path_factory):
     )
     assert result.exit_code == 0, result.output
     assert "training PSNR" in result.output
+    assert f"curves: {run / 'curves.png'}" in result.output
     return run
 
 
@@ -30,6 +31,8 @@ def test_train_writes_the_run(trained_run):
     assert saved["iterations"] == 20 and saved["init_points"] == 1500
     log = [json.loads(line) for line in (trained_run / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == [10, 20]
+    curves = read_image(trained_run / "curves.png")
+    assert curves.shape[1] > curves.shape[0] > 100 and curves.std() > 0.01
 
 
 def test_train_refuses_to_overwrite_and_resume_extends(trained_run, tiny_scene):
@@ -93,6 +96,42 @@ def test_eval_json(trained_run):
     assert report["n_images"] == 2 and len(report["per_image"]) == 2
     assert np.isfinite(report["psnr"]) and 0 < report["ssim"] <= 1
     assert 0 <= report["alpha_mean"] <= 1 and 0 <= report["alpha_below_099"] <= 1
+    assert report["lpips_note"] is None and np.isfinite(report["lpips"]) and report["lpips"] > 0
+    assert all(np.isfinite(image["lpips"]) for image in report["per_image"])
+    # Ground truth | render | error map, 4 px apart, per test image.
+    assert report["pictures"] == str(trained_run / "eval" / "test")
+    names = sorted(p.name for p in (trained_run / "eval" / "test").iterdir())
+    assert names == ["r_0.png", "r_1.png"]
+    picture = read_image(trained_run / "eval" / "test" / "r_0.png")
+    assert picture.shape == (32, 3 * 32 + 8, 3)
+    from radfoam_cl.data.dataset import load_dataset
+
+    truth = load_dataset(tiny_scene_path(trained_run), "test").images[0]
+    assert np.abs(picture[:, :32] - truth).max() <= 1 / 255 + 1e-6
+    assert report["curves"] == str(trained_run / "curves.png")
+
+
+def tiny_scene_path(run):
+    return json.loads((run / "run.json").read_text())["data"]
+
+
+def test_eval_without_pictures_or_lpips_weights(trained_run, monkeypatch, tmp_path):
+    from radfoam_cl import perceptual
+
+    monkeypatch.setenv(perceptual.WEIGHTS_ENV, str(tmp_path / "missing.ckpt"))
+    perceptual.load_weights.cache_clear()
+    try:
+        args = ["eval", str(trained_run), "--split", "train", "--no-pictures"]
+        result = CliRunner().invoke(cli, args)
+        assert result.exit_code == 0, result.output
+        assert "LPIPS not computed: cannot read the LPIPS weights" in result.output
+        report = json.loads(CliRunner().invoke(cli, [*args, "--json"]).stdout)
+        assert report["lpips"] is None and "missing.ckpt" in report["lpips_note"]
+        assert report["pictures"] is None
+        assert not (trained_run / "eval" / "train").exists()
+    finally:
+        monkeypatch.delenv(perceptual.WEIGHTS_ENV)
+        perceptual.load_weights.cache_clear()
 
 
 def test_eval_and_render_with_several_rays_per_pixel(trained_run, tmp_path):
@@ -114,6 +153,11 @@ def test_eval_text(trained_run):
     result = CliRunner().invoke(cli, ["eval", str(trained_run), "--split", "train"])
     assert result.exit_code == 0, result.output
     assert "mean over 8 train images" in result.output and "FPS" in result.output
+    assert "LPIPS" in result.output
+    assert f"pictures (ground truth | render | error) in {trained_run / 'eval' / 'train'}/" in (
+        result.output
+    )
+    assert len(list((trained_run / "eval" / "train").glob("*.png"))) == 8
 
 
 def test_render_split_with_depth_and_orbit(trained_run, tmp_path):
