@@ -116,6 +116,7 @@ def run_scene(
         "overrides": overrides,
         "psnr": result["psnr"],
         "ssim": result["ssim"],
+        "lpips": result.get("lpips"),
         "noise_ceiling": meta["noise_ceiling_psnr"],
         "train_seconds": seconds,
         "points": state.foam.n_points,
@@ -134,14 +135,16 @@ def run_scene(
 
 def table(rows) -> str:
     lines = [
-        "| scene | layout | test PSNR | ceiling | SSIM | alpha mean | alpha<0.99 | train time "
-        "| points | FPS |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| scene | layout | test PSNR | ceiling | SSIM | LPIPS | alpha mean | alpha<0.99 "
+        "| train time | points | FPS |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        lpips = "–" if r.get("lpips") is None else f"{r['lpips']:.3f}"
         lines.append(
             f"| {r['scene']} | {r['layout']} | {r['psnr']:.2f} | {r['noise_ceiling']:.1f} "
-            f"| {r['ssim']:.3f} | {r['alpha_mean']:.3f} | {100 * r['alpha_below_099']:.0f}% "
+            f"| {r['ssim']:.3f} | {lpips} | {r['alpha_mean']:.3f} "
+            f"| {100 * r['alpha_below_099']:.0f}% "
             f"| {r['train_seconds'] / 60:.1f} min | {r['points']} | {r['fps']:.1f} |"
         )
     return "\n".join(lines)
