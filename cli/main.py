@@ -10,6 +10,8 @@ from .common import Group
 from .demo import demo
 from .devices import devices
 from .eval import eval_command
+from .export import export
+from .import_ply import import_ply
 from .ingest import ingest
 from .render import render_command
 from .train import train
@@ -30,6 +32,8 @@ cli.add_command(ingest)
 cli.add_command(train)
 cli.add_command(eval_command)
 cli.add_command(render_command, name="render")
+cli.add_command(export)
+cli.add_command(import_ply)
 cli.add_command(demo)
 
 

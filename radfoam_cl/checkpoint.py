@@ -7,6 +7,8 @@ Layout (format version 1): attributes ``radfoam_cl_format``, ``package_version``
 cameras exactly as the uninterrupted one would), ``normalization`` (4x4, dataset ->
 normalized frame), ``adam/<group>/m``, ``adam/<group>/v`` and, optional,
 ``point_stats`` (N x 4, the densification statistics since the last densification).
+Optional attributes: ``dataset_fingerprint`` (checked on resume), ``imported_from``
+(a scene imported from a PLY file: evaluated and rendered, not resumed).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 
 from . import __version__
 from .data.dataset import Normalization
+from .files import umask_permissions
 from .foam import Foam
 from .mesh import build_mesh
 
@@ -45,12 +48,63 @@ def save_checkpoint(
     """Write the training state atomically (a temporary file renamed over ``path``):
     a reader, or a kill at any moment, sees the previous checkpoint or this one.
     ``fingerprint``: of the dataset (data/dataset.py), checked when resuming."""
+    adam_state = state.adam.state()
+    return _write_checkpoint(
+        path,
+        state.foam,
+        config,
+        normalization,
+        iteration=int(state.iteration),
+        n_shell=int(state.n_shell),
+        rng_state=state.rng.bit_generator.state,
+        adam_step=int(adam_state.step),
+        moments=adam_state.moments,
+        mesh_points=state.mesh_points,
+        point_stats=state.point_stats,
+        attrs={} if fingerprint is None else {"dataset_fingerprint": fingerprint},
+    )
+
+
+def save_foam_checkpoint(
+    path, foam: Foam, config, normalization: Normalization, n_shell: int, attrs: dict
+) -> Path:
+    """A checkpoint of a foam that was not trained here (an imported scene): iteration
+    0, no optimizer state; ``attrs`` say where it came from."""
+    return _write_checkpoint(
+        path,
+        foam,
+        config,
+        normalization,
+        iteration=0,
+        n_shell=n_shell,
+        rng_state=np.random.default_rng(config.seed).bit_generator.state,
+        adam_step=0,
+        moments={},
+        mesh_points=foam.points,
+        point_stats=None,
+        attrs=attrs,
+    )
+
+
+def _write_checkpoint(
+    path,
+    foam: Foam,
+    config,
+    normalization: Normalization,
+    *,
+    iteration: int,
+    n_shell: int,
+    rng_state: dict,
+    adam_step: int,
+    moments: dict,
+    mesh_points: np.ndarray,
+    point_stats: np.ndarray | None,
+    attrs: dict,
+) -> Path:
     import h5py
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    foam = state.foam
-    adam_state = state.adam.state()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
@@ -58,27 +112,28 @@ def save_checkpoint(
             f.attrs["radfoam_cl_format"] = FORMAT_VERSION
             f.attrs["package_version"] = __version__
             f.attrs["field"] = foam.field
-            f.attrs["iteration"] = int(state.iteration)
-            f.attrs["n_shell"] = int(state.n_shell)
+            f.attrs["iteration"] = iteration
+            f.attrs["n_shell"] = n_shell
             f.attrs["config"] = config.to_json()
-            f.attrs["rng_state"] = json.dumps(state.rng.bit_generator.state)
-            f.attrs["adam_step"] = int(adam_state.step)
-            if fingerprint is not None:
-                f.attrs["dataset_fingerprint"] = fingerprint
+            f.attrs["rng_state"] = json.dumps(rng_state)
+            f.attrs["adam_step"] = adam_step
+            for key, value in attrs.items():
+                f.attrs[key] = value
             f["points"] = foam.points
-            _test_pause(f, int(state.iteration))
+            _test_pause(f, iteration)
             f["density_raw"] = foam.density_raw
             f["sh"] = foam.sh
             f["tets"] = foam.mesh.tets
             f["neighbors"] = foam.mesh.neighbors
-            f["mesh_points"] = state.mesh_points
+            f["mesh_points"] = mesh_points
             f["normalization"] = normalization.as_matrix()
-            if state.point_stats is not None:
-                f["point_stats"] = state.point_stats
+            if point_stats is not None:
+                f["point_stats"] = point_stats
             group = f.create_group("adam")
-            for name, (m, v) in adam_state.moments.items():
+            for name, (m, v) in moments.items():
                 group[f"{name}/m"] = m
                 group[f"{name}/v"] = v
+        umask_permissions(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -96,9 +151,14 @@ def _test_pause(f, iteration: int) -> None:
 
 def read_fingerprint(path) -> str | None:
     """The dataset fingerprint stored with a checkpoint (None: saved before they were)."""
-    with _open(Path(path)) as f:
-        value = f.attrs.get("dataset_fingerprint")
+    value = read_attribute(path, "dataset_fingerprint")
     return None if value is None else str(value)
+
+
+def read_attribute(path, name: str):
+    """One attribute of a checkpoint (None where it has none of that name)."""
+    with _open(Path(path)) as f:
+        return f.attrs.get(name)
 
 
 def _open(path: Path):

@@ -193,7 +193,7 @@ def train_run(
     ``force``: resume even though the dataset differs from the one the run was trained
     on. Every check (config, dataset, device memory, the folder) runs before the
     first file is written."""
-    from .checkpoint import read_fingerprint, save_checkpoint
+    from .checkpoint import read_attribute, read_fingerprint, save_checkpoint
     from .data.dataset import dataset_fingerprint, load_dataset
     from .device import get_device
     from .presets import config_for_dataset
@@ -205,6 +205,12 @@ def train_run(
     state = None
     if resume:
         path = checkpoint_path(run)
+        imported = read_attribute(path, "imported_from")
+        if imported is not None:
+            raise RunError(
+                f"{run} holds a scene imported from {imported}: it can be evaluated, "
+                "rendered and exported, not resumed (it has no optimizer state)"
+            )
         state, stored, normalization = load_train_state(path, device)
         config = _resume_config(run, stored, state.iteration, iterations)
         dataset = load_dataset(
@@ -284,6 +290,79 @@ def write_run_curves(run: Path) -> Path | None:
 
     log = Path(run) / "log.jsonl"
     return write_curves(log, Path(run) / "curves.png") if log.is_file() else None
+
+
+# -- export and import -------------------------------------------------------------------
+
+EXPORT_FORMATS = ("radfoam-ply", "points")
+
+
+def export_run(run: Path, out: Path, fmt: str = "radfoam-ply", overwrite: bool = False) -> Path:
+    """The run's foam as the official scene.ply (``radfoam-ply``) or a coloured point
+    cloud (``points``), in the dataset's world frame; written atomically."""
+    from .checkpoint import load_foam
+    from .interop import write_point_cloud_ply, write_radfoam_ply
+
+    if fmt not in EXPORT_FORMATS:
+        raise RunError(f"unknown export format {fmt!r}; choose from {', '.join(EXPORT_FORMATS)}")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise RunError(f"{out} exists: pass --overwrite to replace it")
+    if not out.parent.is_dir():
+        raise RunError(f"{out.parent}: no such folder")
+    foam, meta = load_foam(checkpoint_path(run))
+    write = write_radfoam_ply if fmt == "radfoam-ply" else write_point_cloud_ply
+    return write(out, foam, meta["normalization"], int(meta["n_shell"]))
+
+
+def import_run(
+    ply: Path, run: Path, data: Path, downsample: int = 1, background=None, report=_stderr
+) -> dict:
+    """A run folder holding the scene of ``ply`` (the official scene.ply, or one written
+    by ``export_run``) for the dataset ``data``, which ``eval`` and ``render`` accept.
+    A file without our header comments is the official model: the Voronoi field, in
+    the dataset's world frame. Returns what was imported."""
+    from .checkpoint import save_foam_checkpoint
+    from .config import TrainConfig
+    from .data.dataset import dataset_fingerprint, load_dataset
+    from .interop import read_radfoam_ply
+    from .presets import config_for_dataset
+
+    run, data, ply = Path(run), Path(data), Path(ply)
+    remove_stale_temporaries(run)
+    _check_fresh_folder(run)
+    if not ply.is_file():
+        raise RunError(f"{ply}: no such file")
+    background = background if background is not None else TrainConfig.background
+    dataset = load_dataset(data, "train", background, None, downsample)
+    scene = read_radfoam_ply(ply, world_normalization=dataset.normalization)
+    if not scene.field_stated:
+        report(f"note: {ply.name} does not say its field: read as the official Voronoi model")
+    overrides = {"field": scene.foam.field, "sh_degree": scene.foam.sh_degree,
+                 "downsample": downsample, "background": list(background)}  # fmt: skip
+    config = config_for_dataset(dataset, "default", overrides)
+    attrs = {
+        "imported_from": str(ply.resolve()),
+        "dataset_fingerprint": dataset_fingerprint(dataset),
+    }
+    created = not run.exists()
+    run.mkdir(parents=True, exist_ok=True)
+    try:
+        save_foam_checkpoint(
+            run / CHECKPOINT, scene.foam, config, scene.normalization, scene.n_shell, attrs
+        )
+        write_json_atomic(run / "config.json", json.loads(config.to_json()))
+        write_json_atomic(
+            run / "run.json", {"data": str(data.resolve()), "imported_from": str(ply)}
+        )
+    except BaseException:
+        for name in RUN_FILES:
+            (run / name).unlink(missing_ok=True)
+        if created:
+            run.rmdir()
+        raise
+    return {"points": scene.foam.n_points, "field": scene.foam.field,
+            "sh_degree": scene.foam.sh_degree, "checkpoint": run / CHECKPOINT}  # fmt: skip
 
 
 # -- evaluate and render --------------------------------------------------------------------

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import umask_permissions
+
 
 def write_image(path, pixels: np.ndarray) -> None:
     """Write float pixels in [0, 1] (H, W, C; alpha not premultiplied) as PNG (8-bit) or
@@ -35,6 +37,7 @@ def write_image(path, pixels: np.ndarray) -> None:
             out.close()
             raise OSError(f"cannot write {path}: {message}")
         out.close()
+        umask_permissions(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
