@@ -1,4 +1,4 @@
-"""`radfoam ingest`: a folder of photos -> a COLMAP dataset (SfM with pycolmap)."""
+"""`radfoam ingest`: a folder of photos or a video -> a COLMAP dataset (SfM, pycolmap)."""
 
 from __future__ import annotations
 
@@ -25,9 +25,17 @@ from .common import user_errors
 @click.option(
     "--matcher",
     type=click.Choice(MATCHERS),
-    default="exhaustive",
-    show_default=True,
-    help="Exhaustive for unordered photos; sequential for video frames.",
+    help="exhaustive (the default for photos) or sequential (the default for a video).",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(min=0, min_open=True),
+    help="A video: keep the sharpest frame of every 1/FPS seconds (default 2).",
+)
+@click.option(
+    "--frames",
+    type=click.IntRange(min=2),
+    help="A video: keep N frames, the sharpest of N equal stretches of it.",
 )
 @click.option(
     "--camera-model",
@@ -53,14 +61,35 @@ from .common import user_errors
 )
 @click.option("--colmap-log", is_flag=True, help="Show COLMAP's own log (verbose).")
 @click.option("--quiet", is_flag=True, help="No progress output.")
-def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold, colmap_log, quiet):
-    """Run structure from motion on the photos in PHOTOS and write a COLMAP dataset
-    that `radfoam train` reads.
+def ingest(
+    photos,
+    out,
+    matcher,
+    fps,
+    frames,
+    camera_model,
+    per_image_camera,
+    sift_threshold,
+    colmap_log,
+    quiet,
+):
+    """Run structure from motion on the photos in PHOTOS (a folder, or a video file:
+    .mp4, .mov, ...) and write a COLMAP dataset that `radfoam train` reads.
+
+    From a video, evenly spread frames are kept (--fps or --frames; the sharpest of
+    each stretch of time), decoded by PyAV's bundled FFmpeg.
 
     \b
     Example:
       radfoam ingest my_photos/ --out data/garden
+      radfoam ingest walkaround.mp4 --out data/walk --frames 120
       radfoam train data/garden --out runs/garden --downsample 4"""
+    from radfoam_cl.data.video import is_video
+
+    if fps is not None and frames is not None:
+        raise click.UsageError("give --fps or --frames, not both")
+    if matcher is None:
+        matcher = "sequential" if is_video(photos) else "exhaustive"
     t0 = time.perf_counter()
 
     def stage(message):
@@ -78,6 +107,8 @@ def ingest(photos, out, matcher, camera_model, per_image_camera, sift_threshold,
             stage=stage,
             progress=not quiet,
             colmap_log=colmap_log,
+            fps=fps,
+            frames=frames,
         )
     click.echo(
         f"registered {result.n_registered} of {result.n_photos} images, "

@@ -1,10 +1,13 @@
-"""A folder of photos -> a COLMAP dataset, by pycolmap's SfM on the CPU: feature
-extraction, matching (exhaustive or sequential), incremental mapping; the largest model
-is kept. Everything is built in a temporary folder beside the destination and renamed
-at the end, so a failure leaves nothing under the destination's name.
+"""A folder of photos (or a video) -> a COLMAP dataset, by pycolmap's SfM on the CPU:
+feature extraction, matching (exhaustive or sequential), incremental mapping; the
+largest model is kept. Everything is built in a temporary folder beside the destination
+and renamed at the end, so a failure leaves nothing under the destination's name.
 
-Layout written: ``images/`` (copies), ``sparse/0/`` (binary model), ``images_{2,4,8}/``,
-``database.db``.
+A video's frames are chosen by data/video.py (evenly spread, the sharpest of each
+stretch) and written straight into ``images/``.
+
+Layout written: ``images/`` (copies, or the video's frames), ``sparse/0/`` (binary
+model), ``images_{2,4,8}/``, ``database.db``.
 """
 
 from __future__ import annotations
@@ -41,6 +44,14 @@ log = logging.getLogger(__name__)
 
 class IngestError(ValueError):
     """SfM cannot turn the photos into a dataset; the message says why, in one line."""
+
+
+@dataclass
+class VideoFrames:
+    """How many frames of a video to use (data/video.py); ignored for photo folders."""
+
+    fps: float | None = None
+    frames: int | None = None
 
 
 @dataclass
@@ -87,10 +98,13 @@ def ingest(
     stage: Callable[[str], None] | None = None,
     progress: bool = True,
     colmap_log: bool = False,
+    fps: float | None = None,
+    frames: int | None = None,
 ) -> IngestResult:
-    """Run SfM on the photos in ``photos`` and write the dataset to ``out``.
-    ``stage(message)`` is told when each stage starts; ``colmap_log`` keeps COLMAP's
-    own (verbose) log on stderr, else only its errors show."""
+    """Run SfM on the photos in ``photos`` (a folder, or a video file: then ``fps`` or
+    ``frames`` say how many of its frames to use, data/video.py) and write the dataset
+    to ``out``. ``stage(message)`` is told when each stage starts; ``colmap_log``
+    keeps COLMAP's own (verbose) log on stderr, else only its errors show."""
     import pycolmap
 
     previous_level = pycolmap.logging.minloglevel
@@ -108,6 +122,7 @@ def ingest(
                 peak_threshold,
                 stage,
                 progress,
+                VideoFrames(fps, frames),
             )
     finally:
         pycolmap.logging.minloglevel = previous_level
@@ -158,9 +173,20 @@ def _created_parents(folder: Path) -> list[Path]:
 
 
 def _ingest(
-    photos, out, matcher, camera_model, single_camera, pyramid, peak_threshold, stage, progress
+    photos,
+    out,
+    matcher,
+    camera_model,
+    single_camera,
+    pyramid,
+    peak_threshold,
+    stage,
+    progress,
+    video_frames: VideoFrames,
 ) -> IngestResult:
     import pycolmap
+
+    from .video import is_video
 
     photos, out = Path(photos), Path(out)
     if matcher not in MATCHERS:
@@ -171,10 +197,14 @@ def _ingest(
         )
     if out.exists():
         raise IngestError(f"{out}: already exists (choose a new --out)")
-    names = list_photos(photos)
     tell = stage or (lambda message: None)
-    tell(f"checking {len(names)} photos")
-    _check_readable(photos, names)
+    video = photos if is_video(photos) else None
+    if video is None:
+        if video_frames.fps is not None or video_frames.frames is not None:
+            raise IngestError(f"{photos}: --fps and --frames apply to a video file")
+        names = list_photos(photos)
+        tell(f"checking {len(names)} photos")
+        _check_readable(photos, names)
     created = _created_parents(out.parent)
     out.parent.mkdir(parents=True, exist_ok=True)
     for stale in out.parent.glob(f".{out.name}.ingest.*"):  # a killed earlier ingest's
@@ -184,8 +214,11 @@ def _ingest(
     try:
         images = work / "images"
         images.mkdir()
-        for name in names:
-            shutil.copy2(photos / name, images / name)
+        if video is None:
+            for name in names:
+                shutil.copy2(photos / name, images / name)
+        else:
+            names = _video_frames(video, images, video_frames, tell, progress)
         database = work / "database.db"
 
         t0 = time.perf_counter()
@@ -242,6 +275,23 @@ def _ingest(
                 folder.rmdir()
         raise
     return result
+
+
+def _video_frames(video: Path, images: Path, wanted: VideoFrames, tell, progress) -> list[str]:
+    from tqdm import tqdm
+
+    from .video import DEFAULT_FPS, extract_frames
+
+    how = (
+        f"{wanted.frames} frames" if wanted.frames else f"{wanted.fps or DEFAULT_FPS:g} per second"
+    )
+    tell(f"choosing the sharpest frames of {video.name} ({how})")
+    with tqdm(desc="decoding", unit=" frames", disable=not progress, leave=False) as bar:
+        names = extract_frames(
+            video, images, wanted.fps, wanted.frames, lambda n: bar.update(n - bar.n)
+        )
+    tell(f"kept {len(names)} frames")
+    return names
 
 
 def _map(database: Path, images: Path, output: Path, n_photos: int, progress: bool) -> dict:
