@@ -26,6 +26,7 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	mkdir -p $(POCL_CACHE_DIR)
+	sh tests/ensure_chromium.sh
 	$(BIN)/pytest -q tests
 
 demo: $(STAMP)

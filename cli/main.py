@@ -15,6 +15,7 @@ from .import_ply import import_ply
 from .ingest import ingest
 from .render import render_command
 from .train import train
+from .view import view
 
 
 @click.group(cls=Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -32,6 +33,7 @@ cli.add_command(ingest)
 cli.add_command(train)
 cli.add_command(eval_command)
 cli.add_command(render_command, name="render")
+cli.add_command(view)
 cli.add_command(export)
 cli.add_command(import_ply)
 cli.add_command(demo)

@@ -15,6 +15,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 CHECKPOINT = "checkpoint.h5"
 RUN_FILES = ("config.json", "run.json", "log.jsonl", CHECKPOINT)
 # What an interrupted write of ours can leave behind (save_checkpoint's mkstemp names,
@@ -363,6 +365,39 @@ def import_run(
         raise
     return {"points": scene.foam.n_points, "field": scene.foam.field,
             "sh_degree": scene.foam.sh_degree, "checkpoint": run / CHECKPOINT}  # fmt: skip
+
+
+# -- view ------------------------------------------------------------------------------------
+
+
+def scene_up(cameras) -> np.ndarray:
+    """The cameras' mean up direction (-y of their OpenCV frames): the way the
+    dataset's photos were held."""
+    up = -np.mean([camera.c2w[:3, 1] for camera in cameras], axis=0)
+    norm = np.linalg.norm(up)
+    return up / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
+
+
+def view_run(run: Path, data: Path | None = None, config=None):
+    """A started FoamViewer (radfoam_cl/viewer.py) of the run's foam, offering the
+    training cameras as views."""
+    from .device import get_device
+    from .viewer import FoamViewer, ViewerConfig
+
+    foam, _, dataset = load_run(run, data, "train")
+    views = [
+        (Path(name).stem, camera)
+        for name, camera in zip(dataset.image_names, dataset.cameras, strict=True)
+    ]
+    viewer = FoamViewer(
+        foam, views, get_device(), config or ViewerConfig(), up=scene_up(dataset.cameras)
+    )
+    try:
+        return viewer.start()
+    except OSError as error:
+        raise RunError(
+            f"cannot serve on {viewer.config.host}:{viewer.config.port}: {error.strerror or error}"
+        ) from None
 
 
 # -- evaluate and render --------------------------------------------------------------------
