@@ -30,18 +30,58 @@ from .options import data_option, quiet_option, samples_option
 )
 @click.option("--depth", is_flag=True, help="Also write depth (dataset units) as EXR.")
 @click.option("--overwrite", is_flag=True, help="Replace images that already exist in OUT.")
+@click.option(
+    "--camera",
+    "camera_model",
+    type=click.Choice(["pinhole", "fisheye", "equirect", "orthographic"]),
+    default="pinhole",
+    show_default=True,
+    help="From the same poses: pinhole (the cameras as they are, distortion included), "
+    "fisheye (equidistant, --fov across the width), equirect (360 x 180 degree "
+    "panorama, 2:1) or orthographic (parallel rays, --extent across).",
+)
+@click.option(
+    "--fov",
+    type=click.FloatRange(0, 360, min_open=True),
+    default=180.0,
+    show_default=True,
+    help="Fisheye field of view across the image width, degrees.",
+)
+@click.option(
+    "--size",
+    type=(click.IntRange(min=1), click.IntRange(min=1)),
+    help="Image width and height (default: the camera's; equirect: 2H x H).",
+)
+@click.option(
+    "--extent",
+    type=click.FloatRange(min=0, min_open=True),
+    help="Orthographic: the image width in dataset units (default: what the camera "
+    "sees at the scene's focus point).",
+)
 @samples_option
 @quiet_option
-def render_command(run, out_dir, data, split, orbit, depth, overwrite, samples, quiet):
+def render_command(
+    run, out_dir, data, split, orbit, depth, overwrite, camera_model, fov, size, extent,
+    samples, quiet,
+):  # fmt: skip
     """Render a split's cameras (--split) or an orbit (--orbit N) to PNG images.
 
-    Existing files in OUT are never replaced unless --overwrite is given."""
+    Depth (--depth) is the expected termination distance along each pixel's ray from
+    its origin, in dataset units. Existing files in OUT are never replaced unless
+    --overwrite is given.
+
+    \b
+    Example:
+      radfoam render runs/scene --orbit 8 --camera fisheye --fov 190 --out fisheye/"""
     if (split is None) == (orbit is None):
         raise click.UsageError("give exactly one of --split or --orbit")
+    if samples > 1 and camera_model != "pinhole":
+        raise click.UsageError("--samples above 1 needs --camera pinhole")
     with user_errors():
         from radfoam_cl.run import render_run
 
         paths = render_run(
-            run, out_dir, data, split, orbit, depth, overwrite, not quiet, samples=samples
-        )
+            run, out_dir, data, split, orbit, depth, overwrite, not quiet, samples=samples,
+            camera_model=camera_model, fov=fov, size=size, extent=extent,
+        )  # fmt: skip
     click.echo(f"wrote {len(paths)} image(s) to {out_dir}/")

@@ -45,6 +45,11 @@ class Camera:
     # Distorted models: (H*W, 3) unit camera-frame rays through the pixel centres,
     # row-major (fx..cy then only describe the camera roughly, e.g. for orbits).
     ray_table: np.ndarray | None = field(default=None, repr=False, compare=False)
+    # Non-central models (orthographic): (H*W, 3) camera-frame ray origins.
+    origin_table: np.ndarray | None = field(default=None, repr=False, compare=False)
+    # (H*W,) bool: pixels that see anything (a fisheye's corners beyond 360 degrees do
+    # not); None: all. Others render as background with alpha 0.
+    valid: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def pinhole(cls, width, height, fx, fy, cx, cy, c2w) -> Camera:
@@ -66,6 +71,81 @@ class Camera:
             raise ValueError(f"ray table must be finite, shaped ({base.n_pixels}, 3)")
         return cls(base.width, base.height, fx, fy, cx, cy, base.c2w, model, table)
 
+    @classmethod
+    def fisheye(
+        cls, width, height, fov_deg, c2w, model: str = "equidistant", distortion=(0, 0, 0, 0)
+    ) -> Camera:
+        """A fisheye whose field of view ``fov_deg`` spans the image width (any angle up
+        to 360), principal point at the image centre, square pixels. ``model``:
+        "equidistant" (r = f theta) or "opencv" (OpenCV's fisheye model: r = f
+        theta_d, theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4
+        theta^8), ``distortion`` = (k1, k2, k3, k4)). Pixels beyond theta = 180 deg
+        see nothing (``valid``)."""
+        if model not in ("equidistant", "opencv"):
+            raise ValueError(f"fisheye model must be 'equidistant' or 'opencv', got {model!r}")
+        if not 0 < fov_deg <= 360:
+            raise ValueError(f"fisheye field of view must be in (0, 360] degrees, got {fov_deg}")
+        k = np.asarray(distortion if model == "opencv" else (0, 0, 0, 0), np.float64)
+        if k.shape != (4,) or not np.isfinite(k).all():
+            raise ValueError(f"fisheye distortion must be 4 finite numbers, got {distortion}")
+        base = cls.pinhole(width, height, 1.0, 1.0, 0.5 * width, 0.5 * height, c2w)
+        half = np.radians(fov_deg) / 2
+        focal = 0.5 * base.width / _fisheye_distort(half, k)
+        x, y = _pixel_offsets(base, focal, focal)
+        theta = _fisheye_undistort(np.hypot(x, y), k)
+        azimuth = np.arctan2(y, x)
+        table = np.stack(
+            [np.sin(theta) * np.cos(azimuth), np.sin(theta) * np.sin(azimuth), np.cos(theta)],
+            axis=1,
+        )
+        valid = theta <= np.pi
+        table[~valid] = (0.0, 0.0, 1.0)
+        return cls(base.width, base.height, focal, focal, base.cx, base.cy, base.c2w,
+                   f"fisheye_{model}", table, valid=None if valid.all() else valid)  # fmt: skip
+
+    @classmethod
+    def equirect(cls, width, height, c2w) -> Camera:
+        """A 360 x 180 degree panorama from the camera centre. In the OpenCV camera frame
+        (x right, y down, z forward): longitude grows along the image x axis from -180
+        deg (left edge) to +180 deg (right edge), 0 at the image centre looking along
+        +z and +90 deg looking along +x; latitude runs from +90 deg (top row, looking
+        along -y) to -90 deg (bottom row, +y). Usually width = 2 x height."""
+        base = cls.pinhole(width, height, 1.0, 1.0, 0.5 * width, 0.5 * height, c2w)
+        cols, rows = _pixel_grid(base)
+        longitude = (cols + 0.5) / base.width * 2 * np.pi - np.pi
+        latitude = np.pi / 2 - (rows + 0.5) / base.height * np.pi
+        table = np.stack(
+            [
+                np.cos(latitude) * np.sin(longitude),
+                -np.sin(latitude),
+                np.cos(latitude) * np.cos(longitude),
+            ],
+            axis=1,
+        )
+        fx, fy = base.width / (2 * np.pi), base.height / np.pi  # pixels per radian
+        return cls(base.width, base.height, fx, fy, base.cx, base.cy, base.c2w, "equirect", table)
+
+    @classmethod
+    def orthographic(cls, width, height, extent_width, extent_height, c2w) -> Camera:
+        """Parallel rays along the camera's +z; the image plane through the camera centre
+        spans ``extent_width`` x ``extent_height`` world units, pixel edge to edge."""
+        if not (extent_width > 0 and extent_height > 0):
+            raise ValueError(
+                f"orthographic extent must be positive, got {extent_width} x {extent_height}"
+            )
+        fx, fy = width / extent_width, height / extent_height  # pixels per world unit
+        base = cls.pinhole(width, height, fx, fy, 0.5 * width, 0.5 * height, c2w)
+        x, y = _pixel_offsets(base, base.fx, base.fy)
+        origins = np.stack([x, y, np.zeros_like(x)], axis=1)
+        table = np.tile([0.0, 0.0, 1.0], (base.n_pixels, 1))
+        return cls(base.width, base.height, base.fx, base.fy, base.cx, base.cy, base.c2w,
+                   "orthographic", table, origin_table=origins)  # fmt: skip
+
+    @property
+    def is_central(self) -> bool:
+        """Do all rays start at the camera centre?"""
+        return self.origin_table is None
+
     def shifted(self, dx: float, dy: float) -> Camera:
         """The camera whose ray for pixel (x, y) passes through image point
         (x + 0.5 + dx, y + 0.5 + dy) instead of the pixel centre: one sample of a
@@ -85,18 +165,52 @@ class Camera:
         return self.width * self.height
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
-        """Host (float64) rays, (H*W, 3) origins and unit directions, row-major pixels."""
+        """Host (float64) world rays of every model, (H*W, 3) origins and unit
+        directions, in the row-major pixel order of rf.render's images."""
         if self.ray_table is not None:
             d_cam = self.ray_table
         else:
-            cols, rows = np.meshgrid(np.arange(self.width), np.arange(self.height))
-            x = (cols.reshape(-1) + 0.5 - self.cx) / self.fx
-            y = (rows.reshape(-1) + 0.5 - self.cy) / self.fy
+            x, y = _pixel_offsets(self, self.fx, self.fy)
             d_cam = np.stack([x, y, np.ones_like(x)], axis=1)
         d = d_cam @ self.c2w[:3, :3].T
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        o = np.broadcast_to(self.centre, d.shape).copy()
+        if self.origin_table is None:
+            o = np.broadcast_to(self.centre, d.shape).copy()
+        else:
+            o = self.origin_table @ self.c2w[:3, :3].T + self.centre
         return o, d
+
+
+def _pixel_grid(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Column and row of every pixel, row-major, flattened."""
+    cols, rows = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
+    return cols.reshape(-1).astype(np.float64), rows.reshape(-1).astype(np.float64)
+
+
+def _pixel_offsets(camera: Camera, fx: float, fy: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel centres relative to the principal point, divided by the focal lengths."""
+    cols, rows = _pixel_grid(camera)
+    return (cols + 0.5 - camera.cx) / fx, (rows + 0.5 - camera.cy) / fy
+
+
+def _fisheye_distort(theta, k: np.ndarray):
+    t2 = np.asarray(theta, np.float64) ** 2
+    return theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+
+
+def _fisheye_undistort(theta_d: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """theta with _fisheye_distort(theta) = theta_d, by Newton's method."""
+    theta = np.array(theta_d, np.float64)
+    if not k.any():
+        return theta
+    for _ in range(30):
+        t2 = theta * theta
+        f = _fisheye_distort(theta, k) - theta_d
+        df = 1 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
+        theta = theta - f / np.where(np.abs(df) > 1e-12, df, 1e-12)
+    if not np.allclose(_fisheye_distort(theta, k), theta_d, atol=1e-9):
+        raise ValueError("fisheye distortion is not invertible over this field of view")
+    return theta
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -130,14 +244,51 @@ def focus_point(cameras) -> tuple[np.ndarray, float]:
     return focus, max(distance, 1e-6)
 
 
+def scene_up(cameras) -> np.ndarray:
+    """The scene's up: opposite the mean image-down axis of the cameras (the way their
+    photos were held); +z when that is undefined."""
+    up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
+    norm = np.linalg.norm(up)
+    return up / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
+
+
+RENDER_MODELS = ("pinhole", "fisheye", "equirect", "orthographic")
+
+
+def with_model(
+    camera: Camera, model: str, fov_deg: float = 180.0, size=None, extent=None, distance=1.0
+) -> Camera:
+    """``camera``'s pose with another model: "pinhole" (the camera as it is),
+    "fisheye" (equidistant, ``fov_deg`` across the width), "equirect" (default size
+    2H x H) or "orthographic" (``extent`` world units across the width; default: what
+    the camera sees at ``distance``). ``size``: (width, height) instead of the
+    camera's."""
+    if model not in RENDER_MODELS:
+        raise ValueError(f"unknown camera model {model!r}; choose from {', '.join(RENDER_MODELS)}")
+    width, height = size or (camera.width, camera.height)
+    if model == "pinhole":
+        if size is None:
+            return camera
+        sx, sy = width / camera.width, height / camera.height
+        return Camera.pinhole(width, height, camera.fx * sx, camera.fy * sy, camera.cx * sx,
+                              camera.cy * sy, camera.c2w)  # fmt: skip
+    if model == "fisheye":
+        return Camera.fisheye(width, height, fov_deg, camera.c2w)
+    if model == "equirect":
+        if size is None:
+            width, height = 2 * camera.height, camera.height
+        return Camera.equirect(width, height, camera.c2w)
+    extent_width = extent or distance * camera.width / camera.fx
+    return Camera.orthographic(width, height, extent_width, extent_width * height / width,
+                               camera.c2w)  # fmt: skip
+
+
 def orbit_cameras(cameras, n_views: int):
     """N cameras on a circle around the training cameras' focus point (where their
     optical axes meet), at their mean distance and height, with the first camera's
     intrinsics."""
     focus, _ = focus_point(cameras)
-    # The scene's up: opposite the mean image-down axis of the training cameras.
-    up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
-    up /= np.linalg.norm(up)
+    up = scene_up(cameras)
     offsets = np.array([c.centre for c in cameras]) - focus
     height = float((offsets @ up).mean())
     radius = float(np.linalg.norm(offsets - np.outer(offsets @ up, up), axis=1).mean())

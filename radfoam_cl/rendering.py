@@ -474,6 +474,11 @@ def trace_camera(
 ) -> TracedRays:
     """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
     generated on the device. ``near``: nothing nearer than this along a ray is seen."""
+    if not camera.is_central:
+        raise ValueError(
+            f"a {camera.model} camera's rays do not share an origin: render it with "
+            "rf.render (or trace its camera.rays() with rf.trace)"
+        )
     config = _config(background, transmittance_threshold, max_steps, near)
     device = device or get_device()
     origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window)
@@ -506,6 +511,8 @@ def trace_windows(
 
     if len(cameras) != len(windows) or not cameras:
         raise ValueError("trace_windows needs one window per camera, at least one")
+    if not all(camera.is_central for camera in cameras):
+        raise ValueError("trace_windows needs central cameras (rays from the camera centre)")
     config = _config(background, transmittance_threshold, max_steps, near)
     device = device or get_device()
     counts = [w * h for _, _, w, h in windows]
@@ -544,11 +551,22 @@ def render(
     device: Device | None = None,
     samples: int = 1,
 ) -> RenderOutput:
-    """Render a camera's image; fields shaped (H, W, ...). ``samples``: each pixel the
+    """Render a camera's image (any model: pinhole, distorted COLMAP cameras, fisheye,
+    equirect, orthographic); fields shaped (H, W, ...). ``samples``: each pixel the
     mean of samples x samples rays at stratified offsets over its area (pinhole
-    cameras), as a box-filtered photograph; 1: one ray through the pixel centre."""
+    cameras), as a box-filtered photograph; 1: one ray through the pixel centre.
+    Depth is the expected termination distance along each pixel's ray, from its
+    origin. Pixels a camera model does not cover (``camera.valid``) show the
+    background with alpha 0."""
     start = time.perf_counter()
-    if samples == 1:
+    if samples != 1 and camera.model != "pinhole":
+        raise ValueError(f"samples > 1 needs a pinhole camera; this one is {camera.model!r}")
+    if not camera.is_central:
+        origins, directions = camera.rays()
+        out = render_rays(
+            foam, origins, directions, background, transmittance_threshold, max_steps, device
+        )
+    elif samples == 1:
         out = trace_camera(
             foam, camera, background, transmittance_threshold, max_steps, device
         ).output()
@@ -577,8 +595,19 @@ def render(
             traced.kernel_seconds,
             depth_sq=mean(traced.depth_sq),
         )
+    if camera.valid is not None:
+        _blank_uncovered(out, ~camera.valid, background)
     out.total_seconds = time.perf_counter() - start
     return out.reshape(camera.height, camera.width)
+
+
+def _blank_uncovered(out: RenderOutput, uncovered: np.ndarray, background) -> None:
+    out.rgb[uncovered] = np.asarray(background, np.float32)[:3]
+    out.alpha[uncovered] = 0.0
+    out.depth[uncovered] = 0.0
+    out.steps[uncovered] = 0
+    if out.depth_sq is not None:
+        out.depth_sq[uncovered] = 0.0
 
 
 def segment_integral(thickness_in, thickness_out, device: Device | None = None) -> np.ndarray:

@@ -15,8 +15,6 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 CHECKPOINT = "checkpoint.h5"
 RUN_FILES = ("config.json", "run.json", "log.jsonl", CHECKPOINT)
 # What an interrupted write of ours can leave behind (save_checkpoint's mkstemp names,
@@ -370,17 +368,10 @@ def import_run(
 # -- view ------------------------------------------------------------------------------------
 
 
-def scene_up(cameras) -> np.ndarray:
-    """The cameras' mean up direction (-y of their OpenCV frames): the way the
-    dataset's photos were held."""
-    up = -np.mean([camera.c2w[:3, 1] for camera in cameras], axis=0)
-    norm = np.linalg.norm(up)
-    return up / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
-
-
 def view_run(run: Path, data: Path | None = None, config=None):
     """A started FoamViewer (radfoam_cl/viewer.py) of the run's foam, offering the
     training cameras as views."""
+    from .camera import scene_up
     from .device import get_device
     from .viewer import FoamViewer, ViewerConfig
 
@@ -473,13 +464,21 @@ def render_run(
     overwrite: bool = False,
     progress: bool = False,
     samples: int = 1,
+    camera_model: str = "pinhole",
+    fov: float = 180.0,
+    size: tuple[int, int] | None = None,
+    extent: float | None = None,
 ) -> list[Path]:
     """PNG images (and EXR depth, in dataset units) of a split's cameras or of ``orbit``
-    views on a circle around the scene. Refuses to replace existing files unless
-    ``overwrite``; checks that before writing any."""
+    views on a circle around the scene; ``camera_model`` other than "pinhole" renders
+    from the same poses with a fisheye (``fov`` degrees across), an equirect panorama
+    or an orthographic camera (``extent`` dataset units across; default: what the
+    camera sees at the scene's focus point), at ``size`` (width, height) if given.
+    Refuses to replace existing files unless ``overwrite``; checks that before
+    writing any."""
     from tqdm import tqdm
 
-    from .camera import orbit_cameras
+    from .camera import focus_point, orbit_cameras, with_model
     from .data.images import write_image
     from .device import get_device
     from .rendering import render
@@ -493,6 +492,10 @@ def render_run(
     else:
         cameras = dataset.cameras
         names = [Path(n).stem for n in dataset.image_names]
+    if camera_model != "pinhole" or size is not None:
+        _, distance = focus_point(dataset.cameras)
+        run_extent = None if extent is None else extent * meta["normalization"].scale
+        cameras = [with_model(c, camera_model, fov, size, run_extent, distance) for c in cameras]
     out_dir = Path(out_dir)
     targets = [out_dir / f"{name}.png" for name in names]
     if depth:
