@@ -354,6 +354,39 @@ INLINE bool has_exit_face(int tet, float4 o, float4 e1, float4 e2,
     return false;
 }
 
+/* The hull face through which a ray from outside enters the mesh first (outward faces
+ * winding negatively around it), -1 if it misses; `whole_line`: also behind the origin.
+ * Brute force over the faces. */
+INLINE int nearest_hull_face(float4 o, float4 d, float4 e1, float4 e2, bool whole_line,
+                             int n_hull_faces,
+                             __global const float4 *points,      // [N]
+                             __global const int4 *hull_faces) {  // [H] (v0, v1, v2, code)
+    float best_t = INFINITY;
+    int best = -1;
+    for (int h = 0; h < n_hull_faces; ++h) {
+        int4 f = hull_faces[h];
+        float4 pa = points[f.x] - o, pb = points[f.y] - o, pc = points[f.z] - o;
+        vec2 qa = {e1.x * pa.x + e1.y * pa.y + e1.z * pa.z, e2.x * pa.x + e2.y * pa.y + e2.z * pa.z};
+        vec2 qb = {e1.x * pb.x + e1.y * pb.y + e1.z * pb.z, e2.x * pb.x + e2.y * pb.y + e2.z * pb.z};
+        vec2 qc = {e1.x * pc.x + e1.y * pc.y + e1.z * pc.z, e2.x * pc.x + e2.y * pc.y + e2.z * pc.z};
+        /* Entering means the outward order (a, b, c) winds negatively around the ray. */
+        float w_a = edge_cross(qc, f.z, qb, f.y);
+        float w_b = edge_cross(qa, f.x, qc, f.z);
+        float w_c = edge_cross(qb, f.y, qa, f.x);
+        if (w_a < 0.0f || w_b < 0.0f || w_c < 0.0f) continue;
+        float sum = w_a + w_b + w_c;
+        float za = d.x * pa.x + d.y * pa.y + d.z * pa.z;
+        float zb = d.x * pb.x + d.y * pb.y + d.z * pb.z;
+        float zc = d.x * pc.x + d.y * pc.y + d.z * pc.z;
+        float t = (w_a * za + w_b * zb + w_c * zc) / sum;
+        if ((whole_line || t >= 0.0f) && t < best_t) {
+            best_t = t;
+            best = h;
+        }
+    }
+    return best;
+}
+
 /* Where each ray starts walking.  A ray whose origin lies in a tet starts there.  A ray
  * from outside enters through the nearest hull face in front of it, or misses.  A
  * located ray whose tet has no exit face (degenerate start) walks the whole line from
@@ -382,30 +415,7 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
         start_face[gid] = -1;
         return;
     }
-    bool whole_line = located >= 0;
-    float best_t = INFINITY;
-    int best = -1;
-    for (int h = 0; h < n_hull_faces; ++h) {
-        int4 f = hull_faces[h];
-        float4 pa = points[f.x] - o, pb = points[f.y] - o, pc = points[f.z] - o;
-        vec2 qa = {e1.x * pa.x + e1.y * pa.y + e1.z * pa.z, e2.x * pa.x + e2.y * pa.y + e2.z * pa.z};
-        vec2 qb = {e1.x * pb.x + e1.y * pb.y + e1.z * pb.z, e2.x * pb.x + e2.y * pb.y + e2.z * pb.z};
-        vec2 qc = {e1.x * pc.x + e1.y * pc.y + e1.z * pc.z, e2.x * pc.x + e2.y * pc.y + e2.z * pc.z};
-        /* Entering means the outward order (a, b, c) winds negatively around the ray. */
-        float w_a = edge_cross(qc, f.z, qb, f.y);
-        float w_b = edge_cross(qa, f.x, qc, f.z);
-        float w_c = edge_cross(qb, f.y, qa, f.x);
-        if (w_a < 0.0f || w_b < 0.0f || w_c < 0.0f) continue;
-        float sum = w_a + w_b + w_c;
-        float za = d.x * pa.x + d.y * pa.y + d.z * pa.z;
-        float zb = d.x * pb.x + d.y * pb.y + d.z * pb.z;
-        float zc = d.x * pc.x + d.y * pc.y + d.z * pc.z;
-        float t = (w_a * za + w_b * zb + w_c * zc) / sum;
-        if ((whole_line || t >= 0.0f) && t < best_t) {
-            best_t = t;
-            best = h;
-        }
-    }
+    int best = nearest_hull_face(o, d, e1, e2, located >= 0, n_hull_faces, points, hull_faces);
     if (best < 0) {
         start_tet[gid] = -1;
         start_face[gid] = -1;
@@ -479,6 +489,208 @@ __kernel void tet_trace_forward(const int n_rays,
     store_ray_output(gid, px.colour, px.transmittance, px.depth, px.depth_sq, steps, background,
                      out_colour, out_depth, out_depth_sq, out_steps);
 }
+
+#ifdef WITH_OBJECTS
+#include "objects.h"
+
+/* ---- Inserted objects (render time, forward only) ----------------------------------
+ * A ray composites the foam up to the nearest object along it; there a mirror
+ * reflects it and glass splits it into a reflected and a refracted branch (Fresnel
+ * weights), and each branch walks on from the cell holding the hit point (no point
+ * location: the walk is in it) with the carried weight, the product of the
+ * transmittances and reflectances on its way.  Branches wait on a small stack;
+ * one stops after max_bounces surfaces, when its weight falls below the
+ * transmittance threshold, at an opaque object (its colour), or when it leaves
+ * everything (the background behind what is left of its transmittance). */
+
+#define BRANCH_STACK 16
+
+typedef struct {
+    float4 origin, dir;
+    float4 weight; /* per colour channel (tinted mirrors and glass) */
+    int tet;     /* cell holding the origin; -1: outside the mesh (find the hull entry) */
+    int face;    /* entry hull face of `tet` for the primary ray from outside, else -1 */
+    int bounces; /* surfaces met so far */
+} Branch;
+
+/* Walk `ray` from (tet, face) compositing into px up to distance t_stop (an object)
+ * or until the ray leaves the mesh or fades.  Returns the tet where t_stop was
+ * reached, -1 if that point is outside the mesh, or -2 if t_stop was not reached. */
+INLINE int walk_until(Pixel *px, int *steps, const Ray *ray, int tet, int face, float t_stop,
+                      float transmittance_threshold, int max_steps,
+                      __global const float4 *points, __global const float *sigma,
+                      __global const float *sh, __global const int4 *tets,
+                      __global const int4 *neighbors) {
+    if (tet < 0) return isinf(t_stop) ? -2 : -1;
+    WalkState st;
+    if (face < 0) {
+        StartInside s = start_inside_geometry(ray, tet, points, sigma, sh, tets, neighbors);
+        *steps += 1;
+        if (s.exit.t >= t_stop) {
+            float f = s.exit.t > 0.0f ? t_stop / s.exit.t : 0.0f;
+            composite_segment(px, 0.0f, t_stop, s.sigma0, s.sigma0 + (s.exit.sigma - s.sigma0) * f,
+                              s.colour0, s.colour0 + (s.exit.colour - s.colour0) * f);
+            return tet;
+        }
+        composite_segment(px, 0.0f, s.exit.t, s.sigma0, s.exit.sigma, s.colour0, s.exit.colour);
+        enter_from_inside(&st, &s);
+    } else {
+        enter_from_hull(&st, ray, tet, face, points, sigma, sh, tets);
+        if (st.entry.t >= t_stop) return -1; /* the object is in front of the mesh */
+    }
+    while (st.tet >= 0 && *steps < max_steps && px->transmittance >= transmittance_threshold) {
+        Step s = step_geometry(&st, ray, points, sigma, sh, tets, neighbors);
+        if (s.next == -2) return -2;
+        if (s.t_out >= t_stop) {
+            float span = s.t_out - st.entry.t;
+            float f = span > 0.0f ? (t_stop - st.entry.t) / span : 0.0f;
+            composite_segment(px, st.entry.t, t_stop, st.entry.sigma,
+                              st.entry.sigma + (s.exit.sigma - st.entry.sigma) * f,
+                              st.entry.colour, st.entry.colour + (s.exit.colour - st.entry.colour) * f);
+            *steps += 1;
+            return st.tet;
+        }
+        composite_segment(px, st.entry.t, s.t_out, st.entry.sigma, s.exit.sigma, st.entry.colour,
+                          s.exit.colour);
+        advance(&st, &s);
+        *steps += 1;
+    }
+    /* Left the mesh (or stopped): an object beyond it is still hit. */
+    return (st.tet < 0 && !isinf(t_stop)) ? -1 : -2;
+}
+
+INLINE bool push_branch(Branch *stack, int *top, float4 origin, float4 dir, float4 weight,
+                        int tet, int bounces) {
+    if (*top >= BRANCH_STACK) return false;
+    Branch b;
+    b.origin = origin;
+    b.dir = dir;
+    b.weight = weight;
+    b.tet = tet;
+    b.face = -1;
+    b.bounces = bounces;
+    stack[(*top)++] = b;
+    return true;
+}
+
+__kernel void tet_trace_forward_objects(
+    const int n_rays,
+    __global const float4 *points,       // [N] xyz, w unused
+    __global const float *sigma,         // [N] softplus(density_raw)
+    __global const float *sh,            // [N, SH_K, 3]
+    __global const int4 *tets,           // [T]
+    __global const int4 *neighbors,      // [T]
+    __global const float4 *ray_origins,  // [R]
+    __global const float4 *ray_dirs,     // [R] unit length
+    __global const int *start_tet,       // [R] -1 = miss
+    __global const int *start_face,      // [R] -1 = origin inside
+    const float4 background, const float transmittance_threshold, const int max_steps,
+    const float near,
+    const int n_hull_faces,
+    __global const int4 *hull_faces,     // [H] (v0, v1, v2, tet*4+face), outward
+    const int n_objects,
+    __global const float4 *objects,      // [n_objects * OBJECT_STRIDE] (objects.h)
+    const int max_bounces,
+    const float surface_epsilon,         /* distance a branch skips before meeting objects */
+    __global float4 *out_colour,  // [R] rgb + (background share) * background, background share
+    __global float *out_depth,    // [R] along the primary ray, up to the first object
+    __global float *out_depth_sq, // [R]
+    __global int *out_steps) {    // [R] cells visited by all branches
+    int gid = get_global_id(0);
+    if (gid >= n_rays) return;
+    Branch stack[BRANCH_STACK];
+    int top = 0;
+    float4 o = ray_origins[gid], d = ray_dirs[gid];
+    o.w = 0.0f;
+    d.w = 0.0f;
+    push_branch(stack, &top, o, d, (float4)(1.0f, 1.0f, 1.0f, 0.0f), start_tet[gid], 0);
+    stack[0].face = start_face[gid];
+    float4 colour = (float4)(0.0f);
+    float4 background_share = (float4)(0.0f); /* per channel */
+    float depth = 0.0f, depth_sq = 0.0f;
+    int steps = 0;
+    bool primary = true;
+    while (top > 0) {
+        Branch b = stack[--top];
+        Ray ray;
+        ray.origin = b.origin;
+        ray.dir = b.dir;
+        ray_basis(ray.dir, &ray.e1, &ray.e2);
+        sh_basis(ray.dir, ray.basis);
+        int tet = b.tet, face = b.face;
+        if (!primary && tet < 0) { /* from outside the mesh: enter through the hull */
+            int h = nearest_hull_face(ray.origin, ray.dir, ray.e1, ray.e2, false, n_hull_faces,
+                                      points, hull_faces);
+            tet = h < 0 ? -1 : hull_faces[h].w >> 2;
+            face = h < 0 ? -1 : hull_faces[h].w & 3;
+        }
+        ObjectHit hit = nearest_object(objects, n_objects, ray.origin, ray.dir,
+                                       primary ? 0.0f : surface_epsilon);
+        Pixel px;
+        px.transmittance = 1.0f;
+        px.colour = (float4)(0.0f);
+        px.depth = 0.0f;
+        px.depth_sq = 0.0f;
+        px.near = primary ? near : 0.0f;
+        int stopped = walk_until(&px, &steps, &ray, tet, face, hit.t, transmittance_threshold,
+                                 max_steps, points, sigma, sh, tets, neighbors);
+        colour += b.weight * px.colour;
+        colour.w = 0.0f;
+        if (primary) {
+            depth = px.depth;
+            depth_sq = px.depth_sq;
+            primary = false;
+        }
+        float4 weight = b.weight * px.transmittance;
+        if (stopped == -2) { /* reached no object: the background shows through */
+            background_share += weight;
+            continue;
+        }
+        float strongest = max_f(weight.x, max_f(weight.y, weight.z));
+        if (strongest < transmittance_threshold || b.bounces >= max_bounces) continue;
+        __global const float4 *obj = objects + hit.object * OBJECT_STRIDE;
+        float4 p = ray.origin + hit.t * ray.dir;
+        p.w = 0.0f;
+        int material = (int)obj[6].y;
+        if (material == MATERIAL_OPAQUE) {
+            float4 albedo = opaque_colour(obj, p);
+            albedo.w = 0.0f;
+            colour += weight * albedo;
+            continue;
+        }
+        float4 n = object_normal(obj, p);
+        float cos_i = -dot3(n, ray.dir);
+        bool entering = cos_i > 0.0f;
+        if (!entering) {
+            n = -n;
+            cos_i = -cos_i;
+        }
+        float4 tinted = weight * obj[4];
+        tinted.w = 0.0f;
+        float4 reflected = reflect_dir(ray.dir, n, cos_i);
+        if (material == MATERIAL_MIRROR) {
+            push_branch(stack, &top, p, reflected, tinted, stopped, b.bounces + 1);
+            continue;
+        }
+        float ior = obj[4].w;
+        float4 refracted;
+        float reflectance = fresnel_refract(ray.dir, n, cos_i, entering ? 1.0f / ior : ior,
+                                            &refracted);
+        if (reflectance < 1.0f)
+            push_branch(stack, &top, p, refracted, tinted * (1.0f - reflectance), stopped,
+                        b.bounces + 1);
+        push_branch(stack, &top, p, reflected, tinted * reflectance, stopped, b.bounces + 1);
+    }
+    /* rgb, and in w the background's share (its mean over the channels): alpha is what
+     * is not background. */
+    float4 result = colour + background_share * background;
+    result.w = (background_share.x + background_share.y + background_share.z) / 3.0f;
+    out_colour[gid] = result;
+    out_depth[gid] = depth;
+    out_depth_sq[gid] = depth_sq;
+    out_steps[gid] = steps;
+}
+#endif /* WITH_OBJECTS */
 
 /* ---- Backward ----------------------------------------------------------------------
  * DESIGN.md 4.3.  The ray is re-traced with step_geometry; per segment the loss

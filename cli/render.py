@@ -58,11 +58,24 @@ from .options import data_option, quiet_option, samples_option
     help="Orthographic: the image width in dataset units (default: what the camera "
     "sees at the scene's focus point).",
 )
+@click.option(
+    "--insert",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="JSON file of mirrors, glass and opaque spheres / planes to insert, in the "
+    "dataset's coordinates (README: Inserted objects).",
+)
+@click.option(
+    "--max-bounces",
+    type=click.IntRange(0, 15),
+    default=8,
+    show_default=True,
+    help="Surfaces a ray may meet (with --insert).",
+)
 @samples_option
 @quiet_option
 def render_command(
     run, out_dir, data, split, orbit, depth, overwrite, camera_model, fov, size, extent,
-    samples, quiet,
+    insert, max_bounces, samples, quiet,
 ):  # fmt: skip
     """Render a split's cameras (--split) or an orbit (--orbit N) to PNG images.
 
@@ -82,6 +95,7 @@ def render_command(
 
         paths = render_run(
             run, out_dir, data, split, orbit, depth, overwrite, not quiet, samples=samples,
-            camera_model=camera_model, fov=fov, size=size, extent=extent,
+            camera_model=camera_model, fov=fov, size=size, extent=extent, insert=insert,
+            max_bounces=max_bounces,
         )  # fmt: skip
     click.echo(f"wrote {len(paths)} image(s) to {out_dir}/")

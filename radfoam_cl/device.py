@@ -264,6 +264,17 @@ def kernel_source(stage: str) -> str:
         body = (files / f"{stage}.cl").read_text()
     except FileNotFoundError as exc:
         raise KernelBuildError(f"no kernel source {stage}.cl in radfoam_cl.kernels") from exc
+    # `#include "x.h"` lines are inlined here (with #line markers) rather than left to
+    # the OpenCL compiler, whose include path would have to point into the package.
+    lines = []
+    for number, line in enumerate(body.splitlines(), start=1):
+        if line.startswith('#include "'):
+            header = line.split('"')[1]
+            lines += [f'#line 1 "{header}"', (files / header).read_text(),
+                      f'#line {number + 1} "{stage}.cl"']  # fmt: skip
+        else:
+            lines.append(line)
+    body = "\n".join(lines)
     return f'#line 1 "common.h"\n{common}\n#line 1 "{stage}.cl"\n{body}'
 
 

@@ -90,6 +90,7 @@ class TracedRays:
         self.depth_sq_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
         self.steps_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
         self._zero_buf = None  # made on first use (_zeros)
+        self.with_objects = False  # traced with inserted objects: no backward pass
 
     def _zeros(self):
         """A zero float per ray (made once)."""
@@ -116,7 +117,64 @@ class TracedRays:
         """Where each ray starts, as the field's kernels take it (fields/)."""
         return self.start_args
 
-    def forward(self):
+    def forward_with_objects(self, objects, max_bounces: int = 8):
+        """The forward pass with analytic objects inserted (radfoam_cl/objects.py): rays
+        reflect off mirrors and split at glass, walking on from the cell of each hit.
+        Render time only: such rays have no backward pass."""
+        import pyopencl as cl
+
+        from .objects import MAX_BOUNCES_LIMIT, pack_objects
+
+        field = self.foam.field_model
+        if not field.supports_objects:
+            raise ValueError(
+                f"inserted objects need the tet field for now; this foam's is {field.name!r}"
+            )
+        if not 0 <= int(max_bounces) <= MAX_BOUNCES_LIMIT:
+            raise ValueError(f"max_bounces must be 0..{MAX_BOUNCES_LIMIT}, got {max_bounces}")
+        packed = pack_objects(objects)
+        device, foam = self.device, self.foam
+        buffers = foam.device_buffers(device)
+        objects_buf = cl.Buffer(
+            device.context,
+            cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+            hostbuf=packed if len(packed) else np.zeros((1, 4), np.float32),
+        )
+        extent = float(np.ptp(foam.points, axis=0).max()) if foam.n_points else 1.0
+        background = np.array([*self.config.background, 0.0], dtype=np.float32)
+        ev = device.launch(
+            device.kernel(
+                field.stage, f"{field.stage}_forward_objects", WITH_OBJECTS=1, **self._defines()
+            ),  # fmt: skip
+            self.n_rays,
+            np.int32(self.n_rays),
+            *self._foam_args(),
+            self.origins_buf,
+            self.dirs_buf,
+            *self._start_args(),
+            background,
+            np.float32(self.config.transmittance_threshold),
+            np.int32(self.config.max_steps),
+            np.float32(self.config.near),
+            np.int32(len(foam.mesh.hull_faces)),
+            buffers["hull_faces"],
+            np.int32(len(objects)),
+            objects_buf,
+            np.int32(max_bounces),
+            np.float32(1e-5 * max(extent, 1e-6)),
+            self.colour_buf,
+            self.depth_buf,
+            self.depth_sq_buf,
+            self.steps_buf,
+        )
+        self.kernel_seconds["trace"] = device.event_seconds(ev)
+        self.with_objects = True
+
+    def forward(self, objects=None, max_bounces: int = 8):
+        """The forward pass; with ``objects`` (a non-empty list of rf.Sphere / rf.Plane),
+        forward_with_objects."""
+        if objects:
+            return self.forward_with_objects(objects, max_bounces)
         background = np.array([*self.config.background, 0.0], dtype=np.float32)
         ev = self.device.launch(
             self._kernel("forward"),
@@ -173,6 +231,8 @@ class TracedRays:
         ``grad_scale`` brings the incoming values to order 1 (the fixed-point range).
         ``check=False`` defers the non-finite/overflow check (the status accumulates
         until the next ``foam.check_gradient_status``)."""
+        if self.with_objects:
+            raise ValueError("rays traced with inserted objects have no backward pass")
         foam, device = self.foam, self.device
         grads = foam.gradient_buffers(device)
         foam.zero_gradients(device)
@@ -372,10 +432,16 @@ def render_rays(
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
     near: float = 0.0,
+    objects=None,
+    max_bounces: int = 8,
 ) -> RenderOutput:
     """Render arbitrary rays. ``origins``, ``directions``: (R, 3); directions are
     normalized here; only the field beyond ``near`` along each ray is composited.
-    Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,), depth_sq (R,)."""
+    ``objects``: rf.Sphere / rf.Plane inserted at render time (mirrors, glass, opaque;
+    radfoam_cl/objects.py), in the foam's coordinates; ``max_bounces`` surfaces per ray.
+    Returns rgb (R, 3), alpha (R,), depth (R,), steps (R,), depth_sq (R,); with objects,
+    depth is along the primary ray up to its first object, and alpha is what is not
+    background."""
     start = time.perf_counter()
     if len(np.asarray(origins)) == 0 and np.asarray(origins).ndim == 2:
         empty = np.zeros(0, dtype=np.float32)
@@ -386,9 +452,11 @@ def render_rays(
             np.zeros(0, np.int32),
             depth_sq=empty.copy(),
         )
-    out = trace(
-        foam, origins, directions, background, transmittance_threshold, max_steps, device, near
-    ).output()
+    config = _config(background, transmittance_threshold, max_steps, near)
+    device = device or get_device()
+    traced = _prepare_rays(foam, origins, directions, config, device)
+    traced.forward(objects, max_bounces)
+    out = traced.output()
     out.total_seconds = time.perf_counter() - start
     return out
 
@@ -471,9 +539,12 @@ def trace_camera(
     device: Device | None = None,
     window=None,
     near: float = 0.0,
+    objects=None,
+    max_bounces: int = 8,
 ) -> TracedRays:
     """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
-    generated on the device. ``near``: nothing nearer than this along a ray is seen."""
+    generated on the device. ``near``: nothing nearer than this along a ray is seen.
+    ``objects``, ``max_bounces``: as in render_rays (then there is no backward)."""
     if not camera.is_central:
         raise ValueError(
             f"a {camera.model} camera's rays do not share an origin: render it with "
@@ -490,7 +561,7 @@ def trace_camera(
     entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry)
     traced.kernel_seconds["rays"] = ray_seconds
-    traced.forward()
+    traced.forward(objects, max_bounces)
     return traced
 
 
@@ -503,10 +574,12 @@ def trace_windows(
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
     near: float = 0.0,
+    objects=None,
+    max_bounces: int = 8,
 ) -> TracedRays:
     """trace() for one window (x, y, w, h) of each camera, in one launch: the rays of
     window i follow those of window i - 1, each row-major (the trainer's patches of
-    many views). ``near`` as in trace_camera."""
+    many views). ``near``, ``objects``, ``max_bounces`` as in trace_camera."""
     import pyopencl as cl
 
     if len(cameras) != len(windows) or not cameras:
@@ -527,7 +600,7 @@ def trace_windows(
     starts = locate_starts(foam, np.array([c.centre for c in cameras]))
     located = np.repeat(np.asarray(starts, dtype=np.int32), counts)
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config)
-    traced.forward()
+    traced.forward(objects, max_bounces)
     return traced
 
 
@@ -550,9 +623,12 @@ def render(
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
     samples: int = 1,
+    objects=None,
+    max_bounces: int = 8,
 ) -> RenderOutput:
     """Render a camera's image (any model: pinhole, distorted COLMAP cameras, fisheye,
-    equirect, orthographic); fields shaped (H, W, ...). ``samples``: each pixel the
+    equirect, orthographic); fields shaped (H, W, ...). ``objects``: mirrors, glass and
+    opaque shapes inserted at render time, as in render_rays. ``samples``: each pixel the
     mean of samples x samples rays at stratified offsets over its area (pinhole
     cameras), as a box-filtered photograph; 1: one ray through the pixel centre.
     Depth is the expected termination distance along each pixel's ray, from its
@@ -564,12 +640,14 @@ def render(
     if not camera.is_central:
         origins, directions = camera.rays()
         out = render_rays(
-            foam, origins, directions, background, transmittance_threshold, max_steps, device
-        )
+            foam, origins, directions, background, transmittance_threshold, max_steps, device,
+            objects=objects, max_bounces=max_bounces,
+        )  # fmt: skip
     elif samples == 1:
         out = trace_camera(
-            foam, camera, background, transmittance_threshold, max_steps, device
-        ).output()
+            foam, camera, background, transmittance_threshold, max_steps, device,
+            objects=objects, max_bounces=max_bounces,
+        ).output()  # fmt: skip
     else:
         offsets = subpixel_offsets(samples)
         window = (0, 0, camera.width, camera.height)
@@ -581,6 +659,8 @@ def render(
             transmittance_threshold,
             max_steps,
             device,
+            objects=objects,
+            max_bounces=max_bounces,
         ).output()
         n = camera.n_pixels
 

@@ -468,12 +468,16 @@ def render_run(
     fov: float = 180.0,
     size: tuple[int, int] | None = None,
     extent: float | None = None,
+    insert: Path | None = None,
+    max_bounces: int = 8,
 ) -> list[Path]:
     """PNG images (and EXR depth, in dataset units) of a split's cameras or of ``orbit``
     views on a circle around the scene; ``camera_model`` other than "pinhole" renders
     from the same poses with a fisheye (``fov`` degrees across), an equirect panorama
     or an orthographic camera (``extent`` dataset units across; default: what the
     camera sees at the scene's focus point), at ``size`` (width, height) if given.
+    ``insert``: a JSON file of objects (radfoam_cl/objects.py, load_objects) in the
+    dataset's world frame, inserted with up to ``max_bounces`` surfaces per ray.
     Refuses to replace existing files unless ``overwrite``; checks that before
     writing any."""
     from tqdm import tqdm
@@ -485,7 +489,15 @@ def render_run(
 
     if (split is None) == (orbit is None):
         raise RunError("give exactly one of a split or an orbit")
+    objects = None
+    if insert is not None:
+        from .objects import load_objects, transformed
+
+        objects = load_objects(insert)
     foam, meta, dataset = load_run(run, data, split or "train")
+    if objects:
+        normalization = meta["normalization"]
+        objects = [transformed(o, normalization.scale, normalization.centre) for o in objects]
     if orbit:
         cameras = orbit_cameras(dataset.cameras, orbit)
         names = [f"orbit_{i:03d}" for i in range(orbit)]
@@ -511,7 +523,9 @@ def render_run(
     for camera, name in tqdm(
         list(zip(cameras, names, strict=True)), desc="rendering", disable=not progress
     ):
-        image = render(foam, camera, device=device, samples=samples)
+        image = render(
+            foam, camera, device=device, samples=samples, objects=objects, max_bounces=max_bounces
+        )
         path = out_dir / f"{name}.png"
         write_image(path, image.rgb)
         paths.append(path)

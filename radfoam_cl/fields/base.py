@@ -20,6 +20,8 @@ class Field(ABC):
     name: str
     #: its kernels: cl/<stage>.cl holds <stage>_forward and <stage>_backward
     stage: str
+    #: whether cl/<stage>.cl has <stage>_forward_objects (inserted mirrors and glass)
+    supports_objects: bool = False
 
     @abstractmethod
     def upload_topology(self, mesh, upload) -> dict:

@@ -12,6 +12,7 @@ from .base import Field
 class TetField(Field):
     name = "tet"
     stage = "tet_trace"
+    supports_objects = True
 
     def upload_topology(self, mesh, upload) -> dict:
         hull = mesh.hull_faces if len(mesh.hull_faces) else np.zeros((1, 4), np.int32)

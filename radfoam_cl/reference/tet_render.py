@@ -141,10 +141,10 @@ class ReferenceSegment:
 
 
 def ray_segments(
-    points, tets, origin, direction, tolerance=1e-9, near=0.0
+    points, tets, origin, direction, tolerance=1e-9, near=0.0, far=np.inf
 ) -> list[ReferenceSegment]:
-    """Pieces of the ray inside the mesh beyond ``near``, in order, each with a tet that
-    covers it."""
+    """Pieces of the ray inside the mesh between ``near`` and ``far``, in order, each
+    with a tet that covers it."""
     v = points[tets]
     volume = np.abs(np.linalg.det(v[:, 1:] - v[:, :1]))
     usable = volume > 1e-12 * volume.max()
@@ -163,8 +163,10 @@ def ray_segments(
         best = int(np.argmax(margin))
         if margin[best] < 0.5 * (t1 - t0) - tolerance:
             continue  # a gap between tets (only outside a non-convex mesh)
-        if t1 > near:
-            segments.append(ReferenceSegment(max(float(t0), near), float(t1), int(hit_index[best])))
+        if t1 > near and t0 < far:
+            segments.append(
+                ReferenceSegment(max(float(t0), near), min(float(t1), far), int(hit_index[best]))
+            )
     return segments
 
 
@@ -179,10 +181,12 @@ def render_ray(
     transmittance_threshold=1e-4,
     with_depth_sq=False,
     near=0.0,
+    far=np.inf,
 ):
     """(rgb (3,), alpha, depth) of one ray, and with ``with_depth_sq`` its depth's second
     moment sum_i T_i int w t^2 with t^2 linear along each segment (as the kernel's
-    segment_depth_sq); only the ray beyond ``near`` is composited; float64 throughout."""
+    segment_depth_sq); only the ray between ``near`` and ``far`` is composited; float64
+    throughout."""
     points = np.asarray(points, np.float64)
     origin = np.asarray(origin, np.float64)
     direction = np.asarray(direction, np.float64)
@@ -192,7 +196,7 @@ def render_ray(
     transmittance = 1.0
     rgb = np.zeros(3)
     depth = depth_sq = 0.0
-    for seg in ray_segments(points, tets, origin, direction, near=near):
+    for seg in ray_segments(points, tets, origin, direction, near=near, far=far):
         if transmittance < transmittance_threshold:
             break
         ids = tets[seg.tet]

@@ -1,0 +1,170 @@
+"""Inserted objects (mirrors, glass, opaque; radfoam_cl/objects.py, the tet kernel's
+forward with objects) against the float64 recursive reference, and their checks."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import assert_finite, tiny_config
+from radfoam_cl.cli.main import cli
+
+import radfoam_cl as rf
+from radfoam_cl.camera import look_at
+from radfoam_cl.data.images import read_image
+from radfoam_cl.objects import load_objects, pack_objects, transformed
+from radfoam_cl.reference.objects import render_ray_with_objects
+
+
+def foam_for_objects(seed=3, n=250):
+    rng = np.random.default_rng(seed)
+    return rf.Foam(
+        rng.uniform(-1, 1, (n, 3)), rng.normal(-1.0, 1.0, n), rng.normal(0, 0.5, (n, 4, 3))
+    )
+
+
+def compare_with_reference(foam, camera, objects, device, background=(0.3, 0.5, 0.7)):
+    out = rf.render(
+        foam, camera, background=background, transmittance_threshold=0.0, device=device,
+        objects=objects,
+    )  # fmt: skip
+    assert_finite(out.rgb, out.alpha, out.depth)
+    origins, directions = camera.rays()
+    expected = [
+        render_ray_with_objects(
+            foam.points, foam.density_raw, foam.sh, foam.mesh.tets, o, d, objects, background
+        )  # fmt: skip
+        for o, d in zip(origins, directions, strict=True)
+    ]
+    rgb = np.array([e[0] for e in expected])
+    alpha = np.array([e[1] for e in expected])
+    depth = np.array([e[2] for e in expected])
+    error = np.abs(out.rgb.reshape(-1, 3) - rgb).max(axis=1)
+    # Rays that graze an object's silhouette may hit it in one and miss in the other.
+    assert np.mean(error < 2e-4) > 0.97, np.sort(error)[-10:]
+    assert np.median(error) < 2e-5
+    assert np.mean(np.abs(out.alpha.reshape(-1) - alpha) < 2e-4) > 0.97
+    assert np.mean(np.abs(out.depth.reshape(-1) - depth) < 1e-3) > 0.97
+    return out
+
+
+CAMERA = rf.Camera.pinhole(10, 10, 9.0, 9.0, 5.0, 5.0, look_at([0.3, -3.0, 0.6], [0, 0, 0]))
+
+
+@pytest.mark.parametrize(
+    "objects",
+    [
+        [rf.Sphere((0.0, 0.0, 0.0), 0.5, rf.Mirror())],
+        [rf.Sphere((0.1, 0.0, 0.0), 0.55, rf.Glass(1.5))],
+        [rf.Sphere((0.0, 0.0, 0.0), 0.5, rf.Mirror(tint=(1.0, 0.6, 0.3))),
+         rf.Sphere((0.4, -0.6, 0.3), 0.25, rf.Opaque((0.9, 0.1, 0.1), checker=0.1))],
+        # A mirror outside the foam: reflected rays enter the mesh again through its hull.
+        [rf.Plane((0.0, 0.0, -1.4), (0.0, 0.0, 1.0), rf.Mirror(), size=(3.0, 3.0))],
+        [rf.Plane((0.0, 0.0, -0.2), (0.2, 0.0, 1.0), rf.Glass(1.3), radius=0.7)],
+    ],
+    ids=["mirror-sphere", "glass-sphere", "tinted-mirror-and-checker", "mirror-floor",
+         "glass-disc"],
+)  # fmt: skip
+def test_objects_match_the_reference(objects, device):
+    compare_with_reference(foam_for_objects(), CAMERA, objects, device)
+
+
+def test_mirror_floor_seen_from_above_shows_the_foam_again(device):
+    """Rays that leave the foam downwards reflect off the floor and re-enter: the
+    image with the mirror differs where the floor is, and only there."""
+    foam = foam_for_objects()
+    camera = rf.Camera.pinhole(16, 16, 10.0, 10.0, 8.0, 8.0, look_at([0, -3, 2.0], [0, 0, -1]))
+    floor = [rf.Plane((0.0, 0.0, -1.4), (0.0, 0.0, 1.0), rf.Mirror(), size=(3.0, 3.0))]
+    plain = rf.render(foam, camera, background=(0, 0, 0), device=device)
+    mirrored = compare_with_reference(foam, camera, floor, device, background=(0, 0, 0))
+    assert mirrored.rgb.sum() > plain.rgb.sum() + 1.0  # the reflection adds foam colour
+    assert mirrored.steps.sum() > plain.steps.sum()
+
+
+def test_without_hits_the_image_is_the_plain_render(device):
+    foam = foam_for_objects()
+    behind = [rf.Sphere((0.0, -30.0, 0.0), 0.5, rf.Opaque())]  # behind the camera
+    plain = rf.render(foam, CAMERA, background=(0.2, 0.3, 0.4), device=device)
+    out = rf.render(foam, CAMERA, background=(0.2, 0.3, 0.4), device=device, objects=behind)
+    assert np.array_equal(out.rgb, plain.rgb) and np.array_equal(out.depth, plain.depth)
+    assert np.abs(out.alpha - plain.alpha).max() < 1e-6
+
+
+def test_zero_bounces_make_mirrors_black_and_opaque_objects_block(device):
+    foam = foam_for_objects()
+    mirror = [rf.Sphere((0, 0, 0), 0.5, rf.Mirror())]
+    out = rf.render(foam, CAMERA, device=device, objects=mirror, max_bounces=0)
+    assert np.isfinite(out.rgb).all()
+    opaque = rf.render(foam, CAMERA, device=device, objects=[rf.Sphere((0, -2.5, 0.5), 0.3,
+                       rf.Opaque((0, 1, 0)))])  # fmt: skip
+    centre = opaque.rgb[4:6, 4:6]
+    assert np.allclose(centre, [0, 1, 0], atol=1e-6)  # in front of the foam, nothing else
+
+
+def test_voronoi_field_and_training_refuse_objects(device):
+    foam = foam_for_objects()
+    voronoi = rf.Foam(foam.points, foam.density_raw, foam.sh, field="voronoi")
+    with pytest.raises(ValueError, match="need the tet field"):
+        rf.render(voronoi, CAMERA, device=device, objects=[rf.Sphere((0, 0, 0), 0.5)])
+    traced = rf.trace_camera(foam, CAMERA, device=device, objects=[rf.Sphere((0, 0, 0), 0.5)])
+    with pytest.raises(ValueError, match="no backward pass"):
+        traced.backward(np.zeros((100, 3)))
+
+
+@pytest.mark.parametrize(
+    "obj,message",
+    [
+        (rf.Sphere((0, 0, 0), -1.0), "radius must be positive"),
+        (rf.Sphere((0, 0, np.nan), 1.0), "finite"),
+        (rf.Plane((0, 0, 0), (0, 0, 0)), "normal must not be zero"),
+        (rf.Plane((0, 0, 0), (0, 0, 1), radius=1.0, size=(1, 1)), "not both"),
+        (rf.Sphere((0, 0, 0), 1.0, rf.Glass(ior=0)), "ior must be positive"),
+        (rf.Sphere((0, 0, 0), 1.0, "gold"), "unknown material"),
+    ],
+)
+def test_bad_objects_are_refused(obj, message):
+    with pytest.raises(ValueError, match=message):
+        pack_objects([obj])
+
+
+def test_insert_file_in_world_coordinates(tiny_scene, tmp_path):
+    """`radfoam render --insert` reads objects in the dataset's frame and applies the
+    run's normalization."""
+    run = tmp_path / "run"
+    config = tmp_path / "config.json"
+    config.write_text(tiny_config(iterations=10, densify=False).to_json())
+    args = ["train", str(tiny_scene), "--out", str(run), "--config", str(config), "--quiet"]
+    assert CliRunner().invoke(cli, args).exit_code == 0
+    insert = tmp_path / "insert.json"
+    insert.write_text(json.dumps({"objects": [
+        {"type": "sphere", "center": [0, 0, 0.35], "radius": 0.5, "material": {"type": "mirror"}},
+        {"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "size": [2, 2],
+         "material": {"type": "opaque", "colour": [0.9, 0.9, 0.9], "checker": 0.25}},
+    ]}))  # fmt: skip
+    plain, mirrored = tmp_path / "plain", tmp_path / "mirrored"
+    base = ["render", str(run), "--split", "test", "--quiet"]
+    assert CliRunner().invoke(cli, [*base, "--out", str(plain)]).exit_code == 0
+    result = CliRunner().invoke(cli, [*base, "--out", str(mirrored), "--insert", str(insert)])
+    assert result.exit_code == 0, result.output
+    a, b = read_image(plain / "r_0.png"), read_image(mirrored / "r_0.png")
+    assert np.abs(a - b).mean() > 0.01
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"objects": [{"type": "cube"}]}))
+    result = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "x"), "--insert", str(bad)])
+    assert result.exit_code == 1 and 'type must be "sphere" or "plane"' in result.output
+
+
+def test_objects_move_into_the_run_frame():
+    sphere = transformed(rf.Sphere((1.0, 2.0, 3.0), 0.5), 2.0, (1.0, 0.0, 0.0))
+    assert np.allclose(sphere.center, (0.0, 4.0, 6.0)) and sphere.radius == 1.0
+    plane = transformed(rf.Plane((1, 1, 1), (0, 0, 1), size=(2, 4)), 0.5, (0, 0, 0))
+    assert np.allclose(plane.point, (0.5, 0.5, 0.5)) and np.allclose(plane.size, (1, 2))
+    assert plane.normal == (0, 0, 1)
+
+
+def test_load_objects_reads_a_bare_list(tmp_path):
+    path = tmp_path / "objects.json"
+    path.write_text(json.dumps([{"type": "sphere", "center": [0, 0, 0], "radius": 1,
+                                 "material": {"type": "glass", "ior": 1.33}}]))  # fmt: skip
+    (obj,) = load_objects(path)
+    assert obj.material == rf.Glass(ior=1.33)
