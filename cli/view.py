@@ -23,7 +23,12 @@ from .options import data_option
     help="Address to bind: 127.0.0.1 serves this machine only; 0.0.0.0 every network "
     "(the viewer has no login).",
 )
-def view(run, data, port, host):
+@click.option(
+    "--insert",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="JSON file of objects to insert (as `radfoam render --insert`); the page toggles them.",
+)
+def view(run, data, port, host, insert):
     """Serve RUN to a web browser: drag to orbit, scroll to zoom; the page shows FPS and
     the point count, jumps to training views and toggles depth. Ctrl-C stops it.
 
@@ -34,7 +39,7 @@ def view(run, data, port, host):
     with user_errors():
         from radfoam_cl.run import view_run
 
-        viewer = view_run(run, data, ViewerConfig(host=host, port=port))
+        viewer = view_run(run, data, ViewerConfig(host=host, port=port), insert)
     click.echo(f"viewing {run} at {viewer.url} (Ctrl-C to stop)")
     try:
         while True:

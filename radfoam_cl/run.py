@@ -368,20 +368,35 @@ def import_run(
 # -- view ------------------------------------------------------------------------------------
 
 
-def view_run(run: Path, data: Path | None = None, config=None):
+def _inserted_objects(insert: Path | None, normalization):
+    """The objects of an --insert file (dataset frame) in the run's frame; None without."""
+    if insert is None:
+        return None
+    from .objects import load_objects, transformed
+
+    return [transformed(o, normalization.scale, normalization.centre) for o in load_objects(insert)]
+
+
+def view_run(run: Path, data: Path | None = None, config=None, insert: Path | None = None):
     """A started FoamViewer (radfoam_cl/viewer.py) of the run's foam, offering the
-    training cameras as views."""
+    training cameras as views; ``insert``: a JSON file of objects (dataset frame)."""
     from .camera import scene_up
     from .device import get_device
     from .viewer import FoamViewer, ViewerConfig
 
-    foam, _, dataset = load_run(run, data, "train")
+    foam, meta, dataset = load_run(run, data, "train")
+    objects = _inserted_objects(insert, meta["normalization"])
     views = [
         (Path(name).stem, camera)
         for name, camera in zip(dataset.image_names, dataset.cameras, strict=True)
     ]
     viewer = FoamViewer(
-        foam, views, get_device(), config or ViewerConfig(), up=scene_up(dataset.cameras)
+        foam,
+        views,
+        get_device(),
+        config or ViewerConfig(),
+        up=scene_up(dataset.cameras),
+        objects=objects,
     )
     try:
         return viewer.start()
@@ -489,15 +504,12 @@ def render_run(
 
     if (split is None) == (orbit is None):
         raise RunError("give exactly one of a split or an orbit")
-    objects = None
     if insert is not None:
-        from .objects import load_objects, transformed
+        from .objects import load_objects
 
-        objects = load_objects(insert)
+        load_objects(insert)  # a bad file fails before anything is loaded or written
     foam, meta, dataset = load_run(run, data, split or "train")
-    if objects:
-        normalization = meta["normalization"]
-        objects = [transformed(o, normalization.scale, normalization.centre) for o in objects]
+    objects = _inserted_objects(insert, meta["normalization"])
     if orbit:
         cameras = orbit_cameras(dataset.cameras, orbit)
         names = [f"orbit_{i:03d}" for i in range(orbit)]

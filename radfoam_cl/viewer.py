@@ -3,8 +3,8 @@
 The server renders with the OpenCL tracer from each browser's camera and sends the
 image as the page's background: at reduced resolution while the camera moves, at full
 resolution once it has rested. The page shows the FPS, the point count, the training
-cameras as views to jump to, and a depth toggle. Renders are serialized (one OpenCL
-queue), so several browsers share the device in turn.
+cameras as views to jump to, a depth toggle and, with inserted objects, their toggle.
+Renders are serialized (one OpenCL queue), so several browsers share the device in turn.
 """
 
 from __future__ import annotations
@@ -77,8 +77,14 @@ class _ClientState:
 class FoamViewer:
     """Serves ``foam`` to browsers; ``views``: (name, Camera) pairs to offer."""
 
-    def __init__(self, foam, views, device, config: ViewerConfig = ViewerConfig(), up=None):
+    def __init__(
+        self, foam, views, device, config: ViewerConfig = ViewerConfig(), up=None, objects=None
+    ):
+        """``objects``: inserted mirrors / glass / opaque shapes (radfoam_cl/objects.py) in
+        the foam's frame, shown while the page's "Inserted objects" box is ticked."""
         self.foam, self.views, self.device, self.config = foam, list(views), device, config
+        self.objects = list(objects or [])
+        self.show_objects = bool(self.objects)
         self.up = np.asarray(up if up is not None else (0.0, 0.0, 1.0), np.float64)
         self.server = None
         self.frames: dict[int, Frame] = {}  # client id -> its last frame
@@ -118,8 +124,15 @@ class FoamViewer:
         @depth.on_update
         def _(_event):
             self.show_depth = depth.value
-            for state in self._states.values():
-                state.moved.set()
+            self._redraw_all()
+
+        if self.objects:
+            inserted = gui.add_checkbox("Inserted objects", initial_value=True)
+
+            @inserted.on_update
+            def _(_event):
+                self.show_objects = inserted.value
+                self._redraw_all()
 
         if self.views:
             names = [name for name, _ in self.views]
@@ -132,6 +145,11 @@ class FoamViewer:
                     self._set_view(event.client, camera)
 
         self._states: dict[int, _ClientState] = {}
+
+    def _redraw_all(self) -> None:
+        for state in self._states.values():
+            state.full_sent = False
+            state.moved.set()
 
     def _set_view(self, client, camera: Camera) -> None:
         from viser import transforms
@@ -196,7 +214,8 @@ class FoamViewer:
         )
         with self._render_lock:
             t0 = time.perf_counter()
-            out = render(self.foam, camera, device=self.device)
+            objects = self.objects if self.show_objects else None
+            out = render(self.foam, camera, device=self.device, objects=objects)
             seconds = time.perf_counter() - t0
         rgb = depth_picture(out.depth, out.alpha) if self.show_depth else out.rgb
         return Frame(camera, np.clip(rgb, 0, 1), scale >= 1.0, seconds)

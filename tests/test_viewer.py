@@ -157,3 +157,30 @@ def test_the_page_shows_the_scene_in_a_real_browser(device, rng):
     correlation = np.corrcoef(page.ravel(), expected.ravel())[0, 1]
     assert correlation > 0.9, f"the page does not show the render (correlation {correlation:.3f})"
     assert np.abs(page - expected).mean() < 0.06
+
+
+def test_viewer_renders_inserted_objects_while_their_box_is_ticked(device, rng):
+    """What the page shows is rf.render of the browser's camera, objects included."""
+    import types
+
+    from viser import transforms
+
+    import radfoam_cl as rf
+
+    foam = random_foam(rng, n_points=300, density_mean=1.0)
+    objects = [rf.Sphere((0.0, 0.0, 0.0), 0.4, rf.Opaque((0.0, 1.0, 0.0)))]
+    viewer = FoamViewer(foam, [], device, objects=objects)
+    c2w = look_at([0.0, -2.0, 0.0], [0.0, 0.0, 0.0])
+    browser_camera = types.SimpleNamespace(
+        wxyz=transforms.SO3.from_matrix(c2w[:3, :3]).wxyz, position=c2w[:3, 3],
+        fov=np.radians(50), image_width=32, image_height=24,
+    )  # fmt: skip
+    shown = viewer.render_view(browser_camera, 1.0)
+    assert (
+        np.abs(shown.rgb - rf.render(foam, shown.camera, objects=objects, device=device).rgb).max()
+        < 1e-6
+    )
+    viewer.show_objects = False
+    hidden = viewer.render_view(browser_camera, 1.0)
+    assert np.abs(hidden.rgb - rf.render(foam, shown.camera, device=device).rgb).max() < 1e-6
+    assert np.abs(shown.rgb - hidden.rgb).max() > 0.1
