@@ -112,3 +112,83 @@ INLINE float fresnel_refract(float4 d, float4 n, float cos_i, float eta, float4 
     *refracted = t * rsqrt(dot3(t, t));
     return 0.5f * (rs * rs + rp * rp);
 }
+
+/* ---- Branches of a ray among objects -------------------------------------------------
+ * A field's forward-with-objects kernel keeps the rays still to walk on a small stack:
+ * each starts in a known cell (the one holding its origin) with a weight per colour
+ * channel, the product of the transmittances, reflectances and tints on its way. */
+
+#define BRANCH_STACK 16
+
+typedef struct {
+    float4 origin, dir;
+    float4 weight; /* per colour channel */
+    int cell;      /* cell holding the origin; -1: outside the mesh (tet field) */
+    int face;      /* the primary ray's entry face (tet field), else -1 */
+    int bounces;   /* surfaces met so far */
+} Branch;
+
+INLINE bool push_branch(Branch *stack, int *top, float4 origin, float4 dir, float4 weight,
+                        int cell, int bounces) {
+    if (*top >= BRANCH_STACK) return false; /* a full stack drops the branch (black) */
+    Branch b;
+    b.origin = origin;
+    b.dir = dir;
+    b.weight = weight;
+    b.cell = cell;
+    b.face = -1;
+    b.bounces = bounces;
+    stack[(*top)++] = b;
+    return true;
+}
+
+/* What the object does to a ray arriving along `dir` at p with `weight`: an opaque
+ * object adds its colour; a mirror continues the reflected ray; glass continues the
+ * refracted and the reflected ray, split by the Fresnel reflectance.  New branches
+ * start in `cell`, the cell holding p. */
+INLINE void meet_surface(__global const float4 *obj, float4 p, float4 dir, float4 weight,
+                         int cell, int bounces, Branch *stack, int *top, float4 *colour) {
+    int material = (int)obj[6].y;
+    if (material == MATERIAL_OPAQUE) {
+        float4 albedo = opaque_colour(obj, p);
+        albedo.w = 0.0f;
+        *colour += weight * albedo;
+        return;
+    }
+    float4 n = object_normal(obj, p);
+    float cos_i = -dot3(n, dir);
+    bool entering = cos_i > 0.0f;
+    if (!entering) {
+        n = -n;
+        cos_i = -cos_i;
+    }
+    float4 tinted = weight * obj[4];
+    tinted.w = 0.0f;
+    float4 reflected = reflect_dir(dir, n, cos_i);
+    if (material == MATERIAL_MIRROR) {
+        push_branch(stack, top, p, reflected, tinted, cell, bounces);
+        return;
+    }
+    float ior = obj[4].w;
+    float4 refracted;
+    float reflectance = fresnel_refract(dir, n, cos_i, entering ? 1.0f / ior : ior, &refracted);
+    if (reflectance < 1.0f)
+        push_branch(stack, top, p, refracted, tinted * (1.0f - reflectance), cell, bounces);
+    push_branch(stack, top, p, reflected, tinted * reflectance, cell, bounces);
+}
+
+/* rgb (with the background times its share), and in w the background's share (its
+ * mean over the channels): alpha is what is not background. */
+INLINE void store_object_output(int gid, float4 colour, float4 background_share, float depth,
+                                float depth_sq, int steps, float4 background,
+                                __global float4 *out_colour,  // [R]
+                                __global float *out_depth,    // [R]
+                                __global float *out_depth_sq, // [R]
+                                __global int *out_steps) {    // [R]
+    float4 result = colour + background_share * background;
+    result.w = (background_share.x + background_share.y + background_share.z) / 3.0f;
+    out_colour[gid] = result;
+    out_depth[gid] = depth;
+    out_depth_sq[gid] = depth_sq;
+    out_steps[gid] = steps;
+}

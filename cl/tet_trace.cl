@@ -503,16 +503,6 @@ __kernel void tet_trace_forward(const int n_rays,
  * transmittance threshold, at an opaque object (its colour), or when it leaves
  * everything (the background behind what is left of its transmittance). */
 
-#define BRANCH_STACK 16
-
-typedef struct {
-    float4 origin, dir;
-    float4 weight; /* per colour channel (tinted mirrors and glass) */
-    int tet;     /* cell holding the origin; -1: outside the mesh (find the hull entry) */
-    int face;    /* entry hull face of `tet` for the primary ray from outside, else -1 */
-    int bounces; /* surfaces met so far */
-} Branch;
-
 /* Walk `ray` from (tet, face) compositing into px up to distance t_stop (an object)
  * or until the ray leaves the mesh or fades.  Returns the tet where t_stop was
  * reached, -1 if that point is outside the mesh, or -2 if t_stop was not reached. */
@@ -559,20 +549,6 @@ INLINE int walk_until(Pixel *px, int *steps, const Ray *ray, int tet, int face, 
     return (st.tet < 0 && !isinf(t_stop)) ? -1 : -2;
 }
 
-INLINE bool push_branch(Branch *stack, int *top, float4 origin, float4 dir, float4 weight,
-                        int tet, int bounces) {
-    if (*top >= BRANCH_STACK) return false;
-    Branch b;
-    b.origin = origin;
-    b.dir = dir;
-    b.weight = weight;
-    b.tet = tet;
-    b.face = -1;
-    b.bounces = bounces;
-    stack[(*top)++] = b;
-    return true;
-}
-
 __kernel void tet_trace_forward_objects(
     const int n_rays,
     __global const float4 *points,       // [N] xyz, w unused
@@ -617,7 +593,7 @@ __kernel void tet_trace_forward_objects(
         ray.dir = b.dir;
         ray_basis(ray.dir, &ray.e1, &ray.e2);
         sh_basis(ray.dir, ray.basis);
-        int tet = b.tet, face = b.face;
+        int tet = b.cell, face = b.face;
         if (!primary && tet < 0) { /* from outside the mesh: enter through the hull */
             int h = nearest_hull_face(ray.origin, ray.dir, ray.e1, ray.e2, false, n_hull_faces,
                                       points, hull_faces);
@@ -648,47 +624,13 @@ __kernel void tet_trace_forward_objects(
         }
         float strongest = max_f(weight.x, max_f(weight.y, weight.z));
         if (strongest < transmittance_threshold || b.bounces >= max_bounces) continue;
-        __global const float4 *obj = objects + hit.object * OBJECT_STRIDE;
         float4 p = ray.origin + hit.t * ray.dir;
         p.w = 0.0f;
-        int material = (int)obj[6].y;
-        if (material == MATERIAL_OPAQUE) {
-            float4 albedo = opaque_colour(obj, p);
-            albedo.w = 0.0f;
-            colour += weight * albedo;
-            continue;
-        }
-        float4 n = object_normal(obj, p);
-        float cos_i = -dot3(n, ray.dir);
-        bool entering = cos_i > 0.0f;
-        if (!entering) {
-            n = -n;
-            cos_i = -cos_i;
-        }
-        float4 tinted = weight * obj[4];
-        tinted.w = 0.0f;
-        float4 reflected = reflect_dir(ray.dir, n, cos_i);
-        if (material == MATERIAL_MIRROR) {
-            push_branch(stack, &top, p, reflected, tinted, stopped, b.bounces + 1);
-            continue;
-        }
-        float ior = obj[4].w;
-        float4 refracted;
-        float reflectance = fresnel_refract(ray.dir, n, cos_i, entering ? 1.0f / ior : ior,
-                                            &refracted);
-        if (reflectance < 1.0f)
-            push_branch(stack, &top, p, refracted, tinted * (1.0f - reflectance), stopped,
-                        b.bounces + 1);
-        push_branch(stack, &top, p, reflected, tinted * reflectance, stopped, b.bounces + 1);
+        meet_surface(objects + hit.object * OBJECT_STRIDE, p, ray.dir, weight, stopped,
+                     b.bounces + 1, stack, &top, &colour);
     }
-    /* rgb, and in w the background's share (its mean over the channels): alpha is what
-     * is not background. */
-    float4 result = colour + background_share * background;
-    result.w = (background_share.x + background_share.y + background_share.z) / 3.0f;
-    out_colour[gid] = result;
-    out_depth[gid] = depth;
-    out_depth_sq[gid] = depth_sq;
-    out_steps[gid] = steps;
+    store_object_output(gid, colour, background_share, depth, depth_sq, steps, background,
+                        out_colour, out_depth, out_depth_sq, out_steps);
 }
 #endif /* WITH_OBJECTS */
 

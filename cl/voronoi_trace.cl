@@ -167,6 +167,120 @@ __kernel void voronoi_trace_forward(const int n_rays,
                      out_colour, out_depth, out_depth_sq, out_steps);
 }
 
+#ifdef WITH_OBJECTS
+#include "objects.h"
+
+/* ---- Inserted objects (render time, forward only) ----------------------------------
+ * As in tet_trace.cl: the foam is composited up to the nearest object, whose material
+ * continues the ray (branches on a stack) from the cell holding the hit point.  An
+ * unbounded cell is not integrated; an object inside one is still met. */
+
+/* Walk from `cell` compositing up to t_stop; returns the cell holding the point at
+ * t_stop, or -2 if the walk ended (or faded) before it. */
+INLINE int walk_cells_until(CellPixel *px, int *steps, const CellRay *ray, int cell,
+                            float t_stop, float near, float transmittance_threshold,
+                            int max_steps, __global const float4 *points,
+                            __global const float *sigma, __global const float *sh,
+                            __global const int *adjacency_start,
+                            __global const int *adjacency) {
+    int previous = -1;
+    float t_in = 0.0f;
+    while (cell >= 0 && *steps < max_steps && px->transmittance >= transmittance_threshold) {
+        float4 site = points[cell];
+        CellExit e = cell_exit(cell, previous, site, ray, points, adjacency_start, adjacency);
+        if (e.next < 0) return isinf(t_stop) ? -2 : cell;
+        float t_out = e.t > t_in ? e.t : t_in;
+        bool reached = t_out >= t_stop;
+        if (reached) t_out = t_stop;
+        if (t_out > near) {
+            int unclamped;
+            float4 colour = cell_colour(sh, cell, ray, &unclamped);
+            composite_cell(px, t_in > near ? t_in : near, t_out, sigma[cell], colour);
+        }
+        *steps += 1;
+        if (reached) return cell;
+        previous = cell;
+        cell = e.next;
+        t_in = t_out;
+    }
+    return -2;
+}
+
+__kernel void voronoi_trace_forward_objects(
+    const int n_rays,
+    __global const float4 *points,        // [N] xyz, w unused
+    __global const float *sigma,          // [N] softplus(density_raw)
+    __global const float *sh,             // [N, SH_K, 3]
+    __global const int *adjacency_start,  // [N + 1] CSR offsets
+    __global const int *adjacency,        // [E] Delaunay neighbours
+    __global const float4 *ray_origins,   // [R]
+    __global const float4 *ray_dirs,      // [R] unit length
+    __global const int *start_cell,       // [R] nearest site, -1 = none
+    const float4 background, const float transmittance_threshold, const int max_steps,
+    const float near,
+    const int n_hull_faces,               /* unused: every point lies in some cell */
+    __global const int4 *hull_faces,      // [H] unused
+    const int n_objects,
+    __global const float4 *objects,       // [n_objects * OBJECT_STRIDE] (objects.h)
+    const int max_bounces,
+    const float surface_epsilon,
+    __global float4 *out_colour,   // [R] rgb + (background share) * background, that share
+    __global float *out_depth,     // [R] along the primary ray, up to the first object
+    __global float *out_depth_sq,  // [R]
+    __global int *out_steps) {     // [R] cells visited by all branches
+    int gid = get_global_id(0);
+    if (gid >= n_rays) return;
+    Branch stack[BRANCH_STACK];
+    int top = 0;
+    float4 o = ray_origins[gid], d = ray_dirs[gid];
+    o.w = 0.0f;
+    d.w = 0.0f;
+    push_branch(stack, &top, o, d, (float4)(1.0f, 1.0f, 1.0f, 0.0f), start_cell[gid], 0);
+    float4 colour = (float4)(0.0f);
+    float4 background_share = (float4)(0.0f);
+    float depth = 0.0f, depth_sq = 0.0f;
+    int steps = 0;
+    bool primary = true;
+    while (top > 0) {
+        Branch b = stack[--top];
+        CellRay ray;
+        ray.origin = b.origin;
+        ray.dir = b.dir;
+        sh_basis(ray.dir, ray.basis);
+        ObjectHit hit = nearest_object(objects, n_objects, ray.origin, ray.dir,
+                                       primary ? 0.0f : surface_epsilon);
+        CellPixel px;
+        px.transmittance = 1.0f;
+        px.colour = (float4)(0.0f);
+        px.depth = 0.0f;
+        px.depth_sq = 0.0f;
+        int stopped = walk_cells_until(&px, &steps, &ray, b.cell, hit.t, primary ? near : 0.0f,
+                                       transmittance_threshold, max_steps, points, sigma, sh,
+                                       adjacency_start, adjacency);
+        colour += b.weight * px.colour;
+        colour.w = 0.0f;
+        if (primary) {
+            depth = px.depth;
+            depth_sq = px.depth_sq;
+            primary = false;
+        }
+        float4 weight = b.weight * px.transmittance;
+        if (stopped == -2) {
+            background_share += weight;
+            continue;
+        }
+        float strongest = max_f(weight.x, max_f(weight.y, weight.z));
+        if (strongest < transmittance_threshold || b.bounces >= max_bounces) continue;
+        float4 p = ray.origin + hit.t * ray.dir;
+        p.w = 0.0f;
+        meet_surface(objects + hit.object * OBJECT_STRIDE, p, ray.dir, weight, stopped,
+                     b.bounces + 1, stack, &top, &colour);
+    }
+    store_object_output(gid, colour, background_share, depth, depth_sq, steps, background,
+                        out_colour, out_depth, out_depth_sq, out_steps);
+}
+#endif /* WITH_OBJECTS */
+
 /* ---- Backward ----------------------------------------------------------------------
  * Per segment: dL/dx through the segment's own terms and through zeta scaling what
  * lies behind (recovered from the forward's final sums), then dL/dsigma = dL/dx * D

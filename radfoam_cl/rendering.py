@@ -127,9 +127,7 @@ class TracedRays:
 
         field = self.foam.field_model
         if not field.supports_objects:
-            raise ValueError(
-                f"inserted objects need the tet field for now; this foam's is {field.name!r}"
-            )
+            raise ValueError(f"the {field.name} field cannot render inserted objects")
         if not 0 <= int(max_bounces) <= MAX_BOUNCES_LIMIT:
             raise ValueError(f"max_bounces must be 0..{MAX_BOUNCES_LIMIT}, got {max_bounces}")
         packed = pack_objects(objects)
@@ -156,8 +154,8 @@ class TracedRays:
             np.float32(self.config.transmittance_threshold),
             np.int32(self.config.max_steps),
             np.float32(self.config.near),
-            np.int32(len(foam.mesh.hull_faces)),
-            buffers["hull_faces"],
+            np.int32(len(foam.mesh.hull_faces) if "hull_faces" in buffers else 0),
+            buffers.get("hull_faces", objects_buf),  # (a field without a hull ignores it)
             np.int32(len(objects)),
             objects_buf,
             np.int32(max_bounces),

@@ -13,14 +13,15 @@ import radfoam_cl as rf
 from radfoam_cl.camera import look_at
 from radfoam_cl.data.images import read_image
 from radfoam_cl.objects import load_objects, pack_objects, transformed
-from radfoam_cl.reference.objects import render_ray_with_objects
+from radfoam_cl.reference.objects import render_ray_with_objects, tet_piece, voronoi_piece
 
 
-def foam_for_objects(seed=3, n=250):
+def foam_for_objects(seed=3, n=250, field="tet"):
     rng = np.random.default_rng(seed)
     return rf.Foam(
-        rng.uniform(-1, 1, (n, 3)), rng.normal(-1.0, 1.0, n), rng.normal(0, 0.5, (n, 4, 3))
-    )
+        rng.uniform(-1, 1, (n, 3)), rng.normal(-1.0, 1.0, n), rng.normal(0, 0.5, (n, 4, 3)),
+        field=field,
+    )  # fmt: skip
 
 
 def compare_with_reference(foam, camera, objects, device, background=(0.3, 0.5, 0.7)):
@@ -30,10 +31,12 @@ def compare_with_reference(foam, camera, objects, device, background=(0.3, 0.5, 
     )  # fmt: skip
     assert_finite(out.rgb, out.alpha, out.depth)
     origins, directions = camera.rays()
+    if foam.field == "tet":
+        piece = tet_piece(foam.points, foam.density_raw, foam.sh, foam.mesh.tets)
+    else:
+        piece = voronoi_piece(foam.points, foam.density_raw, foam.sh)
     expected = [
-        render_ray_with_objects(
-            foam.points, foam.density_raw, foam.sh, foam.mesh.tets, o, d, objects, background
-        )  # fmt: skip
+        render_ray_with_objects(piece, o, d, objects, background)
         for o, d in zip(origins, directions, strict=True)
     ]
     rgb = np.array([e[0] for e in expected])
@@ -65,8 +68,9 @@ CAMERA = rf.Camera.pinhole(10, 10, 9.0, 9.0, 5.0, 5.0, look_at([0.3, -3.0, 0.6],
     ids=["mirror-sphere", "glass-sphere", "tinted-mirror-and-checker", "mirror-floor",
          "glass-disc"],
 )  # fmt: skip
-def test_objects_match_the_reference(objects, device):
-    compare_with_reference(foam_for_objects(), CAMERA, objects, device)
+@pytest.mark.parametrize("field", ["tet", "voronoi"])
+def test_objects_match_the_reference(objects, field, device):
+    compare_with_reference(foam_for_objects(field=field), CAMERA, objects, device)
 
 
 def test_mirror_floor_seen_from_above_shows_the_foam_again(device):
@@ -101,11 +105,8 @@ def test_zero_bounces_make_mirrors_black_and_opaque_objects_block(device):
     assert np.allclose(centre, [0, 1, 0], atol=1e-6)  # in front of the foam, nothing else
 
 
-def test_voronoi_field_and_training_refuse_objects(device):
+def test_rays_traced_with_objects_have_no_backward(device):
     foam = foam_for_objects()
-    voronoi = rf.Foam(foam.points, foam.density_raw, foam.sh, field="voronoi")
-    with pytest.raises(ValueError, match="need the tet field"):
-        rf.render(voronoi, CAMERA, device=device, objects=[rf.Sphere((0, 0, 0), 0.5)])
     traced = rf.trace_camera(foam, CAMERA, device=device, objects=[rf.Sphere((0, 0, 0), 0.5)])
     with pytest.raises(ValueError, match="no backward pass"):
         traced.backward(np.zeros((100, 3)))

@@ -13,6 +13,7 @@ from .base import Field
 class VoronoiField(Field):
     name = "voronoi"
     stage = "voronoi_trace"
+    supports_objects = True
 
     def upload_topology(self, mesh, upload) -> dict:
         start, neighbours = mesh.adjacency()

@@ -73,12 +73,35 @@ def fresnel(d, n, eta):
     return 0.5 * (rs * rs + rp * rp), t / np.linalg.norm(t)
 
 
+def tet_piece(points, density_raw, sh, tets):
+    """The tet field's reference render of a ray up to ``far``: (rgb, alpha, depth)."""
+
+    def piece(origin, direction, far):
+        return render_ray(points, density_raw, sh, tets, origin, direction, (0, 0, 0), 0.0,
+                          far=far)  # fmt: skip
+
+    return piece
+
+
+def voronoi_piece(points, density_raw, sh):
+    """The same for the Voronoi field."""
+    from .voronoi_render import render_ray as render_cells
+
+    def piece(origin, direction, far):
+        return render_cells(points, density_raw, sh, origin, direction, (0, 0, 0), 0.0,
+                            far=far)[:3]  # fmt: skip
+
+    return piece
+
+
 def render_ray_with_objects(
-    points, density_raw, sh, tets, origin, direction, objects, background=(0, 0, 0),
-    max_bounces=8, surface_epsilon=1e-5,
+    piece, origin, direction, objects, background=(0, 0, 0), max_bounces=8,
+    surface_epsilon=1e-5,
 ):  # fmt: skip
-    """(rgb (3,), alpha, depth) of one ray: alpha is 1 - the background's share (its mean
-    over the channels), depth along the primary ray up to its first object."""
+    """(rgb (3,), alpha, depth) of one ray through a field whose reference render up to a
+    distance is ``piece(origin, direction, far)`` (tet_piece, voronoi_piece): alpha is
+    1 - the background's share (its mean over the channels), depth along the primary
+    ray up to its first object."""
     background = np.asarray(background, np.float64)
     share = np.zeros(3)
     primary_depth = [0.0]
@@ -88,9 +111,7 @@ def render_ray_with_objects(
         hits = [intersect(obj, o, d, 0.0 if primary else surface_epsilon) for obj in objects]
         k = int(np.argmin(hits)) if hits else -1
         t_hit = hits[k] if hits else np.inf
-        rgb, alpha, depth = render_ray(
-            points, density_raw, sh, tets, o, d, (0, 0, 0), 0.0, far=t_hit
-        )
+        rgb, alpha, depth = piece(o, d, t_hit)
         if primary:
             primary_depth[0] = depth
         colour = weight * rgb
@@ -128,4 +149,5 @@ def render_ray_with_objects(
     return rgb + share * background, 1 - share.mean(), primary_depth[0]
 
 
-__all__ = ["Glass", "Mirror", "Opaque", "Plane", "Sphere", "render_ray_with_objects"]
+__all__ = ["Glass", "Mirror", "Opaque", "Plane", "Sphere", "render_ray_with_objects",
+           "tet_piece", "voronoi_piece"]  # fmt: skip

@@ -59,11 +59,12 @@ def render_ray(
     background=(0, 0, 0),
     transmittance_threshold=1e-4,
     near=0.0,
+    far=np.inf,
 ):
     """(rgb (3,), alpha, depth, depth_sq) of one ray: front-to-back compositing of
     colour c * alpha, depth t_in alpha + D (psi - zeta) and second moment
     t_in^2 (1 - psi) + t_out^2 (psi - zeta) (t^2 linear along the segment, as the tet
-    field takes it), from ``near`` on."""
+    field takes it), from ``near`` to ``far``."""
     points = np.asarray(points, np.float64)
     direction = np.asarray(direction, np.float64)
     direction = direction / np.linalg.norm(direction)
@@ -74,6 +75,9 @@ def render_ray(
     for cell, t_in, t_out in cell_segments(points, origin, direction):
         if transmittance < transmittance_threshold:
             break
+        if t_in >= far:
+            break
+        t_out = min(t_out, far)
         if t_out <= near:
             continue
         t_in = max(t_in, near)
