@@ -50,6 +50,8 @@ class Camera:
     # (H*W,) bool: pixels that see anything (a fisheye's corners beyond 360 degrees do
     # not); None: all. Others render as background with alpha 0.
     valid: np.ndarray | None = field(default=None, repr=False, compare=False)
+    # OpenCV fisheye coefficients (k1..k4); zeros for the equidistant fisheye.
+    distortion: tuple = (0.0, 0.0, 0.0, 0.0)
 
     @classmethod
     def pinhole(cls, width, height, fx, fy, cx, cy, c2w) -> Camera:
@@ -101,7 +103,8 @@ class Camera:
         valid = theta <= np.pi
         table[~valid] = (0.0, 0.0, 1.0)
         return cls(base.width, base.height, focal, focal, base.cx, base.cy, base.c2w,
-                   f"fisheye_{model}", table, valid=None if valid.all() else valid)  # fmt: skip
+                   f"fisheye_{model}", table, valid=None if valid.all() else valid,
+                   distortion=tuple(float(v) for v in k))  # fmt: skip
 
     @classmethod
     def equirect(cls, width, height, c2w) -> Camera:
@@ -140,6 +143,28 @@ class Camera:
         table = np.tile([0.0, 0.0, 1.0], (base.n_pixels, 1))
         return cls(base.width, base.height, base.fx, base.fy, base.cx, base.cy, base.c2w,
                    "orthographic", table, origin_table=origins)  # fmt: skip
+
+    def project(self, d_cam: np.ndarray) -> np.ndarray:
+        """(P, 2) pixel coordinates (x, y; pixel centres at +0.5) of camera-frame
+        directions (P, 3) for the central models: the inverse of their rays (pinhole,
+        fisheye and equirect; distorted COLMAP models go through pycolmap)."""
+        d = np.asarray(d_cam, np.float64)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        if self.model == "pinhole":
+            return np.stack([self.fx * d[:, 0] / d[:, 2] + self.cx,
+                             self.fy * d[:, 1] / d[:, 2] + self.cy], axis=1)  # fmt: skip
+        if self.model.startswith("fisheye_"):
+            theta = np.arccos(np.clip(d[:, 2], -1.0, 1.0))
+            k = np.asarray(self.distortion, np.float64)
+            r = self.fx * _fisheye_distort(theta, k)
+            azimuth = np.arctan2(d[:, 1], d[:, 0])
+            return np.stack([self.cx + r * np.cos(azimuth), self.cy + r * np.sin(azimuth)], axis=1)
+        if self.model == "equirect":
+            longitude = np.arctan2(d[:, 0], d[:, 2])
+            latitude = np.arcsin(np.clip(-d[:, 1], -1.0, 1.0))
+            return np.stack([(longitude + np.pi) / (2 * np.pi) * self.width,
+                             (np.pi / 2 - latitude) / np.pi * self.height], axis=1)  # fmt: skip
+        raise ValueError(f"project() does not handle {self.model!r} cameras")
 
     @property
     def is_central(self) -> bool:

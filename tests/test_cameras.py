@@ -138,3 +138,25 @@ def test_render_command_with_each_camera(tiny_scene, tmp_path):
          str(tmp_path / "x")],
     )  # fmt: skip
     assert result.exit_code == 2 and "--samples above 1 needs --camera pinhole" in result.output
+
+
+@pytest.mark.parametrize(
+    "camera",
+    [
+        rf.Camera.fisheye(64, 48, 190.0, C2W),
+        rf.Camera.fisheye(64, 48, 250.0, C2W, model="opencv", distortion=(0.03, -0.004, 0, 0)),
+        rf.Camera.equirect(64, 32, C2W),
+        rf.Camera.pinhole(40, 30, 35.0, 36.0, 19.0, 16.0, C2W),
+    ],
+    ids=["fisheye", "opencv-fisheye", "equirect", "pinhole"],
+)
+def test_pixel_to_ray_to_pixel_round_trip(camera):
+    _, d = camera.rays()
+    d_cam = d @ camera.c2w[:3, :3]  # world -> camera frame
+    cols, rows = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+    pixels = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1)
+    keep = np.ones(len(pixels), bool) if camera.valid is None else camera.valid
+    if camera.model == "equirect":  # longitude wraps at the left and right edges
+        keep &= (pixels[:, 0] > 1) & (pixels[:, 0] < camera.width - 1)
+    error = np.abs(camera.project(d_cam[keep]) - pixels[keep]).max()
+    assert error < 1e-3, error

@@ -169,3 +169,63 @@ def test_load_objects_reads_a_bare_list(tmp_path):
                                  "material": {"type": "glass", "ior": 1.33}}]))  # fmt: skip
     (obj,) = load_objects(path)
     assert obj.material == rf.Glass(ior=1.33)
+
+
+def empty_foam(field="tet", n=200, seed=4):
+    """A foam that neither absorbs nor emits: what objects do shows alone."""
+    rng = np.random.default_rng(seed)
+    return rf.Foam(rng.uniform(-1, 1, (n, 3)), np.full(n, -30.0), np.zeros((n, 1, 3)),
+                   field=field)  # fmt: skip
+
+
+@pytest.mark.parametrize("field", ["tet", "voronoi"])
+def test_glass_of_index_one_is_no_object(field, device):
+    foam = foam_for_objects(field=field)
+    plain = rf.render(foam, CAMERA, background=(0.3, 0.5, 0.7), device=device)
+    glass = rf.render(foam, CAMERA, background=(0.3, 0.5, 0.7), device=device,
+                      objects=[rf.Sphere((0, 0, 0), 0.5, rf.Glass(ior=1.0))])  # fmt: skip
+    assert np.abs(glass.rgb - plain.rgb).max() < 1e-4
+    assert np.abs(glass.alpha - plain.alpha).max() < 1e-4
+
+
+@pytest.mark.parametrize("ior", [1.33, 1.5, 2.4])
+def test_glass_loses_no_light(ior, device):
+    """Through empty space, a glass sphere's reflected and refracted branches together
+    carry all the light (R + T = 1 at every interface, total internal reflection
+    included): the image is the background, up to the branches cut at the bounce
+    limit (counted as not background: alpha)."""
+    out = rf.render(empty_foam(), CAMERA, background=(1, 1, 1), device=device,
+                    objects=[rf.Sphere((0, 0, 0), 0.8, rf.Glass(ior=ior))], max_bounces=15,
+                    transmittance_threshold=0.0)  # fmt: skip
+    assert np.abs(out.rgb - 1).max() < 2e-3
+    assert np.abs(out.rgb.mean(axis=2) - (1 - out.alpha)).max() < 1e-5
+
+
+def test_rays_caught_between_two_mirrors_end_at_the_bounce_limit(device):
+    """Two facing mirrors: rays between them never get out; after max_bounces their
+    weight is dropped, counted as not background (alpha 1, black), not lost track of."""
+    camera = rf.Camera.pinhole(8, 8, 8.0, 8.0, 4.0, 4.0, look_at([0, 0, 0], [0, 1, 0.2]))
+    mirrors = [rf.Plane((0, 0, -0.5), (0, 0, 1), rf.Mirror()),
+               rf.Plane((0, 0, 0.5), (0, 0, -1), rf.Mirror())]  # fmt: skip
+    for bounces in (3, 15):
+        out = rf.render(empty_foam(), camera, background=(1, 1, 1), device=device,
+                        objects=mirrors, max_bounces=bounces)  # fmt: skip
+        assert np.isfinite(out.rgb).all()
+        assert np.allclose(out.rgb, 0, atol=1e-6) and np.allclose(out.alpha, 1, atol=1e-6)
+
+
+def test_a_mirror_through_a_symmetric_foam_shows_its_other_half(device):
+    """Voronoi cells of a point set mirrored in z = 0 are mirrored too (the bisector of a
+    point and its image is that plane): a mirror there reflects the upper half into
+    exactly what the lower half would have shown."""
+    rng = np.random.default_rng(8)
+    upper = rng.uniform([-1, -1, 0.05], [1, 1, 1], (150, 3))
+    points = np.concatenate([upper, upper * [1, 1, -1]])
+    density = np.tile(rng.normal(-0.5, 1.0, 150), 2)
+    colour = np.tile(rng.normal(0, 0.6, (150, 1, 3)), (2, 1, 1))  # SH 0: no view dependence
+    foam = rf.Foam(points, density, colour, field="voronoi")
+    camera = rf.Camera.pinhole(12, 12, 10.0, 10.0, 6.0, 6.0, look_at([0.2, -2.5, 1.8], [0, 0, 0]))
+    plain = rf.render(foam, camera, background=(0.2, 0.2, 0.2), device=device)
+    mirrored = rf.render(foam, camera, background=(0.2, 0.2, 0.2), device=device,
+                         objects=[rf.Plane((0, 0, 0), (0, 0, 1), rf.Mirror())])  # fmt: skip
+    assert np.abs(mirrored.rgb - plain.rgb).max() < 2e-4
