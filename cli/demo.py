@@ -3,6 +3,7 @@ evaluate, render an orbit."""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -43,9 +44,10 @@ DEMO_ITERATIONS = 4000
 @quiet_option
 def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
     """Generate the built-in scene, train a foam on it, print its test PSNR, and render
-    an orbit of novel views to OUT/orbit."""
+    an orbit of novel views to OUT/orbit, the same with a mirror and a glass sphere
+    inserted to OUT/mirror, and a 360-degree panorama to OUT/panorama."""
     from radfoam_cl.config import TrainConfig
-    from radfoam_cl.data.synthetic import SceneSpec, write_scene
+    from radfoam_cl.data.synthetic import INSERTED_OBJECTS, SceneSpec, write_scene
     from radfoam_cl.run import evaluate_run, render_run, train_run
 
     with user_errors():
@@ -73,9 +75,17 @@ def demo(out_dir: Path, iterations: int, size: int, views: int, quiet: bool):
             raise SystemExit(EXIT_INTERRUPTED)
         result = evaluate_run(run, None, "test", progress=not quiet)
         paths = render_run(run, out_dir / "orbit", orbit=8, overwrite=True)
+        # What a ray tracer adds: a mirror and a glass sphere inserted, and a panorama.
+        objects = out_dir / "objects.json"
+        objects.write_text(json.dumps(INSERTED_OBJECTS, indent=1))
+        render_run(run, out_dir / "mirror", orbit=8, overwrite=True, insert=objects)
+        panorama_size = (4 * size, 2 * size)
+        render_run(run, out_dir / "panorama", orbit=1, overwrite=True, camera_model="equirect",
+                   size=panorama_size, insert=objects)  # fmt: skip
         click.echo(
             f"test PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.4f} over "
             f"{result['n_images']} novel views; {result['fps']:.1f} FPS; "
-            f"{len(paths)} orbit images in {out_dir / 'orbit'}/; "
-            f"total {time.perf_counter() - t0:.0f} s"
+            f"{len(paths)} orbit images in {out_dir / 'orbit'}/, with a mirror and a glass "
+            f"sphere inserted in {out_dir / 'mirror'}/, a 360 panorama in "
+            f"{out_dir / 'panorama'}/; total {time.perf_counter() - t0:.0f} s"
         )

@@ -1,13 +1,16 @@
 """The click commands, through CliRunner."""
 
+import numpy as np
 from click.testing import CliRunner
 from radfoam_cl.cli.main import cli
+
+from radfoam_cl.data.images import read_image
 
 
 def test_help_lists_commands():
     result = CliRunner().invoke(cli, ["--help"])
     assert result.exit_code == 0
-    for command in ("devices", "demo"):
+    for command in ("devices", "demo", "view", "export", "import-ply"):
         assert command in result.output
     assert "RADFOAM_CL_DEVICE" in result.output
 
@@ -50,6 +53,15 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
         "orbit_001.png",
     ]
     assert len(list((out / "orbit").iterdir())) == 8
+    # What a ray tracer adds: inserted mirror and glass spheres, and a panorama.
+    assert len(list((out / "mirror").glob("orbit_*.png"))) == 8
+    # (after 20 iterations the foam is a fog around the spheres: they show faintly)
+    difference = max(
+        np.abs(read_image(out / "mirror" / n) - read_image(out / "orbit" / n)).max()
+        for n in (f"orbit_{i:03d}.png" for i in range(8))
+    )
+    assert difference > 3 / 255  # more than 8-bit rounding
+    assert read_image(out / "panorama" / "orbit_000.png").shape == (32, 64, 3)
 
 
 def test_demo_rejects_bad_options():

@@ -175,6 +175,18 @@ def render_view(spec: SceneSpec, c2w_cv: np.ndarray) -> np.ndarray:
     return (image / len(offsets)).reshape(spec.height, spec.width, 3)
 
 
+# A mirror and a glass sphere in front of the scene's own spheres, in its world frame
+# (the floor is z = 0): the objects `radfoam demo` and examples/mirror_sphere.py insert.
+INSERTED_OBJECTS = {
+    "objects": [
+        {"type": "sphere", "center": [0.9, -0.9, 0.4], "radius": 0.4,
+         "material": {"type": "mirror"}},
+        {"type": "sphere", "center": [-0.9, -0.9, 0.4], "radius": 0.4,
+         "material": {"type": "glass", "ior": 1.5}},
+    ]
+}  # fmt: skip
+
+
 def write_scene(out_dir, spec: SceneSpec = SceneSpec(), progress=None) -> Path:
     """Render the scene into ``out_dir`` (NeRF-synthetic layout: transforms_*.json and
     PNGs). Written into a temporary folder and renamed, so a failure leaves nothing."""
