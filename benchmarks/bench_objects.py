@@ -11,8 +11,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 import radfoam_cl as rf
 from radfoam_cl.camera import orbit_cameras
 from radfoam_cl.data.synthetic import INSERTED_OBJECTS
