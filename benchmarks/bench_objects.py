@@ -23,8 +23,9 @@ def main() -> None:
     parser.add_argument("run")
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--views", type=int, default=4)
-    parser.add_argument("--field", choices=["tet", "voronoi"], default=None,
-                        help="render the run's points as this field (default: its own)")  # fmt: skip
+    parser.add_argument(
+        "--field", choices=["tet", "voronoi"], help="render the run's points as this field"
+    )
     args = parser.parse_args()
     foam, meta, dataset = load_run(args.run, None, "train")
     if args.field and args.field != foam.field:
