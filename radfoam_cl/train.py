@@ -20,7 +20,7 @@ import numpy as np
 from .camera import focus_point  # noqa: F401 (re-exported)
 from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (re-exported)
 from .data.dataset import Dataset
-from .densify import PointStats, contribution_share, count_to_add, prune_mask, split_points
+from .densify import PointStats, contribution_share, count_to_add, prune_mask
 from .device import Device, as_float4, get_device
 from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss, PixelSamples
@@ -555,16 +555,8 @@ class Trainer:
         if config.screen_space_error:
             error = error * camera_distances(foam.points, self.dataset.cameras)
         n_rays = int(round(config.ray_insert_share * n_add))
-        new_points, new_density, new_sh = split_points(
-            foam.points,
-            foam.density_raw,
-            foam.sh,
-            foam.mesh.tets,
-            error,
-            n_inner,
-            n_add - n_rays,
-            state.rng,
-            shell_tets=config.split_shell_tets,
+        new_points, new_density, new_sh = foam.field_model.split(
+            foam, error, n_inner, n_add - n_rays, state.rng, shell=config.split_shell_tets
         )
         if n_rays:
             ray_points, ray_density, ray_sh = self._points_on_rays(n_rays)

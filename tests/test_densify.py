@@ -8,7 +8,14 @@ import pytest
 from conftest import tiny_config
 
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.densify import contribution_share, count_to_add, prune_mask, split_points
+from radfoam_cl.densify import (
+    cell_radii,
+    contribution_share,
+    count_to_add,
+    prune_mask,
+    split_cells,
+    split_points,
+)
 from radfoam_cl.mesh import build_mesh
 from radfoam_cl.train import Trainer
 
@@ -60,6 +67,37 @@ def test_split_goes_where_the_error_is(rng):
         assert found, "new points lie in tets around the point with the error"
     # No error anywhere: nothing to split.
     assert len(split_points(points, density, sh, mesh.tets, np.zeros(80), 80, 5, rng)[0]) == 0
+
+
+def test_cell_radii_are_the_farthest_delaunay_neighbours(rng):
+    points = rng.uniform(-1, 1, (50, 3))
+    start, neighbours = build_mesh(points).adjacency()
+    farthest, radius = cell_radii(points, start, neighbours)
+    for i in range(50):
+        mine = neighbours[start[i] : start[i + 1]]
+        distances = np.linalg.norm(points[mine] - points[i], axis=1)
+        assert radius[i] == pytest.approx(distances.max())
+        assert farthest[i] == mine[np.argmax(distances)]
+
+
+def test_voronoi_split_moves_a_quarter_towards_the_farthest_neighbour(rng):
+    points = rng.uniform(-1, 1, (80, 3))
+    start, neighbours = build_mesh(points).adjacency()
+    density, sh = rng.normal(size=80), rng.normal(size=(80, 4, 3))
+    error = np.zeros(80)
+    error[[3, 11]] = 1.0
+    new_points, new_density, new_sh = split_cells(
+        points, density, sh, start, neighbours, error, 75, 5, rng
+    )
+    assert len(new_points) == 2  # only two cells have any error
+    farthest, radius = cell_radii(points, start, neighbours)
+    for cell in (3, 11):
+        (row,) = np.nonzero(new_density == density[cell])[0]
+        np.testing.assert_array_equal(new_sh[row], sh[cell])  # the cell's own values
+        target = points[cell] + 0.25 * (points[farthest[cell]] - points[cell])
+        assert np.linalg.norm(new_points[row] - target) <= 0.1 * 0.25 * radius[cell] + 1e-12
+    error[76] = 5.0  # a shell cell (rows from n_inner = 75) is never split
+    assert len(split_cells(points, density, sh, start, neighbours, error, 75, 5, rng)[0]) == 2
 
 
 def test_count_to_add_is_linear():

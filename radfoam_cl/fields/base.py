@@ -53,3 +53,10 @@ class Field(ABC):
         origins were located in ``located_buf`` (device int32 per ray): a list of
         buffers, [start cell] or [start cell, entry face]. ``entry_faces``: from
         entry_faces, or None; ``timings``: kernel seconds are added to it."""
+
+    @abstractmethod
+    def split(self, foam, error, n_inner: int, count: int, rng, shell: bool = False):
+        """Densification's new points: ``count`` of them where ``error`` (per point) is
+        large, each with density and SH for this field: (points [M, 3], density_raw
+        [M], sh [M, K, 3]), float64. ``shell``: the cells touching the background shell
+        may be split too (where the field has such a choice)."""

@@ -70,3 +70,13 @@ class TetField(Field):
         )
         timings["hull_entry"] = device.event_seconds(ev)
         return [start_tet, start_face]
+
+    def split(self, foam, error, n_inner, count, rng, shell=False):
+        """Points uniform in tets drawn by error x size, values interpolated
+        (densify.split_points)."""
+        from ..densify import split_points
+
+        return split_points(
+            foam.points, foam.density_raw, foam.sh, foam.mesh.tets, error, n_inner, count, rng,
+            shell_tets=shell,
+        )  # fmt: skip

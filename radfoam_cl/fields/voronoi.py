@@ -30,3 +30,13 @@ class VoronoiField(Field):
 
     def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings):
         return [located_buf]
+
+    def split(self, foam, error, n_inner, count, rng, shell=False):
+        """New sites inside large, erroneous cells, with the cell's values
+        (densify.split_cells); the shell's cells are never split."""
+        from ..densify import split_cells
+
+        start, neighbours = foam.mesh.adjacency()
+        return split_cells(
+            foam.points, foam.density_raw, foam.sh, start, neighbours, error, n_inner, count, rng
+        )
