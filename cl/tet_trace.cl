@@ -960,14 +960,3 @@ __kernel void tet_trace_backward(const int n_rays,
                         &ray, &face_grad[0], &face_grad[1], &face_grad[2]);
     for (int k = 0; k < 3; ++k) flush_vertex(&out, &st.face[k], &face_grad[k], &ray);
 }
-
-/* Segment integral alone, for tests against quadrature. */
-__kernel void eval_segment_integral(const int n,
-                                    __global const float *thickness_in,   // [n] a
-                                    __global const float *thickness_out,  // [n] b
-                                    __global float4 *out) {  // [n] psi, 1-psi, zeta, psi-zeta
-    int gid = get_global_id(0);
-    if (gid >= n) return;
-    SegmentIntegral s = segment_integral(thickness_in[gid], thickness_out[gid]);
-    out[gid] = (float4)(s.psi, s.one_minus_psi, s.zeta, s.psi_minus_zeta);
-}

@@ -26,10 +26,11 @@ from . import __version__
 from .data.dataset import Normalization
 from .files import umask_permissions
 from .foam import Foam
-from .mesh import build_mesh
+from .mesh import TetMesh, build_mesh
 
 FORMAT_VERSION = 1
-REQUIRED = ("points", "density_raw", "sh", "tets", "neighbors", "mesh_points", "normalization")
+REQUIRED = ("points", "density_raw", "sh", *TetMesh.CHECKPOINT_ARRAYS, "mesh_points",
+            "normalization")  # fmt: skip
 
 
 class CheckpointError(ValueError):
@@ -123,8 +124,8 @@ def _write_checkpoint(
             _test_pause(f, iteration)
             f["density_raw"] = foam.density_raw
             f["sh"] = foam.sh
-            f["tets"] = foam.mesh.tets
-            f["neighbors"] = foam.mesh.neighbors
+            for name, array in foam.mesh.checkpoint_arrays().items():
+                f[name] = array
             f["mesh_points"] = mesh_points
             f["normalization"] = normalization.as_matrix()
             if point_stats is not None:
@@ -195,14 +196,14 @@ def load_foam(path) -> tuple[Foam, dict]:
         mesh_points = f["mesh_points"][()]
         meta = {key: f.attrs[key] for key in f.attrs}
         meta["normalization"] = Normalization.from_matrix(f["normalization"][()])
-        tets = f["tets"][()]
+        stored_mesh = {name: f[name][()] for name in TetMesh.CHECKPOINT_ARRAYS}
         if "point_stats" in f:
             meta["point_stats"] = f["point_stats"][()]
         meta["adam"] = {
             name: (f[f"adam/{name}/m"][()], f[f"adam/{name}/v"][()]) for name in f.get("adam", {})
         }
     mesh = build_mesh(mesh_points)
-    if not np.array_equal(mesh.tets, tets):
+    if not mesh.matches(stored_mesh):
         raise CheckpointError(f"{path}: stored mesh does not match its points")
     meta["mesh_points"] = mesh_points
     return Foam(points, density, sh, field=str(meta["field"]), mesh=mesh), meta

@@ -17,9 +17,9 @@ FIXED_POINT_SCALE = 2.0**30
 @dataclass
 class Gradients:
     """dL/d(parameter), shaped like the foam's arrays; and, per point, the compositing
-    weight it received (each segment's weight T(1 - zeta) split over its tet's vertices
-    by barycentrics, half at each end; summed over the points it is the sum of the rays'
-    alphas)."""
+    weight it received (each segment's weight T(1 - zeta) given to the points whose
+    values the segment used, as the field weighs them; summed over the points it is the
+    sum of the rays' alphas)."""
 
     points: np.ndarray  # (N, 3)
     density_raw: np.ndarray  # (N,)
@@ -81,7 +81,7 @@ class Foam:
 
     def __repr__(self) -> str:
         return (
-            f"Foam({self.n_points} points, {self.mesh.n_tets} tets, "
+            f"Foam({self.n_points} points, {self.field_model.describe(self.mesh)}, "
             f"SH degree {self.sh_degree}, field={self.field!r})"
         )
 
@@ -106,9 +106,7 @@ class Foam:
                 "density_raw": upload(self.density_raw),
                 "sh": upload(self.sh.reshape(self.n_points, -1)),
                 "sigma": cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * self.n_points),
-                # The Delaunay tets, for every field: training checks them for inversions
-                # (the mesh, and the adjacency built from it, are then stale).
-                "tets": upload(self.mesh.tets),
+                **self.field_model.upload_mesh(self.mesh, upload),
                 **self.field_model.upload_topology(self.mesh, upload),
             }
             self._device_state[key] = state

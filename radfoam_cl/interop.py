@@ -48,17 +48,6 @@ class ImportedScene:
     field_stated: bool  # the file said its field (written by radfoam_cl)
 
 
-def point_adjacency(tets: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each point's Delaunay neighbours, sorted: (offsets [N + 1], neighbours [E])."""
-    tets = np.asarray(tets, np.int64)
-    pairs = np.concatenate([tets[:, [a, b]] for a in range(4) for b in range(4) if a != b])
-    pairs = np.unique(pairs[:, 0] * n_points + pairs[:, 1])
-    source, neighbours = pairs // n_points, pairs % n_points
-    offsets = np.zeros(n_points + 1, np.int64)
-    np.add.at(offsets, source + 1, 1)
-    return np.cumsum(offsets), neighbours
-
-
 def dc_colour_uint8(sh: np.ndarray) -> np.ndarray:
     return np.clip(255 * (0.5 + SH_C0 * sh[:, 0, :]), 0, 255).astype(np.uint8)
 
@@ -103,7 +92,7 @@ def write_radfoam_ply(path, foam: Foam, normalization: Normalization, n_shell: i
     n, k = sh.shape[0], sh.shape[1]
     points = normalization.undo_points(np.asarray(foam.points, np.float64))
     sigma = np.logaddexp(0.0, np.asarray(foam.density_raw, np.float64)) * normalization.scale
-    offsets, neighbours = point_adjacency(build_mesh(foam.points).tets, n)
+    offsets, neighbours = build_mesh(foam.points).adjacency()
     colour = dc_colour_uint8(sh)
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
               ("blue", "u1"), ("density", "f4"), ("adjacency_offset", "u4")]  # fmt: skip

@@ -40,6 +40,17 @@ class TetMesh:
     _boxes: tuple | None = field(default=None, repr=False, compare=False)
     _tree: object = field(default=None, repr=False, compare=False)
 
+    # What a checkpoint stores of the mesh (checkpoint.py), under these names.
+    CHECKPOINT_ARRAYS = ("tets", "neighbors")
+
+    def checkpoint_arrays(self) -> dict[str, np.ndarray]:
+        return {"tets": self.tets, "neighbors": self.neighbors}
+
+    def matches(self, stored: dict[str, np.ndarray]) -> bool:
+        """Whether arrays read from a checkpoint are this mesh's (same points, same
+        tetrahedralization)."""
+        return np.array_equal(self.tets, stored["tets"])
+
     def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
         """Delaunay neighbours of every point as CSR (start [N + 1], neighbours [E]),
         int32: the faces of the Voronoi cells (a cell's faces are the bisector planes

@@ -706,7 +706,7 @@ def segment_integral(thickness_in, thickness_out, device: Device | None = None) 
     b_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=b)
     out_buf = cl.Buffer(device.context, mf.WRITE_ONLY, size=out.nbytes)
     device.launch(
-        device.kernel("tet_trace", "eval_segment_integral", SH_DEGREE=0),
+        device.kernel("segment_integral", "eval_segment_integral"),
         len(a),
         np.int32(len(a)),
         a_buf,

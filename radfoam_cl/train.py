@@ -1,4 +1,4 @@
-"""Training a tet foam from posed images, with the whole optimizer on the device.
+"""Training a foam from posed images, with the whole optimizer on the device.
 
 Per iteration: one random crop of one training image is rendered, the loss and its
 gradient image computed, the gradients back-propagated and Adam stepped. Parameters,
@@ -478,23 +478,9 @@ class Trainer:
 
     # -- checks and mesh maintenance ------------------------------------------------
     def count_inverted(self) -> int:
-        import pyopencl as cl
-
-        foam = self.state.foam
-        cl.enqueue_fill_buffer(self.device.queue, self.inverted, np.int32(0), 0, 4)
-        b = foam.device_buffers(self.device)
-        self.device.launch(
-            self.device.kernel("mesh", "count_inverted_tets"),
-            foam.mesh.n_tets,
-            np.int32(foam.mesh.n_tets),
-            b["points"],
-            b["tets"],
-            np.float32(self.config.inverted_tolerance),
-            self.inverted,
+        return self.state.foam.field_model.count_inverted(
+            self.state.foam, self.device, self.config.inverted_tolerance, self.inverted
         )
-        count = np.zeros(1, dtype=np.int32)
-        cl.enqueue_copy(self.device.queue, count, self.inverted)
-        return int(count[0])
 
     def rebuild_mesh(self) -> None:
         """Re-tetrahedralize the current points (Morton-ordered, shell last) and move
@@ -547,7 +533,7 @@ class Trainer:
         n_inner = foam.n_points - state.n_shell
         stats = self.stats.read()
         share = contribution_share(stats, n_inner)
-        keep = prune_mask(share, foam.mesh.tets, n_inner, config.prune_threshold)
+        keep = prune_mask(share, foam.mesh.adjacency(), n_inner, config.prune_threshold)
         kept = np.nonzero(keep[:n_inner])[0]
         remaining = sum(1 for it in self.densify_steps if it >= state.iteration)
         n_add = count_to_add(len(kept), config.target_points, remaining)
@@ -758,8 +744,8 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
 
 
 # Device bytes per point beyond its SH values: position (float4), density, sigma,
-# contribution and statistics, their fixed-point gradients and Adam moments, and ~6.5
-# tets per point (tets and neighbours, int4 each) or its Voronoi adjacency.
+# contribution and statistics, their fixed-point gradients and Adam moments, and the
+# mesh: ~6.5 Delaunay tets per point (vertices and neighbours, int4 each) or adjacency.
 BYTES_PER_POINT = 16 + 4 + 4 + 4 + 16 + 8 * 5 + 2 * 4 * 4 + 7 * 32
 # Per SH value (float32 parameter, int64 gradient, float32 gradient, two Adam moments).
 BYTES_PER_SH_VALUE = 4 + 8 + 4 + 2 * 4

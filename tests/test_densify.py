@@ -8,14 +8,9 @@ import pytest
 from conftest import tiny_config
 
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.densify import (
-    cell_radii,
-    contribution_share,
-    count_to_add,
-    prune_mask,
-    split_cells,
-    split_points,
-)
+from radfoam_cl.densify import contribution_share, count_to_add, prune_mask
+from radfoam_cl.fields.tet import split_points
+from radfoam_cl.fields.voronoi import cell_radii, split_cells
 from radfoam_cl.mesh import build_mesh
 from radfoam_cl.train import Trainer
 
@@ -35,7 +30,7 @@ def test_prune_mask_needs_negligible_neighbours(rng):
     share = rng.uniform(0, 1, 60)
     share[points[:, 0] > 0.0] = 0.001  # a negligible half-space
     n_inner = 55  # the last 5 rows play the shell
-    keep = prune_mask(share, mesh.tets, n_inner, threshold=0.01)
+    keep = prune_mask(share, mesh.adjacency(), n_inner, threshold=0.01)
     for i in range(60):
         negligible = share[i] < 0.01 and all(share[j] < 0.01 for j in neighbours_of(mesh, i))
         assert keep[i] == (not negligible or i >= n_inner), i
@@ -126,7 +121,7 @@ def test_densify_keeps_parameters_and_moments_with_points(device, dataset):
     trainer.stats.load(stats)
     trainer.densify_steps = [state.iteration]
     share = contribution_share(stats, n_inner)
-    expected_keep = prune_mask(share, before.mesh.tets, n_inner, config.prune_threshold)
+    expected_keep = prune_mask(share, before.mesh.adjacency(), n_inner, config.prune_threshold)
     changes = trainer.densify()
 
     after = state.foam

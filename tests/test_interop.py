@@ -13,7 +13,7 @@ from radfoam_cl.cli.main import cli
 import radfoam_cl as rf
 from radfoam_cl.checkpoint import load_foam, save_foam_checkpoint
 from radfoam_cl.data.dataset import Normalization, load_dataset
-from radfoam_cl.interop import SH_C0, point_adjacency, read_radfoam_ply, write_radfoam_ply
+from radfoam_cl.interop import SH_C0, read_radfoam_ply, write_radfoam_ply
 from radfoam_cl.mesh import build_mesh
 
 
@@ -27,16 +27,15 @@ def foam_in_world(rng, n=300, sh_degree=2, field="tet"):
     )
 
 
-def test_point_adjacency_is_the_symmetric_edge_set_of_the_tets(rng):
-    points = rng.uniform(-1, 1, (60, 3))
-    tets = build_mesh(points).tets
-    offsets, neighbours = point_adjacency(tets, 60)
-    edges = {(int(a), int(b)) for t in tets for a in t for b in t if a != b}
+def test_written_adjacency_is_the_delaunay_neighbourhood(rng, tmp_path):
+    foam = foam_in_world(rng, n=60)
+    path = write_radfoam_ply(tmp_path / "scene.ply", foam, Normalization())
+    ply = PlyData.read(str(path))
+    offsets = np.concatenate([[0], ply["vertex"].data["adjacency_offset"]])
+    neighbours = ply["adjacency"].data["adjacency"]
     listed = {(i, int(j)) for i in range(60) for j in neighbours[offsets[i] : offsets[i + 1]]}
+    edges = {(int(a), int(b)) for t in build_mesh(foam.points).tets for a in t for b in t if a != b}
     assert listed == edges
-    for i in range(60):
-        run = neighbours[offsets[i] : offsets[i + 1]]
-        assert np.all(np.diff(run) > 0)
 
 
 def test_written_file_has_the_official_layout(rng, tmp_path):
@@ -91,7 +90,7 @@ def test_read_back_restores_the_foam(rng, tmp_path):
 def write_official_ply(path, foam, sh_degree):
     """The layout of the official code's save_ply, without anything of ours."""
     n = foam.n_points
-    offsets, neighbours = point_adjacency(foam.mesh.tets, n)
+    offsets, neighbours = foam.mesh.adjacency()
     higher = foam.sh[:, 1:, :].reshape(n, -1)
     dtype = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
              ("blue", "u1"), ("density", "f4"), ("adjacency_offset", "u4")]  # fmt: skip

@@ -23,6 +23,35 @@ class Field(ABC):
     #: whether cl/<stage>.cl has <stage>_forward_objects (inserted mirrors and glass)
     supports_objects: bool = False
 
+    def upload_mesh(self, mesh, upload) -> dict:
+        """The Delaunay mesh itself, for every field: training checks its tets for
+        inversions (the mesh, and the adjacency built from it, are then stale)."""
+        return {"tets": upload(mesh.tets)}
+
+    def count_inverted(self, foam, device, tolerance: float, counter) -> int:
+        """How many of the mesh's tets the points' moves have inverted (below
+        -tolerance x edge^3); ``counter``: an int32 device buffer to count in."""
+        import pyopencl as cl
+
+        cl.enqueue_fill_buffer(device.queue, counter, np.int32(0), 0, 4)
+        buffers = foam.device_buffers(device)
+        device.launch(
+            device.kernel("mesh", "count_inverted_tets"),
+            foam.mesh.n_tets,
+            np.int32(foam.mesh.n_tets),
+            buffers["points"],
+            buffers["tets"],
+            np.float32(tolerance),
+            counter,
+        )
+        count = np.zeros(1, dtype=np.int32)
+        cl.enqueue_copy(device.queue, count, counter)
+        return int(count[0])
+
+    def describe(self, mesh) -> str:
+        """What the foam's cells are, for repr: e.g. "81173 tets"."""
+        return f"{mesh.n_tets} tets"
+
     @abstractmethod
     def upload_topology(self, mesh, upload) -> dict:
         """The device buffers of the topology the kernels walk: ``upload(array)``

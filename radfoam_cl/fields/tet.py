@@ -73,10 +73,55 @@ class TetField(Field):
 
     def split(self, foam, error, n_inner, count, rng, shell=False):
         """Points uniform in tets drawn by error x size, values interpolated
-        (densify.split_points)."""
-        from ..densify import split_points
-
+        (split_points)."""
         return split_points(
             foam.points, foam.density_raw, foam.sh, foam.mesh.tets, error, n_inner, count, rng,
             shell_tets=shell,
         )  # fmt: skip
+
+
+def split_points(
+    points: np.ndarray,
+    density_raw: np.ndarray,
+    sh: np.ndarray,
+    tets: np.ndarray,
+    error: np.ndarray,
+    n_inner: int,
+    count: int,
+    rng: np.random.Generator,
+    shell_tets: bool = False,
+):
+    """``count`` new points, one each in distinct tets drawn with probability proportional
+    to (mean vertex error) x (cell size, the cube root of its volume), at a uniformly
+    random position in the tet; density and SH interpolated there. Tets touching the
+    shell (the background) are split only with ``shell_tets``, their size counted as at
+    most the largest inner tet's (they span the space out to the shell and would
+    otherwise take every draw)."""
+    k = sh.shape[1]
+    empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, k, 3)))
+    if count <= 0 or len(tets) == 0:
+        return empty
+    corners = points[tets].astype(np.float64)
+    volume = np.abs(np.linalg.det(corners[:, 1:] - corners[:, :1])) / 6.0
+    size = np.cbrt(volume)
+    touches_shell = (tets >= n_inner).any(axis=1)
+    if shell_tets:
+        largest_inner = size[~touches_shell].max() if (~touches_shell).any() else size.max()
+        size = np.minimum(size, largest_inner)
+    else:
+        size[touches_shell] = 0.0
+    score = error[tets].mean(axis=1) * size
+    candidates = np.nonzero(score > 0)[0]
+    if len(candidates) == 0:
+        return empty
+    count = min(count, len(candidates))
+    # Weighted sampling without replacement: the top-k of log(p) + Gumbel noise.
+    keys = np.log(score[candidates]) + rng.gumbel(size=len(candidates))
+    chosen = candidates[np.argpartition(-keys, count - 1)[:count]]
+    chosen.sort()
+    lam = rng.dirichlet(np.ones(4), size=count)
+    ids = tets[chosen]
+    new_points = np.einsum("nk,nkd->nd", lam, points[ids].astype(np.float64))
+    new_density = np.einsum("nk,nk->n", lam, density_raw[ids].astype(np.float64))
+    new_sh = np.einsum("nk,nkcd->ncd", lam, sh[ids].astype(np.float64))
+    return new_points, new_density, new_sh
