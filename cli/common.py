@@ -9,7 +9,7 @@ import click
 
 from radfoam_cl.device import DeviceError, KernelBuildError
 
-from .entry import EXIT_INTERRUPTED
+from .status import EXIT_INTERRUPTED
 
 
 @contextlib.contextmanager

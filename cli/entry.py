@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-EXIT_INTERRUPTED = 130  # the shell's 128 + SIGINT
+from .status import EXIT_INTERRUPTED
 
 
 def main():
