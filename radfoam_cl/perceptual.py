@@ -135,6 +135,10 @@ def check_image_pair(image_a, image_b) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError(f"lpips: {name} must be numeric, got {image.dtype}")
         if not np.isfinite(image).all():
             raise ValueError(f"lpips: {name} has non-finite values")
+        low, high = float(image.min(initial=0.0)), float(image.max(initial=0.0))
+        if low < -1e-3 or high > 1.0 + 1e-3:
+            hint = " (8-bit images: divide by 255)" if high > 2 else ""
+            raise ValueError(f"lpips: {name} must be in [0, 1], got [{low:g}, {high:g}]{hint}")
     if a.shape != b.shape:
         raise ValueError(f"lpips: the images differ in shape, {a.shape} vs {b.shape}")
     if min(a.shape[:2]) < MIN_SIDE:

@@ -9,6 +9,7 @@ Renders are serialized (one OpenCL queue), so several browsers share the device 
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -93,6 +94,7 @@ class FoamViewer:
         self._stopping = threading.Event()
         self._threads: list[threading.Thread] = []
         self.show_depth = False
+        self._reported: set[str] = set()
 
     # -- server ------------------------------------------------------------------------
 
@@ -178,6 +180,11 @@ class FoamViewer:
         self._threads.append(thread)
         thread.start()
 
+    def _report(self, message: str) -> None:
+        if message not in self._reported:
+            self._reported.add(message)
+            print(message, file=sys.stderr, flush=True)
+
     # -- rendering -----------------------------------------------------------------------
 
     def _serve_client(self, client, state: _ClientState) -> None:
@@ -195,7 +202,12 @@ class FoamViewer:
                 continue
             resting = time.perf_counter() - state.last_move >= self.config.rest_seconds
             scale = 1.0 if resting else self.config.moving_scale
-            self._render_and_send(client, scale)
+            try:
+                self._render_and_send(client, scale)
+            except Exception as error:  # keep serving; say what went wrong, once per kind
+                self._report(f"radfoam view: a frame failed: {type(error).__name__}: {error}")
+                state.full_sent = True
+                continue
             state.full_sent = resting
             if not resting:
                 state.moved.set()  # come back for the full-resolution frame

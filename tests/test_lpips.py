@@ -102,6 +102,7 @@ def test_figures_for_fixed_perturbations():
         (np.zeros((40, 40, 4)), np.zeros((40, 40, 4)), "H x W x 3"),
         (np.zeros((20, 40, 3)), np.zeros((20, 40, 3)), "at least 32 px"),
         (np.full((40, 40, 3), np.nan), np.zeros((40, 40, 3)), "non-finite"),
+        (np.full((40, 40, 3), 255.0), np.zeros((40, 40, 3)), "divide by 255"),
     ],
 )
 def test_bad_images_are_refused(a, b, message):
