@@ -1,4 +1,4 @@
-/* Photometric loss L = (1 - lambda) L1 + lambda (1 - SSIM) and its gradient
+/* Photometric loss L = (1 - lambda) L1 + lambda (1 - SSIM) (or SmoothL1 for L1) and its gradient
  * (DESIGN.md section 6), on an h x w prediction against a window of a larger target.
  *
  * SSIM follows 3DGS: per channel, separable 11-tap Gaussian (sigma 1.5) with zero
@@ -80,13 +80,13 @@ __kernel void ssim_terms(const int width, const int height, const int target_wid
                          __global const float4 *target,         // [H*W]
                          __global const float *blurred_moments, // [15, h, w]
                          __global float *gradient_planes,       // [9, h, w]
-                         __global float4 *pixel_terms) {        // [h*w] l1, ssim, sse, 0
+                         __global float4 *pixel_terms) {        // [h*w] l1, ssim, sse, huber
     int gid = get_global_id(0);
     int n = width * height;
     if (gid >= n) return;
     float4 x = pred[gid];
     float4 y = target_pixel(target, target_width, offset, gid % width, gid / width);
-    float l1 = 0.0f, ssim = 0.0f, sse = 0.0f;
+    float l1 = 0.0f, ssim = 0.0f, sse = 0.0f, huber = 0.0f;
     for (int c = 0; c < 3; ++c) {
         __global const float *m = blurred_moments + (size_t)(5 * c) * n + gid;
         float mu_x = m[0], mu_y = m[n];
@@ -104,17 +104,21 @@ __kernel void ssim_terms(const int width, const int height, const int target_wid
         g[n] = beta;
         g[2 * n] = gamma;
         float diff = channel(x, c) - channel(y, c);
-        l1 += diff > 0.0f ? diff : -diff;
+        float magnitude = diff > 0.0f ? diff : -diff;
+        l1 += magnitude;
         sse += diff * diff;
+        huber += magnitude < 1.0f ? 0.5f * diff * diff : magnitude - 0.5f;
         ssim += s;
     }
-    pixel_terms[gid] = (float4)(l1, ssim, sse, 0.0f);
+    pixel_terms[gid] = (float4)(l1, ssim, sse, huber);
 }
 
-/* dL/dx per pixel and channel: (1 - lambda) sign(x - y) / N - lambda dmeanS/dx with
- * dmeanS/dx = (G*alpha + x G*beta + y G*gamma) / N.  dL/dalpha = 0. */
+/* dL/dx per pixel and channel: (1 - lambda) dE/dx / N - lambda dmeanS/dx with
+ * dmeanS/dx = (G*alpha + x G*beta + y G*gamma) / N and E the data term: |x - y| (L1),
+ * or with smooth_l1 the official code's SmoothL1 (Huber, beta 1: (x - y)^2 / 2 below 1,
+ * |x - y| - 1/2 above).  dL/dalpha = 0. */
 __kernel void loss_gradient(const int width, const int height, const int target_width,
-                            const int2 offset, const float ssim_weight,
+                            const int2 offset, const float ssim_weight, const int smooth_l1,
                             __global const float4 *pred,             // [h*w]
                             __global const float4 *target,           // [H*W]
                             __global const float *blurred_gradient,  // [9, h, w]
@@ -132,7 +136,8 @@ __kernel void loss_gradient(const int width, const int height, const int target_
         float dssim = (g[0] + xc * g[n] + yc * g[2 * n]) * inv_n;
         float diff = xc - yc;
         float sign = diff > 0.0f ? 1.0f : (diff < 0.0f ? -1.0f : 0.0f);
-        out[c] = (1.0f - ssim_weight) * sign * inv_n - ssim_weight * dssim;
+        float data = (smooth_l1 && diff * sign < 1.0f) ? diff : sign;
+        out[c] = (1.0f - ssim_weight) * data * inv_n - ssim_weight * dssim;
     }
     grad_colour[gid] = (float4)(out[0], out[1], out[2], 0.0f);
 }

@@ -68,6 +68,10 @@ class TrainConfig:
     # less correlated gradient steps (NeRF trains on rays drawn from all images).
     patch_size: int = 0
     ssim_weight: float = 0.2
+    # The data term beside SSIM: "l1", or "smooth_l1", the official Radiant Foam code's
+    # SmoothL1 (Huber, beta 1: half the squared error on colours; it trains with
+    # ssim_weight 0). The defaults were not chosen between them by measurement yet.
+    photometric: str = "l1"
     # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
     # the compositing weights' spread along each ray relative to its depth. It pulls
     # haze spread through free space onto the surfaces behind it; 0 turns it off (on
@@ -234,6 +238,7 @@ CONFIG_RANGES = {
 }
 CONFIG_CHOICES = {
     "field": FIELD_NAMES,
+    "photometric": ("l1", "smooth_l1"),
     "lr_decay": ("cosine", "exponential", "constant"),
     "downsample": (1, 2, 4, 8),
     "coarse_levels": (1, 2, 3),

@@ -34,18 +34,31 @@ class LossValues:
         return float(-10.0 * np.log10(max(self.mse, 1e-12)))
 
 
+# The data terms PhotometricLoss offers (cl/loss.cl loss_gradient).
+PHOTOMETRIC_TERMS = ("l1", "smooth_l1")
+
+
 class PhotometricLoss:
     """Device buffers and launches of the loss for crops of one size (reallocated when
     the size changes). ``compute`` leaves the gradient on the device; ``values`` reads
     the few partial sums back."""
 
-    def __init__(self, device: Device | None = None, ssim_weight: float = 0.2):
+    def __init__(
+        self, device: Device | None = None, ssim_weight: float = 0.2, photometric: str = "l1"
+    ):
+        """``photometric``: the data term, "l1" (|x - y|) or "smooth_l1" (the official
+        Radiant Foam code's SmoothL1, Huber with beta 1: (x - y)^2 / 2 on colours)."""
         import pyopencl as cl
 
         if not 0.0 <= ssim_weight <= 1.0:
             raise ValueError("ssim_weight must be in [0, 1]")
         self.device = device or get_device()
         self.ssim_weight = float(ssim_weight)
+        if photometric not in PHOTOMETRIC_TERMS:
+            raise ValueError(
+                f"photometric must be one of {', '.join(PHOTOMETRIC_TERMS)}, got {photometric!r}"
+            )
+        self.photometric = photometric
         self._size = None
         self.weights = cl.Buffer(
             self.device.context,
@@ -126,6 +139,7 @@ class PhotometricLoss:
             n,
             *geometry,
             np.float32(self.ssim_weight),
+            np.int32(self.photometric == "smooth_l1"),
             pred_buf,
             target_buf,
             self.gradient_planes,
@@ -150,8 +164,9 @@ class PhotometricLoss:
         )
         partials = np.empty((self.n_groups, 4), dtype=np.float32)
         cl.enqueue_copy(dev.queue, partials, self.partials)
-        l1, ssim, sse, _ = partials.astype(np.float64).sum(axis=0) / (3.0 * n)
-        loss = (1.0 - self.ssim_weight) * l1 + self.ssim_weight * (1.0 - ssim)
+        l1, ssim, sse, huber = partials.astype(np.float64).sum(axis=0) / (3.0 * n)
+        data = huber if self.photometric == "smooth_l1" else l1
+        loss = (1.0 - self.ssim_weight) * data + self.ssim_weight * (1.0 - ssim)
         return LossValues(float(loss), float(l1), float(ssim), float(sse))
 
 
@@ -246,6 +261,7 @@ def photometric_loss(
     ssim_weight: float = 0.2,
     device: Device | None = None,
     block_height: int | None = None,
+    photometric: str = "l1",
 ) -> tuple[LossValues, np.ndarray]:
     """Host convenience (tests, evaluation): loss values and dL/dpred for (H, W, 3);
     ``block_height`` as in PhotometricLoss.compute."""
@@ -258,7 +274,7 @@ def photometric_loss(
             f"pred and target must both be (H, W, 3), got {pred.shape}, {target.shape}"
         )
     height, width, _ = pred.shape
-    loss = PhotometricLoss(device, ssim_weight)
+    loss = PhotometricLoss(device, ssim_weight, photometric)
     ctx, ro = loss.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
 
     def upload(image):

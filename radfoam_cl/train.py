@@ -249,7 +249,7 @@ class Trainer:
         self.stats = PointStats(self.device, state.foam.n_points, state.point_stats)
         self.densify_steps = config.densify_steps()
         self.schedules = config.schedules()
-        self.loss = PhotometricLoss(self.device, config.ssim_weight)
+        self.loss = PhotometricLoss(self.device, config.ssim_weight, config.photometric)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
         self.samples = PixelSamples(self.device)
         self.shell_radius = config.shell_radius * scene_extent(dataset)

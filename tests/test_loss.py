@@ -14,31 +14,48 @@ def images(rng, height=23, width=31):
     return pred, target
 
 
-def test_reference_gradient_matches_finite_differences(rng):
+@pytest.mark.parametrize("photometric", ["l1", "smooth_l1"])
+def test_reference_gradient_matches_finite_differences(rng, photometric):
     pred, target = images(rng, 12, 14)
-    grad = ref.loss_gradient(pred, target)
+    grad = ref.loss_gradient(pred, target, photometric=photometric)
     h = 1e-6
     for _ in range(12):
         index = tuple(int(rng.integers(s)) for s in pred.shape)
         plus, minus = pred.copy(), pred.copy()
         plus[index] += h
         minus[index] -= h
-        numeric = (ref.loss(plus, target) - ref.loss(minus, target)) / (2 * h)
+        numeric = (
+            ref.loss(plus, target, photometric=photometric)
+            - ref.loss(minus, target, photometric=photometric)
+        ) / (2 * h)
         assert abs(grad[index] - numeric) <= 1e-9 + 1e-5 * abs(numeric)
 
 
+@pytest.mark.parametrize("photometric", ["l1", "smooth_l1"])
 @pytest.mark.parametrize("ssim_weight", [0.0, 0.2, 1.0])
-def test_kernel_matches_reference(device, rng, ssim_weight):
+def test_kernel_matches_reference(device, rng, ssim_weight, photometric):
     pred, target = images(rng)
-    values, grad = photometric_loss(pred, target, ssim_weight, device=device)
+    values, grad = photometric_loss(
+        pred, target, ssim_weight, device=device, photometric=photometric
+    )
     assert np.isfinite(grad).all()
-    assert values.loss == pytest.approx(ref.loss(pred, target, ssim_weight), abs=1e-5)
+    want_loss = ref.loss(pred, target, ssim_weight, photometric)
+    assert values.loss == pytest.approx(want_loss, abs=1e-5)
     assert values.ssim == pytest.approx(ref.ssim_map(pred, target).mean(), abs=1e-5)
     assert values.l1 == pytest.approx(np.abs(pred - target).mean(), abs=1e-6)
     mse = ((pred - target) ** 2).mean()
     assert values.psnr == pytest.approx(-10 * np.log10(mse), abs=1e-3)
-    want = ref.loss_gradient(pred, target, ssim_weight)
+    want = ref.loss_gradient(pred, target, ssim_weight, photometric)
     np.testing.assert_allclose(grad, want, atol=1e-5 * np.abs(want).max())
+
+
+def test_smooth_l1_is_half_the_squared_error_on_colours(device, rng):
+    """Colours differ by less than 1, so the official SmoothL1 is (x - y)^2 / 2."""
+    pred, target = images(rng)
+    values, _ = photometric_loss(pred, target, 0.0, device=device, photometric="smooth_l1")
+    assert values.loss == pytest.approx(0.5 * ((pred - target) ** 2).mean(), rel=1e-5)
+    with pytest.raises(ValueError, match="photometric must be one of"):
+        photometric_loss(pred, target, device=device, photometric="l2")
 
 
 def test_stacked_patches_are_independent_images(device, rng):

@@ -31,13 +31,23 @@ def ssim_map(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     )
 
 
-def loss(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2) -> float:
+def data_term(x, y, photometric: str):
+    d = x - y
+    if photometric == "smooth_l1":  # Huber, beta 1 (torch.nn.SmoothL1Loss)
+        return np.where(np.abs(d) < 1, 0.5 * d * d, np.abs(d) - 0.5).mean()
+    return np.abs(d).mean()
+
+
+def loss(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2, photometric="l1") -> float:
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    l1 = np.abs(x - y).mean()
-    return (1 - ssim_weight) * l1 + ssim_weight * (1 - ssim_map(x, y).mean())
+    return (1 - ssim_weight) * data_term(x, y, photometric) + ssim_weight * (
+        1 - ssim_map(x, y).mean()
+    )
 
 
-def loss_gradient(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2) -> np.ndarray:
+def loss_gradient(
+    x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2, photometric="l1"
+) -> np.ndarray:
     """dL/dx by the chain rule through each blur (DESIGN.md section 6)."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     n = x.size
@@ -57,7 +67,9 @@ def loss_gradient(x: np.ndarray, y: np.ndarray, ssim_weight: float = 0.2) -> np.
         + 2 * x * blur(ds_dvar)
         + y * blur(ds_dcov)
     ) / n
-    return (1 - ssim_weight) * np.sign(x - y) / n - ssim_weight * grad_ssim
+    d = x - y
+    data = np.where(np.abs(d) < 1, d, np.sign(d)) if photometric == "smooth_l1" else np.sign(d)
+    return (1 - ssim_weight) * data / n - ssim_weight * grad_ssim
 
 
 def distortion(alpha, depth, depth_sq, eps_sq):
