@@ -294,6 +294,11 @@ def with_model(
     if model == "pinhole":
         if size is None:
             return camera
+        if camera.ray_table is not None:
+            raise ValueError(
+                f"a {camera.model} camera cannot be resized here (its distortion is a ray "
+                "table at its own size): render it without --size"
+            )
         sx, sy = width / camera.width, height / camera.height
         return Camera.pinhole(width, height, camera.fx * sx, camera.fy * sy, camera.cx * sx,
                               camera.cy * sy, camera.c2w)  # fmt: skip
