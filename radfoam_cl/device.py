@@ -182,6 +182,7 @@ class Device:
         self._kernels: dict[tuple, object] = {}
         self._local_sizes: dict[tuple, int] = {}
         self.ray_tables: dict[int, tuple] = {}  # id(table) -> (table, buffer), rendering.py
+        self._scratch: dict[str, object] = {}  # name -> buffer, scratch()
 
     @property
     def name(self) -> str:
@@ -196,6 +197,19 @@ class Device:
     def max_allocation(self) -> int:
         """Largest single buffer in bytes (CL_DEVICE_MAX_MEM_ALLOC_SIZE)."""
         return int(self.cl_device.max_mem_alloc_size)
+
+    def scratch(self, name: str, nbytes: int):
+        """A read-write buffer of at least ``nbytes``, kept under ``name`` and handed out
+        again to the next request of that name (replaced by a 25% larger one when too
+        small), so a loop of same-sized work allocates once. Only for work that is done
+        with the buffer before the next request: a training step's rays, not buffers a
+        caller may keep (rf.trace's results allocate their own)."""
+        buffer = self._scratch.get(name)
+        if buffer is None or buffer.size < nbytes:
+            size = max(int(nbytes * 1.25), nbytes, 16)
+            buffer = _cl().Buffer(self.context, _cl().mem_flags.READ_WRITE, size=size)
+            self._scratch[name] = buffer
+        return buffer
 
     def event_seconds(self, event) -> float:
         """A kernel's device time when profiling (waiting for it), else 0 at once."""

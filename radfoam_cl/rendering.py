@@ -75,20 +75,20 @@ class TracedRays:
         n_rays: int,
         config: RenderConfig,
         timings: dict,
+        scratch: bool = False,
     ):
         """``start_args``: where each ray's walk starts, the buffers the field's kernels
-        take for it (Field.start)."""
-        import pyopencl as cl
-
+        take for it (Field.start). ``scratch``: the outputs live in the device's scratch
+        buffers (Device.scratch), valid until the next scratch trace."""
         self.foam, self.device, self.config, self.n_rays = foam, device, config, n_rays
         self.origins_buf, self.dirs_buf = origins_buf, dirs_buf
         self.start_args = start_args
         self.kernel_seconds = timings
-        mf = cl.mem_flags
-        self.colour_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * max(n_rays, 1))
-        self.depth_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
-        self.depth_sq_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
-        self.steps_buf = cl.Buffer(device.context, mf.READ_WRITE, size=4 * max(n_rays, 1))
+        n = max(n_rays, 1)
+        self.colour_buf = _buffer(device, "trace.colour", 16 * n, scratch)
+        self.depth_buf = _buffer(device, "trace.depth", 4 * n, scratch)
+        self.depth_sq_buf = _buffer(device, "trace.depth_sq", 4 * n, scratch)
+        self.steps_buf = _buffer(device, "trace.steps", 4 * n, scratch)
         self._zero_buf = None  # made on first use (_zeros)
         self.with_objects = False  # traced with inserted objects: no backward pass
 
@@ -319,6 +319,15 @@ def _as_ray_array(values, shape, name) -> np.ndarray:
     return values.astype(np.float32)
 
 
+def _buffer(device: Device, name: str, nbytes: int, scratch: bool):
+    """A read-write device buffer: the device's scratch buffer ``name`` or a new one."""
+    if scratch:
+        return device.scratch(name, nbytes)
+    import pyopencl as cl
+
+    return cl.Buffer(device.context, cl.mem_flags.READ_WRITE, size=nbytes)
+
+
 def locate_starts(foam: Foam, positions: np.ndarray) -> np.ndarray:
     """Per position, the cell a ray from it starts in (Field.locate)."""
     return foam.field_model.locate(foam.mesh, positions)
@@ -332,6 +341,7 @@ def _start_rays(
     located: np.ndarray,
     config: RenderConfig,
     entry_faces: np.ndarray | None = None,
+    scratch: bool = False,
 ) -> TracedRays:
     """Activate the density, find every ray's start from ``located`` (locate_starts of
     its origin), and return the (not yet traced) rays. ``entry_faces`` restricts where
@@ -352,15 +362,19 @@ def _start_rays(
     )
     timings["activate"] = device.event_seconds(ev)
 
-    located_buf = cl.Buffer(
-        ctx,
-        mf.READ_ONLY | mf.COPY_HOST_PTR,
-        hostbuf=np.ascontiguousarray(located, dtype=np.int32),
-    )
+    located = np.ascontiguousarray(located, dtype=np.int32)
+    if scratch:
+        located_buf = device.scratch("trace.located", located.nbytes)
+        cl.enqueue_copy(device.queue, located_buf, located)
+    else:
+        located_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=located)
     start_args = foam.field_model.start(
-        foam, device, buffers, (origins_buf, dirs_buf, n_rays), located_buf, entry_faces, timings
+        foam, device, buffers, (origins_buf, dirs_buf, n_rays), located_buf, entry_faces, timings,
+        allocate=device.scratch if scratch else None,
+    )  # fmt: skip
+    return TracedRays(
+        foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings, scratch
     )
-    return TracedRays(foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings)
 
 
 def _config(background, transmittance_threshold, max_steps, near=0.0) -> RenderConfig:
@@ -480,16 +494,14 @@ def _ray_table_buffer(camera: Camera, device: Device):
     return entry[1]
 
 
-def camera_rays_on_device(camera: Camera, device: Device, window=None):
+def camera_rays_on_device(camera: Camera, device: Device, window=None, scratch: bool = False):
     """Device buffers of the camera's rays (origins, unit directions), one per pixel of
-    ``window`` = (x, y, width, height) (default: the whole image), row-major."""
-    import pyopencl as cl
-
+    ``window`` = (x, y, width, height) (default: the whole image), row-major; in the
+    device's scratch buffers with ``scratch``."""
     _, _, width, height = window or (0, 0, camera.width, camera.height)
-    mf = cl.mem_flags
     n = width * height
-    origins_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
-    dirs_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n)
+    origins_buf = _buffer(device, "trace.origins", 16 * n, scratch)
+    dirs_buf = _buffer(device, "trace.dirs", 16 * n, scratch)
     ev = write_camera_rays(camera, device, window, origins_buf, dirs_buf, 0)
     return origins_buf, dirs_buf, device.event_seconds(ev)
 
@@ -539,10 +551,13 @@ def trace_camera(
     near: float = 0.0,
     objects=None,
     max_bounces: int = 8,
+    scratch: bool = False,
 ) -> TracedRays:
     """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
     generated on the device. ``near``: nothing nearer than this along a ray is seen.
-    ``objects``, ``max_bounces``: as in render_rays (then there is no backward)."""
+    ``objects``, ``max_bounces``: as in render_rays (then there is no backward).
+    ``scratch``: rays and results in the device's scratch buffers (Device.scratch:
+    valid until the next scratch trace; the trainer's steps)."""
     if not camera.is_central:
         raise ValueError(
             f"a {camera.model} camera's rays do not share an origin: render it with "
@@ -550,14 +565,14 @@ def trace_camera(
         )
     config = _config(background, transmittance_threshold, max_steps, near)
     device = device or get_device()
-    origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window)
+    origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window, scratch)
     n_rays = camera.n_pixels if window is None else window[2] * window[3]
     # Every pixel shares the camera centre: one point location for the whole image.
     start = int(locate_starts(foam, camera.centre[None])[0])
     located = np.full(n_rays, start, dtype=np.int32)
     outside = foam.field_model.outside(start)
     entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
-    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry)
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry, scratch)
     traced.kernel_seconds["rays"] = ray_seconds
     traced.forward(objects, max_bounces)
     return traced
@@ -574,11 +589,11 @@ def trace_windows(
     near: float = 0.0,
     objects=None,
     max_bounces: int = 8,
+    scratch: bool = False,
 ) -> TracedRays:
     """trace() for one window (x, y, w, h) of each camera, in one launch: the rays of
     window i follow those of window i - 1, each row-major (the trainer's patches of
-    many views). ``near``, ``objects``, ``max_bounces`` as in trace_camera."""
-    import pyopencl as cl
+    many views). ``near``, ``objects``, ``max_bounces``, ``scratch`` as in trace_camera."""
 
     if len(cameras) != len(windows) or not cameras:
         raise ValueError("trace_windows needs one window per camera, at least one")
@@ -588,16 +603,15 @@ def trace_windows(
     device = device or get_device()
     counts = [w * h for _, _, w, h in windows]
     n_rays = int(sum(counts))
-    mf = cl.mem_flags
-    origins_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n_rays)
-    dirs_buf = cl.Buffer(device.context, mf.READ_WRITE, size=16 * n_rays)
+    origins_buf = _buffer(device, "trace.origins", 16 * n_rays, scratch)
+    dirs_buf = _buffer(device, "trace.dirs", 16 * n_rays, scratch)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
     for camera, window, start in zip(cameras, windows, first, strict=True):
         write_camera_rays(camera, device, window, origins_buf, dirs_buf, int(start))
     # One point location per camera: its window's rays share its centre.
     starts = locate_starts(foam, np.array([c.centre for c in cameras]))
     located = np.repeat(np.asarray(starts, dtype=np.int32), counts)
-    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config)
+    traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, scratch=scratch)
     traced.forward(objects, max_bounces)
     return traced
 

@@ -339,6 +339,7 @@ class Trainer:
             self.device,
             window,
             cfg.near,
+            scratch=True,
         )
 
     def _level(self) -> Level:
@@ -393,6 +394,7 @@ class Trainer:
             cfg.max_steps,
             self.device,
             cfg.near,
+            scratch=True,
         )
         return traced, self.patch_target, views, windows
 
@@ -416,6 +418,7 @@ class Trainer:
             cfg.max_steps,
             self.device,
             cfg.near,
+            scratch=True,
         )
 
     def _background(self):

@@ -74,3 +74,12 @@ def test_programs_are_memoized_per_context(device):
     assert device.program("tet_trace", SH_DEGREE=1) is first
     assert device.program("tet_trace", SH_DEGREE=2) is not first
     assert device.kernel("camera", "pinhole_rays") is device.kernel("camera", "pinhole_rays")
+
+
+def test_scratch_buffers_are_reused_and_grown(device):
+    first = device.scratch("test.scratch", 1000)
+    assert first.size >= 1000
+    assert device.scratch("test.scratch", 800) is first  # fits: the same buffer
+    grown = device.scratch("test.scratch", 5000)
+    assert grown is not first and grown.size >= 5000
+    assert device.scratch("test.other", 8) is not grown  # names do not share

@@ -77,11 +77,15 @@ class Field(ABC):
         return None
 
     @abstractmethod
-    def start(self, foam, device, buffers: dict, rays, located_buf, entry_faces, timings):
+    def start(
+        self, foam, device, buffers: dict, rays, located_buf, entry_faces, timings, allocate=None
+    ):
         """The kernels' start arguments for rays (origins_buf, dirs_buf, n_rays) whose
         origins were located in ``located_buf`` (device int32 per ray): a list of
         buffers, [start cell] or [start cell, entry face]. ``entry_faces``: from
-        entry_faces, or None; ``timings``: kernel seconds are added to it."""
+        entry_faces, or None; ``timings``: kernel seconds are added to it;
+        ``allocate(name, nbytes)``: where new buffers come from (Device.scratch), None
+        for fresh ones."""
 
     @abstractmethod
     def split(self, foam, error, n_inner: int, count: int, rng, shell: bool = False):

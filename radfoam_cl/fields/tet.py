@@ -38,13 +38,18 @@ class TetField(Field):
         scale = np.linalg.norm(normal, axis=1) * (np.linalg.norm(eye - a, axis=1) + 1.0)
         return faces[side > -1e-6 * scale]
 
-    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings):
+    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings, allocate=None):
         import pyopencl as cl
 
         origins_buf, dirs_buf, n_rays = rays
         ctx, mf = device.context, cl.mem_flags
-        start_tet = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
-        start_face = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n_rays)
+        if allocate is None:
+
+            def allocate(name, nbytes):
+                return cl.Buffer(ctx, mf.READ_WRITE, size=nbytes)
+
+        start_tet = allocate("start.tet", 4 * n_rays)
+        start_face = allocate("start.face", 4 * n_rays)
         if hull_faces is None:
             hull_buf, n_hull = buffers["hull_faces"], len(foam.mesh.hull_faces)
         else:

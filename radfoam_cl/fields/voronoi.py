@@ -31,7 +31,7 @@ class VoronoiField(Field):
     def outside(self, located: int) -> bool:
         return False  # no outside: the nearest site's cell holds every origin
 
-    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings):
+    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings, allocate=None):
         return [located_buf]
 
     def split(self, foam, error, n_inner, count, rng, shell=False):
