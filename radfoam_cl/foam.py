@@ -1,13 +1,18 @@
-"""The foam: points, their raw density and SH colour, and the mesh over them."""
+"""The foam: points, their raw density and SH colour, and the mesh over them (host
+arrays); its copy on a device lives in foam_device.FoamOnDevice."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .fields import Field, field_for
 from .mesh import TetMesh, build_mesh
+
+if TYPE_CHECKING:
+    from .foam_device import FoamOnDevice
 
 # Gradients are summed on the device in fixed point with this many units per 1.0
 # (FIXED_POINT_SCALE in cl/common.h).
@@ -73,7 +78,7 @@ class Foam:
         self.points = np.ascontiguousarray(points, dtype=np.float32)
         self.density_raw = np.ascontiguousarray(density_raw, dtype=np.float32)
         self.sh = np.ascontiguousarray(sh, dtype=np.float32)
-        self._device_state: dict[int, dict] = {}
+        self._device_state: dict[int, FoamOnDevice] = {}  # per context: on()
 
     @property
     def n_points(self) -> int:
@@ -85,111 +90,34 @@ class Foam:
             f"SH degree {self.sh_degree}, field={self.field!r})"
         )
 
-    def device_buffers(self, device) -> dict:
-        """Read-only device copies of the foam, uploaded once per context."""
-        import pyopencl as cl
+    def on(self, device) -> FoamOnDevice:
+        """This foam's state on ``device``'s context (uploaded on first use)."""
+        from .foam_device import FoamOnDevice
 
         key = id(device.context)
         state = self._device_state.get(key)
         if state is None:
-            from .device import as_float4
-
-            # Read-write: training updates the parameters in place on the device.
-            flags = cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR
-            ctx = device.context
-
-            def upload(array):
-                return cl.Buffer(ctx, flags, hostbuf=np.ascontiguousarray(array))
-
-            state = {
-                "points": upload(as_float4(self.points)),
-                "density_raw": upload(self.density_raw),
-                "sh": upload(self.sh.reshape(self.n_points, -1)),
-                "sigma": cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * self.n_points),
-                **self.field_model.upload_mesh(self.mesh, upload),
-                **self.field_model.upload_topology(self.mesh, upload),
-            }
+            state = FoamOnDevice(self, device)
             self._device_state[key] = state
         return state
 
-    def gradient_buffers(self, device) -> dict:
-        """Device buffers the backward pass accumulates into (fixed point) and the float
-        gradients it finalizes them to, allocated once per context."""
-        import pyopencl as cl
+    # The device state's parts, by the names the renderer and trainer use.
+    def device_buffers(self, device) -> dict:
+        """Device copies of the parameters and topology (FoamOnDevice.buffers)."""
+        return self.on(device).buffers
 
-        state = self.device_buffers(device)
-        grads = state.get("grads")
-        if grads is None:
-            ctx, rw = device.context, cl.mem_flags.READ_WRITE
-            n, k3 = self.n_points, self.sh.shape[1] * 3
-            grads = {
-                "points_fx": cl.Buffer(ctx, rw, size=8 * 4 * n),
-                "sigma_fx": cl.Buffer(ctx, rw, size=8 * n),
-                "sh_fx": cl.Buffer(ctx, rw, size=8 * k3 * n),
-                "status": cl.Buffer(ctx, rw, size=8),  # zeroed after every check
-                "points": cl.Buffer(ctx, rw, size=16 * n),
-                "density_raw": cl.Buffer(ctx, rw, size=4 * n),
-                "sh": cl.Buffer(ctx, rw, size=4 * k3 * n),
-                "contribution": cl.Buffer(ctx, rw, size=4 * n),
-            }
-            cl.enqueue_fill_buffer(device.queue, grads["status"], np.int32(0), 0, 8)
-            state["grads"] = grads
-        return grads
+    def gradient_buffers(self, device) -> dict:
+        return self.on(device).gradient_buffers()
 
     def zero_gradients(self, device) -> None:
-        import pyopencl as cl
-
-        grads = self.gradient_buffers(device)
-        for name in ("points_fx", "sigma_fx", "sh_fx"):
-            cl.enqueue_fill_buffer(device.queue, grads[name], np.int32(0), 0, grads[name].size)
+        self.on(device).zero_gradients()
 
     def check_gradient_status(self, device) -> None:
-        """Raise if the backward pass met a non-finite or out-of-range contribution."""
-        import pyopencl as cl
-
-        status_buf = self.gradient_buffers(device)["status"]
-        status = np.empty(2, dtype=np.int32)
-        cl.enqueue_copy(device.queue, status, status_buf)
-        cl.enqueue_fill_buffer(device.queue, status_buf, np.int32(0), 0, status_buf.size)
-        if status[0]:
-            raise FloatingPointError(
-                f"backward pass produced {status[0]} non-finite gradient contribution(s)"
-            )
-        if status[1]:
-            raise FloatingPointError(
-                f"backward pass: {status[1]} gradient contribution(s) exceeded the "
-                "fixed-point range"
-            )
+        self.on(device).check_gradient_status()
 
     def read_gradients(self, device) -> Gradients:
-        import pyopencl as cl
-
-        grads = self.gradient_buffers(device)
-        points = np.empty((self.n_points, 4), dtype=np.float32)
-        density = np.empty(self.n_points, dtype=np.float32)
-        sh = np.empty(self.sh.shape, dtype=np.float32)
-        contribution = np.empty(self.n_points, dtype=np.float32)
-        cl.enqueue_copy(device.queue, points, grads["points"])
-        cl.enqueue_copy(device.queue, density, grads["density_raw"])
-        cl.enqueue_copy(device.queue, sh, grads["sh"])
-        cl.enqueue_copy(device.queue, contribution, grads["contribution"])
-        device.queue.finish()
-        result = Gradients(points[:, :3].copy(), density, sh, contribution)
-        for name in ("points", "density_raw", "sh", "contribution"):
-            if not np.isfinite(getattr(result, name)).all():
-                raise FloatingPointError(f"non-finite gradient of {name}")
-        return result
+        return self.on(device).read_gradients()
 
     def download(self, device) -> None:
         """Refresh the host arrays from the device (after training steps)."""
-        import pyopencl as cl
-
-        state = self.device_buffers(device)
-        points = np.empty((self.n_points, 4), dtype=np.float32)
-        cl.enqueue_copy(device.queue, points, state["points"])
-        cl.enqueue_copy(device.queue, self.density_raw, state["density_raw"])
-        sh = np.empty((self.n_points, self.sh.shape[1] * 3), dtype=np.float32)
-        cl.enqueue_copy(device.queue, sh, state["sh"])
-        device.queue.finish()
-        self.points = points[:, :3].copy()
-        self.sh = sh.reshape(self.sh.shape)
+        self.points, self.density_raw, self.sh = self.on(device).read_parameters()
