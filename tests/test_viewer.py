@@ -184,3 +184,12 @@ def test_viewer_renders_inserted_objects_while_their_box_is_ticked(device, rng):
     hidden = viewer.render_view(browser_camera, 1.0)
     assert np.abs(hidden.rgb - rf.render(foam, shown.camera, device=device).rgb).max() < 1e-6
     assert np.abs(shown.rgb - hidden.rgb).max() > 0.1
+
+
+def test_view_command_refuses_a_folder_that_is_not_a_run(tmp_path):
+    from click.testing import CliRunner
+    from radfoam_cl.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["view", str(tmp_path)])
+    assert result.exit_code == 1 and "no checkpoint in this run" in result.output
+    assert "Traceback" not in result.output
