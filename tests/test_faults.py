@@ -58,7 +58,15 @@ def start_training(data, run, config_path, env=None):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_interruptible,
     )
+
+
+def _interruptible():
+    """Ctrl-C's default action in the child, as in a terminal: a shell that started the
+    test suite in the background (`make test &`) makes its children ignore SIGINT, and
+    the child would inherit that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def wait_for(condition, timeout=120.0):
