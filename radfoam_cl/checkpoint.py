@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from . import __version__
 from .data.dataset import Normalization
-from .files import umask_permissions
+from .files import atomic_path
 from .foam import Foam
 from .mesh import TetMesh, build_mesh
 
@@ -106,9 +105,7 @@ def _write_checkpoint(
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["radfoam_cl_format"] = FORMAT_VERSION
             f.attrs["package_version"] = __version__
@@ -134,12 +131,6 @@ def _write_checkpoint(
             for name, (m, v) in moments.items():
                 group[f"{name}/m"] = m
                 group[f"{name}/v"] = v
-        umask_permissions(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

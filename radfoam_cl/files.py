@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
+from pathlib import Path
 
 
 def umask_permissions(path) -> None:
@@ -11,3 +14,24 @@ def umask_permissions(path) -> None:
     mask = os.umask(0)
     os.umask(mask)
     os.chmod(path, 0o666 & ~mask)
+
+
+@contextlib.contextmanager
+def atomic_path(path, prefix: str | None = None, suffix: str = ".tmp"):
+    """Yield a temporary path beside ``path`` (named ``prefix``...``suffix``, default
+    ``.NAME.``...``.tmp``) to write; when the block succeeds it gets open()'s permissions
+    and is renamed over ``path`` (a reader sees the old file or the new one, never half
+    of one); when it fails it is removed."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(
+        prefix=prefix if prefix is not None else f".{path.name}.", suffix=suffix, dir=path.parent
+    )
+    os.close(fd)
+    try:
+        yield tmp
+        umask_permissions(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -21,15 +21,13 @@ the file lines up with the dataset's cameras in other tools.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .data.dataset import Normalization
-from .files import umask_permissions
+from .files import atomic_path
 from .foam import Foam
 
 SH_C0 = 0.28209479177387814
@@ -53,17 +51,8 @@ def dc_colour_uint8(sh: np.ndarray) -> np.ndarray:
 
 
 def _write_atomic(ply_data, path: Path) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         ply_data.write(tmp)
-        umask_permissions(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _comments(foam: Foam, normalization: Normalization, n_shell: int) -> list[str]:

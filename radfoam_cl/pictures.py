@@ -4,10 +4,11 @@ training curves (loss, PSNR and point count against iteration) from log.jsonl.""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_path
 
 # Mean absolute error per pixel that saturates the error map (the colour bar's top).
 ERROR_MAP_FULL_SCALE = 0.25
@@ -66,8 +67,9 @@ def write_curves(log_path: Path, out_path: Path) -> Path | None:
         ax.grid(alpha=0.3)
     figure.suptitle(Path(log_path).parent.name)
     out_path = Path(out_path)
-    tmp = out_path.with_name(f".{out_path.name}.tmp")
-    figure.savefig(tmp, dpi=100, format="png")
-    plt.close(figure)
-    os.replace(tmp, out_path)
+    try:
+        with atomic_path(out_path) as tmp:
+            figure.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(figure)
     return out_path

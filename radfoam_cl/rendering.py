@@ -139,57 +139,47 @@ class TracedRays:
             hostbuf=packed if len(packed) else np.zeros((1, 4), np.float32),
         )
         extent = float(np.ptp(foam.points, axis=0).max()) if foam.n_points else 1.0
-        background = np.array([*self.config.background, 0.0], dtype=np.float32)
         ev = device.launch(
             device.kernel(
                 field.stage, f"{field.stage}_forward_objects", WITH_OBJECTS=1, **self._defines()
             ),  # fmt: skip
             self.n_rays,
-            np.int32(self.n_rays),
-            *self._foam_args(),
-            self.origins_buf,
-            self.dirs_buf,
-            *self._start_args(),
-            background,
-            np.float32(self.config.transmittance_threshold),
-            np.int32(self.config.max_steps),
-            np.float32(self.config.near),
+            *self._forward_inputs(),
             np.int32(len(foam.mesh.hull_faces) if "hull_faces" in buffers else 0),
             buffers.get("hull_faces", objects_buf),  # (a field without a hull ignores it)
             np.int32(len(objects)),
             objects_buf,
             np.int32(max_bounces),
             np.float32(1e-5 * max(extent, 1e-6)),
-            self.colour_buf,
-            self.depth_buf,
-            self.depth_sq_buf,
-            self.steps_buf,
+            *self._forward_outputs(),
         )
         self.kernel_seconds["trace"] = device.event_seconds(ev)
         self.with_objects = True
+
+    def _forward_inputs(self) -> list:
+        """The arguments both forward kernels start with (rays, foam, start, config)."""
+        return [
+            np.int32(self.n_rays),
+            *self._foam_args(),
+            self.origins_buf,
+            self.dirs_buf,
+            *self._start_args(),
+            np.array([*self.config.background, 0.0], dtype=np.float32),
+            np.float32(self.config.transmittance_threshold),
+            np.int32(self.config.max_steps),
+            np.float32(self.config.near),
+        ]
+
+    def _forward_outputs(self) -> list:
+        return [self.colour_buf, self.depth_buf, self.depth_sq_buf, self.steps_buf]
 
     def forward(self, objects=None, max_bounces: int = 8):
         """The forward pass; with ``objects`` (a non-empty list of rf.Sphere / rf.Plane),
         forward_with_objects."""
         if objects:
             return self.forward_with_objects(objects, max_bounces)
-        background = np.array([*self.config.background, 0.0], dtype=np.float32)
         ev = self.device.launch(
-            self._kernel("forward"),
-            self.n_rays,
-            np.int32(self.n_rays),
-            *self._foam_args(),
-            self.origins_buf,
-            self.dirs_buf,
-            *self._start_args(),
-            background,
-            np.float32(self.config.transmittance_threshold),
-            np.int32(self.config.max_steps),
-            np.float32(self.config.near),
-            self.colour_buf,
-            self.depth_buf,
-            self.depth_sq_buf,
-            self.steps_buf,
+            self._kernel("forward"), self.n_rays, *self._forward_inputs(), *self._forward_outputs()
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
 

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from ..files import umask_permissions
+from ..files import atomic_path
 
 
 def write_image(path, pixels: np.ndarray) -> None:
@@ -24,9 +22,7 @@ def write_image(path, pixels: np.ndarray) -> None:
     is_exr = path.suffix.lower() == ".exr"
     fmt = oiio.FLOAT if is_exr else oiio.UINT8
     data = pixels if is_exr else np.clip(pixels, 0.0, 1.0)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, prefix=f".{path.stem}.", suffix=path.suffix) as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
             raise OSError(f"cannot write {path}: {oiio.geterror()}")
@@ -37,12 +33,6 @@ def write_image(path, pixels: np.ndarray) -> None:
             out.close()
             raise OSError(f"cannot write {path}: {message}")
         out.close()
-        umask_permissions(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def read_image(path) -> np.ndarray:
