@@ -188,6 +188,48 @@ __kernel void distortion_gradient(const int n,
     grad_colour[gid].w += weight * e2 * inv;
 }
 
+/* Depth-quantile regularizer (the official code's; TrainConfig.quantile_weight): per
+ * ray |D(q0) - D(q1)|, the distance between the depths at which the transmittance
+ * falls to two random levels (cl/depth_quantiles.h).  It pulls each ray's weight
+ * together along it: a surface, not a haze.  A ray that does not reach both levels
+ * (it leaves the foam first) adds nothing. */
+
+/* A counter-based hash (a PCG output permutation of an LCG step): independent uniform
+ * levels per (seed, ray) without a generator's state on the device. */
+INLINE uint hash_uint(uint x) {
+    uint state = x * 747796405u + 2891336453u;
+    uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
+    return (word >> 22u) ^ word;
+}
+
+INLINE float hash_unit(uint x) { /* in (0, 1) */
+    return ((float)(hash_uint(x) >> 8) + 0.5f) * (1.0f / 16777216.0f);
+}
+
+__kernel void draw_quantile_levels(const int n, const uint seed,
+                                   __global float2 *levels) {  // [n] descending, out
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    uint base = hash_uint(seed ^ hash_uint((uint)gid));
+    float a = hash_unit(base), b = hash_unit(base ^ 0x9e3779b9u);
+    levels[gid] = a > b ? (float2)(a, b) : (float2)(b, a);
+}
+
+__kernel void quantile_gradient(const int n,
+                                __global const float4 *traced_quantiles, // [n] D0, D1, sigma
+                                const float weight,  /* lambda / rays (a mean) */
+                                __global float2 *grad_quantile_depth,    // [n] out
+                                __global float *value) {                 // [n] |D0 - D1|, out
+    int gid = get_global_id(0);
+    if (gid >= n) return;
+    float4 q = traced_quantiles[gid];
+    bool reached = q.x >= 0.0f && q.y >= 0.0f; /* unreached: -1 */
+    float gap = q.y - q.x;
+    float sign = gap > 0.0f ? 1.0f : (gap < 0.0f ? -1.0f : 0.0f);
+    value[gid] = reached ? (gap > 0.0f ? gap : -gap) : 0.0f;
+    grad_quantile_depth[gid] = reached ? (float2)(-weight * sign, weight * sign) : (float2)(0.0f);
+}
+
 /* Pixel footprint sampling: a crop traced with S rays per pixel (S consecutive blocks
  * of n rays, block s at sub-pixel offset s) is compared to the target through the
  * mean of its S colours, as a box-filtered photograph integrates its pixel; the

@@ -11,6 +11,10 @@
  * the cells the forward crossed, with bit-identical segment end points.
  */
 
+#ifdef DEPTH_QUANTILES
+#include "depth_quantiles.h"
+#endif
+
 /* A tet vertex as the ray sees it. */
 typedef struct {
     int id;
@@ -91,6 +95,9 @@ typedef struct {
     float depth;
     float depth_sq; /* second moment of the termination distance (see segment_depth_sq) */
     float near;     /* nothing nearer than this is composited (clip_to_near) */
+#ifdef DEPTH_QUANTILES
+    Quantiles quantiles;
+#endif
 } Pixel;
 
 /* A segment's share of the second moment sum_i T_i int w t^2: t^2 is taken linear
@@ -127,6 +134,10 @@ INLINE void composite_segment(Pixel *px, float t_in, float t_out, float sigma_in
     px->colour += px->transmittance * seg_colour;
     px->depth += px->transmittance * seg_depth;
     px->depth_sq += px->transmittance * segment_depth_sq(t_in, t_out, s);
+#ifdef DEPTH_QUANTILES
+    quantiles_cross(&px->quantiles, px->transmittance, px->transmittance * s.zeta, t_in, length,
+                    sigma_in, sigma_out);
+#endif
     px->transmittance *= s.zeta;
 }
 
@@ -460,7 +471,13 @@ __kernel void tet_trace_forward(const int n_rays,
                                 __global float4 *out_colour,  // [R] rgb + T*background, T
                                 __global float *out_depth,    // [R]
                                 __global float *out_depth_sq, // [R] sum T int w t^2
-                                __global int *out_steps) {    // [R]
+                                __global int *out_steps       // [R]
+#ifdef DEPTH_QUANTILES
+                                ,
+                                __global const float2 *quantile_levels,  // [R] descending
+                                __global float4 *out_quantiles  // [R] D0, D1, sigma there
+#endif
+) {
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
 
@@ -470,6 +487,9 @@ __kernel void tet_trace_forward(const int n_rays,
     px.depth = 0.0f;
     px.depth_sq = 0.0f;
     px.near = near;
+#ifdef DEPTH_QUANTILES
+    quantiles_init(&px.quantiles, quantile_levels, gid);
+#endif
     int steps = 0;
     Ray ray;
     init_ray(&ray, ray_origins, ray_dirs, gid);
@@ -488,6 +508,9 @@ __kernel void tet_trace_forward(const int n_rays,
     }
     store_ray_output(gid, px.colour, px.transmittance, px.depth, px.depth_sq, steps, background,
                      out_colour, out_depth, out_depth_sq, out_steps);
+#ifdef DEPTH_QUANTILES
+    quantiles_store(&px.quantiles, out_quantiles, gid);
+#endif
 }
 
 #ifdef WITH_OBJECTS
@@ -714,6 +737,9 @@ typedef struct {
     float final_depth_sq;
     float near;
     float tail;       /* -T_final * dL/dalpha */
+#ifdef DEPTH_QUANTILES
+    QuantileGrad quantiles;
+#endif
 } BackPixel;
 
 typedef struct {
@@ -765,6 +791,13 @@ INLINE SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     float t_in_sq = t_in * t_in, t_out_sq = t_out * t_out;
     grad_a += grad_q * ((t_out_sq - t_in_sq) * psi_a + t_out_sq * half_zeta);
     grad_b += grad_q * ((t_out_sq - t_in_sq) * psi_b + t_out_sq * half_zeta);
+#ifdef DEPTH_QUANTILES
+    /* The thickness is (a + b) / 2. */
+    QuantileSegmentGrad qg =
+        quantile_segment_backward(&px->quantiles, t_in, t_out, sigma_in, sigma_out);
+    grad_a += 0.5f * qg.thickness;
+    grad_b += 0.5f * qg.thickness;
+#endif
     float grad_length = grad_a * sigma_in + grad_b * sigma_out + grad_d * s.psi_minus_zeta;
     g.sigma_in = grad_a * length;
     g.sigma_out = grad_b * length;
@@ -772,6 +805,12 @@ INLINE SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
     g.colour_out = grad_c * s.psi_minus_zeta;
     g.t_out = grad_length + grad_q * s.psi_minus_zeta * 2.0f * t_out;
     g.t_in = -grad_length + grad_d * s.one_minus_zeta + grad_q * s.one_minus_psi * 2.0f * t_in;
+#ifdef DEPTH_QUANTILES
+    g.sigma_in += qg.sigma_in;
+    g.sigma_out += qg.sigma_out;
+    g.t_in += qg.t_in;
+    g.t_out += qg.t_out;
+#endif
     if (clipped > 0.0f) {
         /* The cut point's values interpolate the uncut ends at f = (near - t_in) /
          * (t_out - t_in): dL/dsigma and dL/dcolour there go to both ends, and dL/df
@@ -878,7 +917,13 @@ __kernel void tet_trace_backward(const int n_rays,
                                  __global long *grad_points,  // [N, 4] fixed point, out
                                  __global long *grad_sigma,   // [N] fixed point, out
                                  __global long *grad_sh,      // [N, SH_K, 3] fixed point, out
-                                 __global int *status) {      // [2] non-finite, overflow
+                                 __global int *status         // [2] non-finite, overflow
+#ifdef DEPTH_QUANTILES
+                                 ,
+                                 __global const float4 *out_quantiles,      // [R] forward output
+                                 __global const float2 *grad_quantile_depth // [R] dL/dD0, dL/dD1
+#endif
+) {
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
     int tet = start_tet[gid];
@@ -900,6 +945,9 @@ __kernel void tet_trace_backward(const int n_rays,
     px.final_depth_sq = out_depth_sq[gid];
     px.near = near;
     px.tail = -final.w * g_in.w; /* alpha = 1 - T_final */
+#ifdef DEPTH_QUANTILES
+    quantile_grad_init(&px.quantiles, out_quantiles, grad_quantile_depth, grad_scale, gid);
+#endif
 
     Ray ray;
     init_ray(&ray, ray_origins, ray_dirs, gid);

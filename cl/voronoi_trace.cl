@@ -11,6 +11,10 @@
  * re-walk crosses the same cells and stops at the same step.
  */
 
+#ifdef DEPTH_QUANTILES
+#include "depth_quantiles.h"
+#endif
+
 typedef struct {
     float4 origin, dir;
     float basis[SH_K];
@@ -90,6 +94,9 @@ typedef struct {
     float4 colour;
     float depth;
     float depth_sq;
+#ifdef DEPTH_QUANTILES
+    Quantiles quantiles;
+#endif
 } CellPixel;
 
 /* Composite [t_in, t_out] of a cell (t_in already cut at the near distance). */
@@ -101,6 +108,9 @@ INLINE CellSegment composite_cell(CellPixel *px, float t_in, float t_out, float 
     px->colour += (weight * s.alpha) * colour;
     px->depth += weight * (t_in * s.alpha + length * s.psi_minus_zeta);
     px->depth_sq += weight * (t_in * t_in * s.one_minus_psi + t_out * t_out * s.psi_minus_zeta);
+#ifdef DEPTH_QUANTILES
+    quantiles_cross(&px->quantiles, weight, weight * s.zeta, t_in, length, sigma, sigma);
+#endif
     px->transmittance *= s.zeta;
     return s;
 }
@@ -136,7 +146,13 @@ __kernel void voronoi_trace_forward(const int n_rays,
                                     __global float4 *out_colour,   // [R] rgb + T*background, T
                                     __global float *out_depth,     // [R]
                                     __global float *out_depth_sq,  // [R]
-                                    __global int *out_steps) {     // [R]
+                                    __global int *out_steps        // [R]
+#ifdef DEPTH_QUANTILES
+                                    ,
+                                    __global const float2 *quantile_levels,  // [R] descending
+                                    __global float4 *out_quantiles  // [R] D0, D1, sigma there
+#endif
+) {
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
     CellRay ray;
@@ -146,6 +162,9 @@ __kernel void voronoi_trace_forward(const int n_rays,
     px.colour = (float4)(0.0f);
     px.depth = 0.0f;
     px.depth_sq = 0.0f;
+#ifdef DEPTH_QUANTILES
+    quantiles_init(&px.quantiles, quantile_levels, gid);
+#endif
     int cell = start_cell[gid], previous = -1, steps = 0;
     float t_in = 0.0f;
     while (cell >= 0 && steps < max_steps && px.transmittance >= transmittance_threshold) {
@@ -165,6 +184,9 @@ __kernel void voronoi_trace_forward(const int n_rays,
     }
     store_ray_output(gid, px.colour, px.transmittance, px.depth, px.depth_sq, steps, background,
                      out_colour, out_depth, out_depth_sq, out_steps);
+#ifdef DEPTH_QUANTILES
+    quantiles_store(&px.quantiles, out_quantiles, gid);
+#endif
 }
 
 #ifdef WITH_OBJECTS
@@ -367,7 +389,13 @@ __kernel void voronoi_trace_backward(const int n_rays,
                                      __global long *grad_points,  // [N, 4] fixed point, out
                                      __global long *grad_sigma,   // [N] fixed point, out
                                      __global long *grad_sh,      // [N, SH_K, 3] fixed point, out
-                                     __global int *status) {      // [2] non-finite, overflow
+                                     __global int *status         // [2] non-finite, overflow
+#ifdef DEPTH_QUANTILES
+                                     ,
+                                     __global const float4 *out_quantiles,      // [R] forward output
+                                     __global const float2 *grad_quantile_depth // [R] dL/dD0, dL/dD1
+#endif
+) {
     int gid = get_global_id(0);
     if (gid >= n_rays) return;
     int cell = start_cell[gid];
@@ -383,6 +411,10 @@ __kernel void voronoi_trace_backward(const int n_rays,
     float4 final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
     float final_depth = out_depth[gid], final_depth_sq = out_depth_sq[gid];
     float tail = -final.w * g_in.w; /* alpha = 1 - T_final */
+#ifdef DEPTH_QUANTILES
+    QuantileGrad quantiles;
+    quantile_grad_init(&quantiles, out_quantiles, grad_quantile_depth, grad_scale, gid);
+#endif
 
     CellPixel px;
     px.transmittance = 1.0f;
@@ -421,6 +453,11 @@ __kernel void voronoi_trace_backward(const int n_rays,
                                             grad_q * (start * start * s.b_over_x +
                                                       t_out * t_out * d_psi_minus_zeta)) -
                            behind;
+#ifdef DEPTH_QUANTILES
+            QuantileSegmentGrad qg =
+                quantile_segment_backward(&quantiles, start, t_out, cell_sigma, cell_sigma);
+            grad_x += qg.thickness;
+#endif
             g.sigma = grad_x * length;
             g.colour = (transmittance * s.alpha) * grad_rgb;
             g.weight = transmittance * s.alpha;
@@ -429,6 +466,11 @@ __kernel void voronoi_trace_backward(const int n_rays,
             grad_t_in = cut ? 0.0f
                             : -grad_length + transmittance * grad_d * s.alpha +
                                   transmittance * grad_q * 2.0f * start * s.one_minus_psi;
+#ifdef DEPTH_QUANTILES
+            g.sigma += qg.sigma_in + qg.sigma_out;
+            grad_t_out += qg.t_out;
+            if (!cut) grad_t_in += qg.t_in;
+#endif
         }
         if (previous >= 0) {
             if (pending_moves)

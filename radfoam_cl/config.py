@@ -78,6 +78,11 @@ class TrainConfig:
     # checker360's validation views 0.01 gave +0.2 dB, within noise, and 0.1 -1.2 dB).
     distortion_weight: float = 0.0
     distortion_eps: float = 0.05  # depth floor in its denominator (normalized units)
+    # Depth-quantile regularizer (the official code's; loss.py QuantileLoss): weight of
+    # the mean over rays of |D(q0) - D(q1)|, the distance (normalized units) between
+    # the depths at which the transmittance falls to two random levels; ramped in
+    # over the first half of the run as the official code does. 0 turns it off.
+    quantile_weight: float = 0.0
     lr_positions: tuple[float, float] = (2e-4, 1e-5)
     # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
     # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
@@ -211,6 +216,7 @@ CONFIG_RANGES = {
     "ssim_weight": FRACTION,
     "distortion_weight": AT_LEAST_0,
     "distortion_eps": POSITIVE,
+    "quantile_weight": AT_LEAST_0,
     "lr_positions": AT_LEAST_0,
     "lr_density": AT_LEAST_0,
     "density_relative_above": AT_LEAST_0,

@@ -255,6 +255,61 @@ class DistortionLoss:
         return float(values.mean()) if self._n else 0.0
 
 
+class QuantileLoss:
+    """The depth-quantile regularizer (cl/loss.cl ``quantile_gradient``; the official
+    Radiant Foam code's): per ray |D(q0) - D(q1)| for two transmittance levels drawn
+    per ray and step (``levels``, on the device from a hash of the seed). ``gradient``
+    returns weight x its mean gradient over the rays, for the backward pass."""
+
+    def __init__(self, device: Device):
+        self.device = device
+        self._n = 0
+
+    def _allocate(self, n: int):
+        import pyopencl as cl
+
+        if n == self._n:
+            return
+        ctx, rw = self.device.context, cl.mem_flags.READ_WRITE
+        self.levels_buf = cl.Buffer(ctx, rw, size=8 * n)
+        self.grad = cl.Buffer(ctx, rw, size=8 * n)
+        self.value = cl.Buffer(ctx, rw, size=4 * n)
+        self._n = n
+
+    def levels(self, n: int, seed: int):
+        """A device buffer of n float2 transmittance levels (descending) for ``seed``."""
+        self._allocate(n)
+        self.device.launch(
+            self.device.kernel("loss", "draw_quantile_levels"),
+            n,
+            np.int32(n),
+            np.uint32(seed & 0xFFFFFFFF),
+            self.levels_buf,
+        )
+        return self.levels_buf
+
+    def gradient(self, traced, weight: float):
+        n = traced.n_rays
+        self.device.launch(
+            self.device.kernel("loss", "quantile_gradient"),
+            n,
+            np.int32(n),
+            traced.quantiles_buf,
+            np.float32(weight / n),
+            self.grad,
+            self.value,
+        )
+        return self.grad
+
+    def mean_value(self) -> float:
+        """|D0 - D1| averaged over the last ``gradient``'s rays (unreached rays as 0)."""
+        import pyopencl as cl
+
+        values = np.empty(self._n, dtype=np.float32)
+        cl.enqueue_copy(self.device.queue, values, self.value)
+        return float(values.mean()) if self._n else 0.0
+
+
 def photometric_loss(
     pred: np.ndarray,
     target: np.ndarray,

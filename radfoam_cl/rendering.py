@@ -45,6 +45,9 @@ class RenderOutput:
     # (R,) or (H, W): sum_i T_i int w t^2, the second moment of the termination
     # distance (not / alpha); with depth, the spread the distortion regularizer measures.
     depth_sq: np.ndarray | None = None
+    # (R, 2) or (H, W, 2), traced with depth quantiles only: the distances at which the
+    # transmittance fell to the two levels asked for; NaN where the ray did not get there.
+    quantile_depth: np.ndarray | None = None
 
     def reshape(self, height: int, width: int) -> RenderOutput:
         return RenderOutput(
@@ -55,6 +58,7 @@ class RenderOutput:
             self.kernel_seconds,
             self.total_seconds,
             None if self.depth_sq is None else self.depth_sq.reshape(height, width),
+            None if self.quantile_depth is None else self.quantile_depth.reshape(height, width, 2),
         )
 
 
@@ -84,26 +88,58 @@ class TracedRays:
         self.origins_buf, self.dirs_buf = origins_buf, dirs_buf
         self.start_args = start_args
         self.kernel_seconds = timings
+        self._scratch = scratch
         n = max(n_rays, 1)
         self.colour_buf = _buffer(device, "trace.colour", 16 * n, scratch)
         self.depth_buf = _buffer(device, "trace.depth", 4 * n, scratch)
         self.depth_sq_buf = _buffer(device, "trace.depth_sq", 4 * n, scratch)
         self.steps_buf = _buffer(device, "trace.steps", 4 * n, scratch)
-        self._zero_buf = None  # made on first use (_zeros)
+        self._zero_bufs = {}  # made on first use (_zeros)
         self.with_objects = False  # traced with inserted objects: no backward pass
+        # Traced with depth quantiles (forward(quantile_levels=...)): the levels [R]
+        # float2 and the forward's D0, D1, sigma(D0), sigma(D1) [R] float4.
+        self.quantile_levels_buf = None
+        self.quantiles_buf = None
 
-    def _zeros(self):
-        """A zero float per ray (made once)."""
+    def _zeros(self, floats_per_ray: int = 1):
+        """Zero floats per ray (made once per width)."""
         import pyopencl as cl
 
-        if self._zero_buf is None:
-            size = 4 * max(self.n_rays, 1)
-            self._zero_buf = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=size)
-            cl.enqueue_fill_buffer(self.device.queue, self._zero_buf, np.float32(0), 0, size)
-        return self._zero_buf
+        if floats_per_ray not in self._zero_bufs:
+            size = 4 * floats_per_ray * max(self.n_rays, 1)
+            buf = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=size)
+            cl.enqueue_fill_buffer(self.device.queue, buf, np.float32(0), 0, size)
+            self._zero_bufs[floats_per_ray] = buf
+        return self._zero_bufs[floats_per_ray]
 
     def _defines(self):
-        return {"SH_DEGREE": self.foam.sh_degree}
+        defines = {"SH_DEGREE": self.foam.sh_degree}
+        if self.quantile_levels_buf is not None:
+            defines["DEPTH_QUANTILES"] = 1
+        return defines
+
+    def _use_quantile_levels(self, levels) -> None:
+        """Trace the depth quantiles at ``levels``: (R, 2) transmittance levels in
+        (0, 1), or a device buffer of R float2 (each pair is sorted, descending)."""
+        import pyopencl as cl
+
+        if not isinstance(levels, cl.Buffer):
+            levels = np.asarray(levels, dtype=np.float64)
+            if levels.shape != (self.n_rays, 2):
+                raise ValueError(
+                    f"depth_quantiles must have shape ({self.n_rays}, 2), got {levels.shape}"
+                )
+            if not (np.isfinite(levels).all() and (levels > 0).all() and (levels < 1).all()):
+                raise ValueError("depth_quantiles must be transmittance levels in (0, 1)")
+            host = np.ascontiguousarray(-np.sort(-levels, axis=1), dtype=np.float32)
+            levels = cl.Buffer(
+                self.device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                hostbuf=host,
+            )  # fmt: skip
+        self.quantile_levels_buf = levels
+        self.quantiles_buf = _buffer(
+            self.device, "trace.quantiles", 16 * max(self.n_rays, 1), self._scratch
+        )
 
     def _kernel(self, direction: str):
         stage = self.foam.field_model.stage
@@ -173,13 +209,25 @@ class TracedRays:
     def _forward_outputs(self) -> list:
         return [self.colour_buf, self.depth_buf, self.depth_sq_buf, self.steps_buf]
 
-    def forward(self, objects=None, max_bounces: int = 8):
+    def forward(self, objects=None, max_bounces: int = 8, quantile_levels=None):
         """The forward pass; with ``objects`` (a non-empty list of rf.Sphere / rf.Plane),
-        forward_with_objects."""
+        forward_with_objects. ``quantile_levels``: also find where each ray's
+        transmittance falls to two levels (see _use_quantile_levels; output's
+        quantile_depth), for the depth-quantile regularizer."""
         if objects:
+            if quantile_levels is not None:
+                raise ValueError("depth quantiles are not traced with inserted objects")
             return self.forward_with_objects(objects, max_bounces)
+        quantile_args = []
+        if quantile_levels is not None:
+            self._use_quantile_levels(quantile_levels)
+            quantile_args = [self.quantile_levels_buf, self.quantiles_buf]
         ev = self.device.launch(
-            self._kernel("forward"), self.n_rays, *self._forward_inputs(), *self._forward_outputs()
+            self._kernel("forward"),
+            self.n_rays,
+            *self._forward_inputs(),
+            *self._forward_outputs(),
+            *quantile_args,
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
 
@@ -195,6 +243,11 @@ class TracedRays:
         cl.enqueue_copy(queue, depth, self.depth_buf)
         cl.enqueue_copy(queue, depth_sq, self.depth_sq_buf)
         cl.enqueue_copy(queue, steps, self.steps_buf)
+        quantile_depth = None
+        if self.quantiles_buf is not None:
+            quantiles = np.empty((self.n_rays, 4), dtype=np.float32)
+            cl.enqueue_copy(queue, quantiles, self.quantiles_buf)
+            quantile_depth = np.where(quantiles[:, :2] < 0, np.nan, quantiles[:, :2])
         queue.finish()
         return RenderOutput(
             colour[:, :3].copy(),
@@ -203,6 +256,7 @@ class TracedRays:
             steps,
             dict(self.kernel_seconds),
             depth_sq=depth_sq,
+            quantile_depth=quantile_depth,
         )
 
     def backward_device(
@@ -212,13 +266,15 @@ class TracedRays:
         grad_scale: float,
         check: bool = True,
         grad_depth_sq_buf=None,
+        grad_quantile_buf=None,
     ) -> None:
         """Accumulate into the foam's device gradient buffers (zeroed first).
         ``grad_colour_buf``: float4 [R] (dL/drgb, dL/dalpha); ``grad_depth_buf``: [R];
         ``grad_depth_sq_buf``: [R] dL/d(second moment of depth), None for zero;
         ``grad_scale`` brings the incoming values to order 1 (the fixed-point range).
         ``check=False`` defers the non-finite/overflow check (the status accumulates
-        until the next ``foam.check_gradient_status``)."""
+        until the next ``foam.check_gradient_status``). ``grad_quantile_buf``: [R]
+        float2 dL/d(the two quantile depths), None for zero (traced with quantiles)."""
         if self.with_objects:
             raise ValueError("rays traced with inserted objects have no backward pass")
         foam, device = self.foam, self.device
@@ -226,6 +282,13 @@ class TracedRays:
         foam.zero_gradients(device)
         if grad_depth_sq_buf is None:
             grad_depth_sq_buf = self._zeros()
+        quantile_args = []
+        if self.quantiles_buf is not None:
+            if grad_quantile_buf is None:
+                grad_quantile_buf = self._zeros(2)
+            quantile_args = [self.quantiles_buf, grad_quantile_buf]
+        elif grad_quantile_buf is not None:
+            raise ValueError("a quantile depth gradient needs rays traced with depth quantiles")
         ev = device.launch(
             self._kernel("backward"),
             self.n_rays,
@@ -248,6 +311,7 @@ class TracedRays:
             grads["sigma_fx"],
             grads["sh_fx"],
             grads["status"],
+            *quantile_args,
         )
         self.kernel_seconds["backward"] = device.event_seconds(ev)
         unscale = np.float32(1.0 / (grad_scale * FIXED_POINT_SCALE))
@@ -270,10 +334,14 @@ class TracedRays:
         if check:
             foam.check_gradient_status(device)
 
-    def backward(self, grad_rgb, grad_alpha=None, grad_depth=None, grad_depth_sq=None) -> Gradients:
+    def backward(
+        self, grad_rgb, grad_alpha=None, grad_depth=None, grad_depth_sq=None,
+        grad_quantile_depth=None,
+    ) -> Gradients:  # fmt: skip
         """Gradients of a loss given its gradients with respect to this trace's outputs
-        (grad_rgb (R, 3), grad_alpha (R,), grad_depth (R,), grad_depth_sq (R,); None
-        means zero)."""
+        (grad_rgb (R, 3), grad_alpha (R,), grad_depth (R,), grad_depth_sq (R,),
+        grad_quantile_depth (R, 2) for rays traced with depth quantiles (ignored where a
+        quantile was not reached); None means zero)."""
         import pyopencl as cl
 
         n = self.n_rays
@@ -287,16 +355,28 @@ class TracedRays:
         depth_sq = np.zeros(n, dtype=np.float32)
         if grad_depth_sq is not None:
             depth_sq[:] = _as_ray_array(grad_depth_sq, (n,), "grad_depth_sq")
+        quantile = None
+        if grad_quantile_depth is not None:
+            if self.quantiles_buf is None:
+                raise ValueError("grad_quantile_depth needs rays traced with depth_quantiles")
+            quantile = _as_ray_array(grad_quantile_depth, (n, 2), "grad_quantile_depth")
         if n == 0:
             return Gradients.zeros_like(self.foam)
-        largest = max(float(np.abs(x).max(initial=0.0)) for x in (grad_colour, depth, depth_sq))
+        cotangents = (grad_colour, depth, depth_sq) + (() if quantile is None else (quantile,))
+        largest = max(float(np.abs(x).max(initial=0.0)) for x in cotangents)
         largest = largest or 1.0  # zero cotangent: zero gradients, contributions still count
         mf = cl.mem_flags
         ctx = self.device.context
         colour_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=grad_colour)
         depth_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=depth)
         depth_sq_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=depth_sq)
-        self.backward_device(colour_buf, depth_buf, 1.0 / largest, grad_depth_sq_buf=depth_sq_buf)
+        quantile_buf = None
+        if quantile is not None:
+            quantile_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=quantile)
+        self.backward_device(
+            colour_buf, depth_buf, 1.0 / largest, grad_depth_sq_buf=depth_sq_buf,
+            grad_quantile_buf=quantile_buf,
+        )  # fmt: skip
         return self.foam.read_gradients(self.device)
 
 
@@ -413,15 +493,19 @@ def trace(
     max_steps: int = DEFAULT_MAX_STEPS,
     device: Device | None = None,
     near: float = 0.0,
+    depth_quantiles=None,
 ) -> TracedRays:
     """Differentiable render of arbitrary rays: ``fwd = trace(...)``; ``fwd.output()``
     is what render_rays returns, ``fwd.backward(grad_rgb, grad_alpha, grad_depth)`` the
     gradients with respect to the foam's points, density_raw and sh. ``near``: the
-    distance along each ray from which the field is composited (0: from the origin)."""
+    distance along each ray from which the field is composited (0: from the origin).
+    ``depth_quantiles``: (R, 2) transmittance levels in (0, 1); the output then has
+    ``quantile_depth``, where each ray's transmittance fell to them, and ``backward``
+    takes ``grad_quantile_depth`` (the depth-quantile regularizer)."""
     config = _config(background, transmittance_threshold, max_steps, near)
     device = device or get_device()
     traced = _prepare_rays(foam, origins, directions, config, device)
-    traced.forward()
+    traced.forward(quantile_levels=depth_quantiles)
     return traced
 
 
@@ -542,12 +626,14 @@ def trace_camera(
     objects=None,
     max_bounces: int = 8,
     scratch: bool = False,
+    depth_quantiles=None,
 ) -> TracedRays:
     """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
     generated on the device. ``near``: nothing nearer than this along a ray is seen.
     ``objects``, ``max_bounces``: as in render_rays (then there is no backward).
     ``scratch``: rays and results in the device's scratch buffers (Device.scratch:
-    valid until the next scratch trace; the trainer's steps)."""
+    valid until the next scratch trace; the trainer's steps). ``depth_quantiles``: as in
+    trace() (or a device buffer of float2 per ray)."""
     if not camera.is_central:
         raise ValueError(
             f"a {camera.model} camera's rays do not share an origin: render it with "
@@ -564,7 +650,7 @@ def trace_camera(
     entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry, scratch)
     traced.kernel_seconds["rays"] = ray_seconds
-    traced.forward(objects, max_bounces)
+    traced.forward(objects, max_bounces, depth_quantiles)
     return traced
 
 
@@ -580,10 +666,12 @@ def trace_windows(
     objects=None,
     max_bounces: int = 8,
     scratch: bool = False,
+    depth_quantiles=None,
 ) -> TracedRays:
     """trace() for one window (x, y, w, h) of each camera, in one launch: the rays of
     window i follow those of window i - 1, each row-major (the trainer's patches of
-    many views). ``near``, ``objects``, ``max_bounces``, ``scratch`` as in trace_camera."""
+    many views). ``near``, ``objects``, ``max_bounces``, ``scratch``, ``depth_quantiles``
+    as in trace_camera."""
 
     if len(cameras) != len(windows) or not cameras:
         raise ValueError("trace_windows needs one window per camera, at least one")
@@ -602,7 +690,7 @@ def trace_windows(
     starts = locate_starts(foam, np.array([c.centre for c in cameras]))
     located = np.repeat(np.asarray(starts, dtype=np.int32), counts)
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, scratch=scratch)
-    traced.forward(objects, max_bounces)
+    traced.forward(objects, max_bounces, depth_quantiles)
     return traced
 
 

@@ -23,7 +23,7 @@ from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask
 from .device import Device, as_float4, get_device
 from .foam import Foam
-from .loss import DistortionLoss, PhotometricLoss, PixelSamples
+from .loss import DistortionLoss, PhotometricLoss, PixelSamples, QuantileLoss
 from .mesh import build_mesh
 from .optim import Adam
 from .rendering import (
@@ -251,13 +251,14 @@ class Trainer:
         self.schedules = config.schedules()
         self.loss = PhotometricLoss(self.device, config.ssim_weight, config.photometric)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
+        self.quantiles = QuantileLoss(self.device)
         self.samples = PixelSamples(self.device)
         self.shell_radius = config.shell_radius * scene_extent(dataset)
         if config.pixel_samples > 1 or config.pixel_jitter:
-            if config.distortion_weight > 0 or config.patch_size > 0:
+            if config.distortion_weight > 0 or config.quantile_weight > 0 or config.patch_size > 0:
                 raise ValueError(
-                    "pixel_samples / pixel_jitter do not combine with distortion_weight "
-                    "or patch_size yet"
+                    "pixel_samples / pixel_jitter do not combine with distortion_weight, "
+                    "quantile_weight or patch_size yet"
                 )
             if any(c.ray_table is not None for c in dataset.cameras):
                 raise ValueError("pixel_samples / pixel_jitter need pinhole cameras")
@@ -340,7 +341,21 @@ class Trainer:
             window,
             cfg.near,
             scratch=True,
+            depth_quantiles=self._quantile_levels(window[2] * window[3]),
         )
+
+    def _quantile_weight(self) -> float:
+        """This step's depth-quantile weight: ramped in over the first half of the run."""
+        fraction = self.state.iteration / max(self.config.iterations, 1)
+        return self.config.quantile_weight * min(2.0 * fraction, 1.0)
+
+    def _quantile_levels(self, n_rays: int):
+        """This step's transmittance levels for the depth quantiles, or None when the
+        regularizer is off (a seed per run and iteration: resumes draw the same)."""
+        if self.config.quantile_weight <= 0:
+            return None
+        seed = (self.config.seed * 0x9E3779B1 + self.state.iteration) & 0xFFFFFFFF
+        return self.quantiles.levels(n_rays, seed)
 
     def _level(self) -> Level:
         """The resolution this iteration trains on."""
@@ -395,6 +410,7 @@ class Trainer:
             self.device,
             cfg.near,
             scratch=True,
+            depth_quantiles=self._quantile_levels(sum(w * h for _, _, w, h in windows)),
         )
         return traced, self.patch_target, views, windows
 
@@ -468,11 +484,15 @@ class Trainer:
                 grad_depth, grad_depth_sq = self.distortion.add(
                     traced, grad, self.config.distortion_weight
                 )
+            grad_quantiles = None
+            if self.config.quantile_weight > 0:
+                grad_quantiles = self.quantiles.gradient(traced, self._quantile_weight())
             # Loss gradients are O(1 / pixels): scaling by the pixel count keeps the
             # fixed-point sums in range without reading anything back.
             traced.backward_device(
-                grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq
-            )
+                grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq,
+                grad_quantile_buf=grad_quantiles,
+            )  # fmt: skip
             self.stats.accumulate(state.foam)
         with self._stage("adam"):
             rates = {name: schedule(state.iteration) for name, schedule in self.schedules.items()}
@@ -629,6 +649,9 @@ class Trainer:
             "rebuilt": rebuilt,
             "distortion": (
                 self.distortion.mean_value() if self.config.distortion_weight > 0 else 0.0
+            ),
+            "quantile_gap": (
+                self.quantiles.mean_value() if self.config.quantile_weight > 0 else 0.0
             ),
             **changes,
         }
