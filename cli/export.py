@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from radfoam_cl.fields import OFFICIAL_FIELD
+
 from .common import user_errors
 
 
@@ -37,9 +39,9 @@ def export(run, out, fmt, overwrite):
         path = export_run(run, out, fmt, overwrite)
         field = read_attribute(checkpoint_path(run), "field")
     click.echo(f"wrote {path} ({fmt})")
-    if fmt == "radfoam-ply" and str(field) == "tet":
+    if fmt == "radfoam-ply" and str(field) != OFFICIAL_FIELD:
         click.echo(
-            "note: this run's field is tet; the official viewer shows the same points as "
-            "constant Voronoi cells",
+            f"note: this run's field is {field}; the official viewer shows the same points "
+            f"as its own ({OFFICIAL_FIELD}) field",
             err=True,
         )

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from radfoam_cl.fields import FIELD_NAMES
+
 from .common import EXIT_INTERRUPTED, user_errors
 from .options import given_on_command_line, quiet_option
 
@@ -41,7 +43,7 @@ from .options import given_on_command_line, quiet_option
 @click.option("--sh-degree", type=click.IntRange(0, 3))
 @click.option(
     "--field",
-    type=click.Choice(["tet", "voronoi"]),
+    type=click.Choice(list(FIELD_NAMES)),
     help="tet: values interpolated linearly in the Delaunay tets (the default); voronoi: "
     "constant per Voronoi cell (the published Radiant Foam model). Stored in the run; "
     "eval and render follow it.",

@@ -2,10 +2,11 @@
 
 Layout (format version 1): attributes ``radfoam_cl_format``, ``package_version``,
 ``field``, ``iteration``, ``n_shell``, ``config`` (JSON), ``rng_state`` (JSON),
-``adam_step``; datasets ``points``, ``density_raw``, ``sh``, ``tets``, ``neighbors``,
-``mesh_points`` (the positions the mesh was built from, so a resumed run locates
-cameras exactly as the uninterrupted one would), ``normalization`` (4x4, dataset ->
-normalized frame), ``adam/<group>/m``, ``adam/<group>/v`` and, optional,
+``adam_step``; datasets ``points``, ``density_raw``, ``sh``, the mesh's tables
+(DelaunayMesh.CHECKPOINT_ARRAYS), ``mesh_points`` (the positions the mesh was built
+from, so a resumed run locates cameras exactly as the uninterrupted one would),
+``normalization`` (4x4, dataset -> normalized frame), ``adam/<group>/m``,
+``adam/<group>/v`` and, optional,
 ``point_stats`` (N x 4, the densification statistics since the last densification).
 Optional attributes: ``dataset_fingerprint`` (checked on resume), ``imported_from``
 (a scene imported from a PLY file: evaluated and rendered, not resumed).
@@ -23,12 +24,12 @@ import numpy as np
 
 from . import __version__
 from .data.dataset import Normalization
+from .fields.delaunay import DelaunayMesh, build_mesh
 from .files import atomic_path
 from .foam import Foam
-from .mesh import TetMesh, build_mesh
 
 FORMAT_VERSION = 1
-REQUIRED = ("points", "density_raw", "sh", *TetMesh.CHECKPOINT_ARRAYS, "mesh_points",
+REQUIRED = ("points", "density_raw", "sh", *DelaunayMesh.CHECKPOINT_ARRAYS, "mesh_points",
             "normalization")  # fmt: skip
 
 
@@ -187,7 +188,7 @@ def load_foam(path) -> tuple[Foam, dict]:
         mesh_points = f["mesh_points"][()]
         meta = {key: f.attrs[key] for key in f.attrs}
         meta["normalization"] = Normalization.from_matrix(f["normalization"][()])
-        stored_mesh = {name: f[name][()] for name in TetMesh.CHECKPOINT_ARRAYS}
+        stored_mesh = {name: f[name][()] for name in DelaunayMesh.CHECKPOINT_ARRAYS}
         if "point_stats" in f:
             meta["point_stats"] = f["point_stats"][()]
         meta["adam"] = {

@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from .fields import FIELD_NAMES
+from .fields import DEFAULT_FIELD, FIELD_NAMES
 from .optim import Schedule
 from .validation import AT_LEAST_0, AT_LEAST_1, FRACTION, POSITIVE, Range, check_fields
 
@@ -21,9 +21,10 @@ class TrainConfig:
 
     iterations: int = 4000
     seed: int = 0
-    # The field the foam's values define: "tet" (linear in the Delaunay tets) or
-    # "voronoi" (constant per Voronoi cell: the published Radiant Foam model).
-    field: str = "tet"
+    # The field the foam's values define (radfoam_cl/fields/, FIELD_NAMES): "tet"
+    # (linear inside each Delaunay cell) or "voronoi" (constant per cell of the dual:
+    # the published Radiant Foam model).
+    field: str = DEFAULT_FIELD
     sh_degree: int = 1
     init_points: int = 4000  # SfM points sampled when the dataset has them, else random
     # Added to SfM points (at least this many; more when there are fewer SfM points than
@@ -51,7 +52,7 @@ class TrainConfig:
     # forward-facing ones do).
     shell_radius: float = 4.0
     # Raw density of the shell at init. Transparent like the inner points: an opaque
-    # shell's density is interpolated into the long tets between it and the scene (fog);
+    # shell's density is interpolated into the long cells between it and the scene (fog);
     # measured 3.4 dB worse on the built-in scene (benchmarks/README.md).
     shell_density: float = -3.0
     crop_size: int = 64  # square random crops; 0 = whole images
@@ -105,8 +106,8 @@ class TrainConfig:
     warmup: int = 50
     adam_eps: float = 1e-15
     rebuild_every: int = 100
-    rebuild_on_inversion: bool = True  # also rebuild when a check finds inverted tets ...
-    # ... more than this share of all tets. A few slivers invert under the smallest moves
+    rebuild_on_inversion: bool = True  # also rebuild when a check finds inverted cells ...
+    # ... more than this share of the mesh's cells. A few slivers invert under the smallest moves
     # at nearly every check; a rebuild each time (scipy Delaunay on the host while the
     # device idles) took over half of the training time at 10k-40k points. A ray crossing
     # a barely inverted sliver sees a segment of almost zero length; until the next
@@ -117,10 +118,10 @@ class TrainConfig:
     check_every: int = 10
     checkpoint_every: int = 0  # 0: only at the end
     transmittance_threshold: float = 1e-4
-    max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted tet
+    max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted cell
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
     downsample: int = 1  # COLMAP datasets: train on images at 1/K resolution (1, 2, 4, 8)
-    inverted_tolerance: float = 1e-3  # a tet counts as inverted below -tol * edge^3
+    inverted_tolerance: float = 1e-3  # a mesh cell counts as inverted below -tol * edge^3
     # Opaque datasets (no alpha in any image) are trained on a random background colour
     # per iteration: any transparency left in the foam then costs loss, so it cannot
     # stand in for a darker colour (with a fixed black background it can: fog).
@@ -153,10 +154,10 @@ class TrainConfig:
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
     # ray's pixel colour: surfaces the foam paints in front of where they are (a far
-    # floor, at half its distance) get points where they are. 0: all split in tets.
+    # floor, at half its distance) get points where they are. 0: all by Field.split.
     ray_insert_share: float = 0.0
     ray_insert_reach: float = 2.5
-    split_shell_tets: bool = False  # also split tets that touch the shell (densify.py)
+    split_shell_cells: bool = False  # also split cells that touch the shell (Field.split)
 
     def __post_init__(self):
         check_fields(self, CONFIG_RANGES, CONFIG_CHOICES)
@@ -169,6 +170,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> TrainConfig:
+        values = {RENAMED_OPTIONS.get(name, name): value for name, value in values.items()}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(values) - known
         if unknown:
@@ -195,6 +197,9 @@ class TrainConfig:
             "sh_rest": make(self.lr_sh_rest),
         }
 
+
+# Options by their old names (config files and checkpoints written before the rename).
+RENAMED_OPTIONS = {"split_shell_tets": "split_shell_cells"}
 
 # What each TrainConfig option admits (types come from the annotations).
 CONFIG_RANGES = {

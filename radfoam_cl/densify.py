@@ -89,7 +89,7 @@ def contribution_share(stats: np.ndarray, n_inner: int) -> np.ndarray:
 
 def prune_mask(share: np.ndarray, adjacency, n_inner: int, threshold: float) -> np.ndarray:
     """True for points to keep. A point goes when its share and those of all its mesh
-    neighbours (``adjacency``: CSR start, neighbours, TetMesh.adjacency) are below
+    neighbours (``adjacency``: CSR start, neighbours, DelaunayMesh.adjacency) are below
     ``threshold``: a negligible point next to a visible one may still shape the visible
     one's cells. The shell (rows from n_inner) always stays."""
     start, neighbours = adjacency

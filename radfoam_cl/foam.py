@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .fields import Field, field_for
-from .mesh import TetMesh, build_mesh
+from .fields import DEFAULT_FIELD, Field, field_for
+from .fields.delaunay import DelaunayMesh, build_mesh
 
 if TYPE_CHECKING:
     from .foam_device import FoamOnDevice
@@ -57,8 +57,10 @@ class Foam:
     sh: (N, K, 3) with K = (deg+1)^2, deg in 0..3; colour = max(0, 0.5 + sum Y_k sh_k).
     """
 
-    def __init__(self, points, density_raw, sh, field: str = "tet", mesh: TetMesh | None = None):
-        """``mesh``: reuse these tables instead of tetrahedralizing (the caller vouches
+    def __init__(
+        self, points, density_raw, sh, field: str = DEFAULT_FIELD, mesh: DelaunayMesh | None = None
+    ):
+        """``mesh``: reuse these tables instead of triangulating (the caller vouches
         that they belong to ``points``)."""
         self.field_model: Field = field_for(field)
         points = np.asarray(points)
@@ -74,7 +76,7 @@ class Foam:
             if not np.isfinite(values).all():
                 raise ValueError(f"{name} has non-finite values")
         self.field = field
-        self.mesh: TetMesh = build_mesh(points) if mesh is None else mesh
+        self.mesh: DelaunayMesh = build_mesh(points) if mesh is None else mesh
         self.points = np.ascontiguousarray(points, dtype=np.float32)
         self.density_raw = np.ascontiguousarray(density_raw, dtype=np.float32)
         self.sh = np.ascontiguousarray(sh, dtype=np.float32)

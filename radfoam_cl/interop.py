@@ -12,7 +12,7 @@ they are. Written here as well: float ``color_dc_0..2`` (the DC term unquantized
 official uint8 colour washes colours out) and header comments saying the field, the SH
 degree, the number of shell points and the run's normalization, so that importing a
 file written here restores the run. A file without them (the official code's) is read
-as the Voronoi field (the published model) in its dataset's world frame.
+as the official model's field (fields.OFFICIAL_FIELD) in its dataset's world frame.
 
 Coordinates and densities are written in the dataset's world frame (x_world = x_run /
 scale + centre, density_world = density_run * scale: optical depth is invariant), so
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .data.dataset import Normalization
+from .fields import FIELD_NAMES, OFFICIAL_FIELD
 from .files import atomic_path
 from .foam import Foam
 
@@ -70,12 +71,12 @@ def _comments(foam: Foam, normalization: Normalization, n_shell: int) -> list[st
 
 def write_radfoam_ply(path, foam: Foam, normalization: Normalization, n_shell: int = 0) -> Path:
     """The official scene.ply layout (plus the float DC term and our header comments).
-    The adjacency is of a fresh Delaunay tetrahedralization of the points, as the
+    The adjacency is of a fresh Delaunay triangulation of the points, as the
     official tracer's always is (a checkpoint's mesh is of the positions at its last
     rebuild)."""
     from plyfile import PlyData, PlyElement
 
-    from .mesh import build_mesh
+    from .fields.delaunay import build_mesh
 
     sh = np.asarray(foam.sh, np.float32)
     n, k = sh.shape[0], sh.shape[1]
@@ -203,8 +204,8 @@ def read_radfoam_ply(path, world_normalization: Normalization | None = None) -> 
         normalization = world_normalization or Normalization()
     points = (world - normalization.centre) * normalization.scale
     density_raw = inverse_softplus(sigma_world / normalization.scale).astype(np.float32)
-    field = stated.get("field", ["voronoi"])[0]
-    if field not in ("tet", "voronoi"):
+    field = stated.get("field", [OFFICIAL_FIELD])[0]
+    if field not in FIELD_NAMES:
         raise PlyFormatError(f"{path}: unknown field {field!r}")
     foam = Foam(points.astype(np.float32), density_raw, sh, field=field)
     n_shell = int(stated.get("n_shell", ["0"])[0])

@@ -10,8 +10,8 @@ import numpy as np
 
 from .camera import Camera
 from .device import Device, as_float4, get_device
+from .fields.delaunay import check_coordinate_range
 from .foam import FIXED_POINT_SCALE, Foam, Gradients
-from .mesh import check_coordinate_range
 
 DEFAULT_MAX_STEPS = 100_000
 
@@ -39,7 +39,7 @@ class RenderOutput:
     rgb: np.ndarray  # (R, 3) or (H, W, 3)
     alpha: np.ndarray  # (R,) or (H, W)
     depth: np.ndarray  # (R,) or (H, W), expected termination distance (not / alpha)
-    steps: np.ndarray  # (R,) or (H, W) int32, tets visited
+    steps: np.ndarray  # (R,) or (H, W) int32, cells visited
     kernel_seconds: dict[str, float] = field(default_factory=dict)
     total_seconds: float = 0.0
     # (R,) or (H, W): sum_i T_i int w t^2, the second moment of the termination

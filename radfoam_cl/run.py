@@ -320,8 +320,8 @@ def import_run(
 ) -> dict:
     """A run folder holding the scene of ``ply`` (the official scene.ply, or one written
     by ``export_run``) for the dataset ``data``, which ``eval`` and ``render`` accept.
-    A file without our header comments is the official model: the Voronoi field, in
-    the dataset's world frame. Returns what was imported."""
+    A file without our header comments is the official model (fields.OFFICIAL_FIELD),
+    in the dataset's world frame. Returns what was imported."""
     from .checkpoint import save_foam_checkpoint
     from .config import TrainConfig
     from .data.dataset import dataset_fingerprint, load_dataset
@@ -337,7 +337,10 @@ def import_run(
     dataset = load_dataset(data, "train", background, None, downsample)
     scene = read_radfoam_ply(ply, world_normalization=dataset.normalization)
     if not scene.field_stated:
-        report(f"note: {ply.name} does not say its field: read as the official Voronoi model")
+        report(
+            f"note: {ply.name} does not say its field: read as the official model "
+            f"(field {scene.foam.field!r})"
+        )
     overrides = {"field": scene.foam.field, "sh_degree": scene.foam.sh_degree,
                  "downsample": downsample, "background": list(background)}  # fmt: skip
     config = config_for_dataset(dataset, "default", overrides)

@@ -4,7 +4,7 @@ Per iteration: one random crop of one training image is rendered, the loss and i
 gradient image computed, the gradients back-propagated and Adam stepped. Parameters,
 gradients and moments stay on the device; the host reads back the loss (and the
 gradient/inversion status) every ``check_every`` iterations, and rebuilds the
-Delaunay mesh on a schedule or when a tet inverts.
+Delaunay mesh on a schedule or when its cells invert.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (
 from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask
 from .device import Device, as_float4, get_device
+from .fields.delaunay import build_mesh
 from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss, PixelSamples, QuantileLoss
-from .mesh import build_mesh
 from .optim import Adam
 from .rendering import (
     RenderConfig,
@@ -506,7 +506,7 @@ class Trainer:
         )
 
     def rebuild_mesh(self) -> None:
-        """Re-tetrahedralize the current points (Morton-ordered, shell last) and move
+        """Rebuild the mesh on the current points (Morton-ordered, shell last) and move
         every parameter, Adam moment and statistic with its point."""
         foam = self.state.foam
         foam.download(self.device)
@@ -565,7 +565,7 @@ class Trainer:
             error = error * camera_distances(foam.points, self.dataset.cameras)
         n_rays = int(round(config.ray_insert_share * n_add))
         new_points, new_density, new_sh = foam.field_model.split(
-            foam, error, n_inner, n_add - n_rays, state.rng, shell=config.split_shell_tets
+            foam, error, n_inner, n_add - n_rays, state.rng, shell=config.split_shell_cells
         )
         if n_rays:
             ray_points, ray_density, ray_sh = self._points_on_rays(n_rays)
@@ -771,7 +771,7 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
 
 # Device bytes per point beyond its SH values: position (float4), density, sigma,
 # contribution and statistics, their fixed-point gradients and Adam moments, and the
-# mesh: ~6.5 Delaunay tets per point (vertices and neighbours, int4 each) or adjacency.
+# mesh: ~6.5 Delaunay cells per point (vertices and neighbours, int4 each) or adjacency.
 BYTES_PER_POINT = 16 + 4 + 4 + 4 + 16 + 8 * 5 + 2 * 4 * 4 + 7 * 32
 # Per SH value (float32 parameter, int64 gradient, float32 gradient, two Adam moments).
 BYTES_PER_SH_VALUE = 4 + 8 + 4 + 2 * 4

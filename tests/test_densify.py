@@ -9,9 +9,9 @@ from conftest import tiny_config
 
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.densify import contribution_share, count_to_add, prune_mask
+from radfoam_cl.fields.delaunay import build_mesh
 from radfoam_cl.fields.tet import split_points
 from radfoam_cl.fields.voronoi import cell_radii, split_cells
-from radfoam_cl.mesh import build_mesh
 from radfoam_cl.train import Trainer
 
 

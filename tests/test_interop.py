@@ -13,8 +13,8 @@ from radfoam_cl.cli.main import cli
 import radfoam_cl as rf
 from radfoam_cl.checkpoint import load_foam, save_foam_checkpoint
 from radfoam_cl.data.dataset import Normalization, load_dataset
+from radfoam_cl.fields.delaunay import build_mesh
 from radfoam_cl.interop import SH_C0, read_radfoam_ply, write_radfoam_ply
-from radfoam_cl.mesh import build_mesh
 
 
 def foam_in_world(rng, n=300, sh_degree=2, field="tet"):
@@ -145,7 +145,7 @@ def test_export_import_round_trip_renders_the_same(foam_run, tiny_scene, tmp_pat
     ply = tmp_path / "scene.ply"
     result = runner.invoke(cli, ["export", str(foam_run), str(ply)])
     assert result.exit_code == 0, result.output
-    assert "official viewer shows the same points as constant Voronoi cells" in result.output
+    assert "the official viewer shows the same points as its own (voronoi) field" in result.output
     imported = tmp_path / "imported"
     result = runner.invoke(
         cli, ["import-ply", str(ply), "--out", str(imported), "--data", str(tiny_scene)]

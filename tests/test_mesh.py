@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from radfoam_cl.mesh import FACE_VERTS, build_mesh
+from radfoam_cl.fields.delaunay import FACE_VERTS, build_mesh
 
 
 def check_tables(points, mesh):

@@ -183,3 +183,12 @@ def test_suite_layouts_load_with_the_poses_they_were_written_with(tmp_path, layo
         np.testing.assert_allclose(
             loaded[np.argsort(loaded[:, 0])], points[np.argsort(points[:, 0])], atol=1e-9
         )
+
+
+def test_renamed_options_still_load():
+    """Config files and checkpoints written before an option's rename keep loading."""
+    from radfoam_cl.config import RENAMED_OPTIONS, TrainConfig
+
+    config = TrainConfig.from_dict({"split_shell_tets": True})
+    assert config.split_shell_cells is True
+    assert set(RENAMED_OPTIONS.values()) <= set(TrainConfig.__dataclass_fields__)

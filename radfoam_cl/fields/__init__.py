@@ -8,6 +8,10 @@ from .voronoi import VoronoiField
 
 _FIELDS: dict[str, Field] = {field.name: field for field in (TetField(), VoronoiField())}
 FIELD_NAMES = tuple(_FIELDS)
+#: what rf.Foam and TrainConfig use unless told otherwise
+DEFAULT_FIELD = TetField.name
+#: the field of the official Radiant Foam code's scene.ply (its published model)
+OFFICIAL_FIELD = VoronoiField.name
 
 
 def field_for(name: str) -> Field:
@@ -17,4 +21,12 @@ def field_for(name: str) -> Field:
     return field
 
 
-__all__ = ["FIELD_NAMES", "Field", "TetField", "VoronoiField", "field_for"]
+__all__ = [
+    "DEFAULT_FIELD",
+    "FIELD_NAMES",
+    "OFFICIAL_FIELD",
+    "Field",
+    "TetField",
+    "VoronoiField",
+    "field_for",
+]

@@ -1,6 +1,6 @@
 """The field seam: what a field (a way of turning the points' values into density and
 colour along a ray) tells the rest of radfoam_cl. Both fields live on the points'
-Delaunay tetrahedralization (radfoam_cl/mesh.py); they differ in which of its tables
+Delaunay tetrahedralization (radfoam_cl/fields/delaunay.py); they differ in which of its tables
 the kernels walk, where a ray starts and how it starts there.
 
 The renderer asks a Field for its kernels' stage, the topology arguments they take

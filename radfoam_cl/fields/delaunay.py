@@ -31,7 +31,7 @@ BOX_SEARCH_MAX = 64
 
 
 @dataclass
-class TetMesh:
+class DelaunayMesh:
     tets: np.ndarray  # [T, 4] int32, positively oriented (flat interior tets excepted)
     neighbors: np.ndarray  # [T, 4] int32, -1 on the hull
     hull_faces: np.ndarray  # [H, 4] int32: outward-ordered vertex ids, tet*4 + face
@@ -175,7 +175,7 @@ def _flat_mask(points: np.ndarray, simplices: np.ndarray, volumes: np.ndarray) -
     return np.abs(volumes) <= FLAT_TOLERANCE * longest**3
 
 
-def build_mesh(points: np.ndarray) -> TetMesh:
+def build_mesh(points: np.ndarray) -> DelaunayMesh:
     points = validate_points(points)
     try:
         delaunay = Delaunay(points)
@@ -205,7 +205,7 @@ def build_mesh(points: np.ndarray) -> TetMesh:
     hull_tet, hull_face = np.nonzero(nb < 0)
     hull_verts = np.take_along_axis(tets[hull_tet], FACE_VERTS[hull_face], axis=1)
     hull_faces = np.column_stack([hull_verts, hull_tet * 4 + hull_face]).astype(np.int32)
-    return TetMesh(
+    return DelaunayMesh(
         tets=np.ascontiguousarray(tets, dtype=np.int32),
         neighbors=np.ascontiguousarray(nb, dtype=np.int32),
         hull_faces=np.ascontiguousarray(hull_faces),
