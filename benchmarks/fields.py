@@ -2,7 +2,7 @@
 preset and compare them (a benchmark, not a test).
 
     python benchmarks/fields.py [--scenes checker360,text] [--preset quick]
-        [--eval-split test|val] [--set KEY=JSON ...] [--tag NAME]
+        [--eval-split test|val] [--set KEY=JSON ...] [--tag NAME] [--fields tet,voronoi]
 
 Each scene is trained once per field through benchmarks/fidelity.py's run_scene (same
 data, preset, seed and overrides; only TrainConfig.field differs) and evaluated on the
@@ -62,7 +62,13 @@ def main() -> None:
     parser.add_argument("--eval-split", choices=["test", "val"], default="test")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
     parser.add_argument("--tag", default="fields")
+    parser.add_argument(
+        "--fields", default=",".join(FIELDS), help="comma-separated (default: both)"
+    )
     args = parser.parse_args()
+    fields = [f for f in args.fields.split(",") if f]
+    if unknown := set(fields) - set(FIELDS):
+        parser.error(f"unknown field(s): {', '.join(sorted(unknown))}")
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     folders = ensure_scenes([s for s in args.scenes.split(",") if s])
     device = get_device()
@@ -71,7 +77,7 @@ def main() -> None:
     results_file = out_dir / f"{args.tag}.json"
     rows = json.loads(results_file.read_text()) if results_file.exists() else []
     for name, folder in folders.items():
-        for field in FIELDS:
+        for field in fields:
             row = run_scene(
                 name,
                 folder,
