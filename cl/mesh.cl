@@ -1,4 +1,16 @@
-/* Mesh maintenance on the device: has any tet inverted since the last rebuild? */
+/* Mesh maintenance on the device: has any tet inverted since the last rebuild, and
+ * putting the points of inverted tets back where the mesh was built. */
+
+/* Flat interior tets (det ~ 0) are legitimate; only a clearly negative volume counts. */
+INLINE bool is_inverted(int4 t, __global const float4 *points, float tolerance) {
+    float4 p0 = points[t.x];
+    float4 u = points[t.y] - p0, v = points[t.z] - p0, w = points[t.w] - p0;
+    float det = u.x * (v.y * w.z - v.z * w.y) - u.y * (v.x * w.z - v.z * w.x) +
+                u.z * (v.x * w.y - v.y * w.x);
+    float scale = u.x * u.x + u.y * u.y + u.z * u.z;
+    scale = scale * sqrt(scale);
+    return det < -tolerance * scale;
+}
 
 __kernel void count_inverted_tets(const int n_tets,
                                   __global const float4 *points,  // [N]
@@ -7,13 +19,34 @@ __kernel void count_inverted_tets(const int n_tets,
                                   __global int *count) {          // [1]
     int gid = get_global_id(0);
     if (gid >= n_tets) return;
+    if (is_inverted(tets[gid], points, tolerance)) atomic_inc(count);
+}
+
+/* The vertices of inverted tets (every writer writes 1: no race on the result). */
+__kernel void mark_inverted_vertices(const int n_tets,
+                                     __global const float4 *points,  // [N]
+                                     __global const int4 *tets,      // [T]
+                                     const float tolerance,
+                                     __global int *marked) {         // [N] 1 = marked, in/out
+    int gid = get_global_id(0);
+    if (gid >= n_tets) return;
     int4 t = tets[gid];
-    float4 p0 = points[t.x];
-    float4 u = points[t.y] - p0, v = points[t.z] - p0, w = points[t.w] - p0;
-    float det = u.x * (v.y * w.z - v.z * w.y) - u.y * (v.x * w.z - v.z * w.x) +
-                u.z * (v.x * w.y - v.y * w.x);
-    float scale = u.x * u.x + u.y * u.y + u.z * u.z;
-    scale = scale * sqrt(scale);
-    /* Flat interior tets (det ~ 0) are legitimate; only a clearly negative volume counts. */
-    if (det < -tolerance * scale) atomic_inc(count);
+    if (!is_inverted(t, points, tolerance)) return;
+    marked[t.x] = 1;
+    marked[t.y] = 1;
+    marked[t.z] = 1;
+    marked[t.w] = 1;
+}
+
+/* Marked points go back to where the mesh was built, where every tet was positive,
+ * and lose the momentum that moved them (the first Adam moment of their position). */
+__kernel void restore_marked_points(const int n_points,
+                                    __global const int *marked,          // [N]
+                                    __global const float4 *mesh_points,  // [N] at the build
+                                    __global float4 *points,             // [N]
+                                    __global float4 *position_moment1) { // [N] Adam m
+    int gid = get_global_id(0);
+    if (gid >= n_points || !marked[gid]) return;
+    points[gid] = mesh_points[gid];
+    position_moment1[gid] = (float4)(0.0f);
 }

@@ -115,6 +115,11 @@ class TrainConfig:
     # save 15% of the time at the quick preset (PSNR within noise on three scenes) and
     # 21% at the default one, but cost checker360 0.65 dB there (benchmarks/README.md).
     inverted_rebuild_share: float = 1e-3
+    # At a check, the points of inverted tets first go back to where the mesh was built
+    # (their position momentum zeroed), which makes those tets positive again; only
+    # inversions left after that count toward inverted_rebuild_share. Between rebuilds
+    # a point then moves at most as far as it can without inverting a tet.
+    restore_inverted: bool = False
     check_every: int = 10
     checkpoint_every: int = 0  # 0: only at the end
     transmittance_threshold: float = 1e-4

@@ -117,6 +117,10 @@ class Adam:
                 np.float32(decay),
             )
 
+    def moment_buffers(self, name: str, n_floats: int):
+        """The (m, v) device buffers of parameter group ``name`` (made, zero, if new)."""
+        return self._moment_buffers(name, n_floats)
+
     def state(self) -> AdamState:
         import pyopencl as cl
 

@@ -286,6 +286,7 @@ class Trainer:
             self.device.queue, self.zero_depth, np.float32(0), 0, self.zero_depth.size
         )
         self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
+        self._mesh_points = None  # (mesh_points, its device copy, marks): restore_inverted
         self.render_config = RenderConfig(
             (0.0, 0.0, 0.0),
             config.transmittance_threshold,
@@ -505,6 +506,37 @@ class Trainer:
             self.state.foam, self.device, self.config.inverted_tolerance, self.inverted
         )
 
+    def restore_inverted(self) -> int:
+        """Put the inner points of inverted tets back where the mesh was built and zero
+        their position momentum (TrainConfig.restore_inverted); returns how many."""
+        import pyopencl as cl
+
+        state, device = self.state, self.device
+        foam = state.foam
+        n, n_inner = foam.n_points, foam.n_points - state.n_shell
+        if self._mesh_points is None or self._mesh_points[0] is not state.mesh_points:
+            host = as_float4(state.mesh_points)
+            buf = cl.Buffer(device.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                            hostbuf=host)  # fmt: skip
+            marked = cl.Buffer(device.context, cl.mem_flags.READ_WRITE, size=4 * n)
+            self._mesh_points = (state.mesh_points, buf, marked)
+        _, mesh_points, marked = self._mesh_points
+        cl.enqueue_fill_buffer(device.queue, marked, np.int32(0), 0, 4 * n)
+        foam.field_model.mark_inverted(foam, device, self.config.inverted_tolerance, marked)
+        moment1, _ = state.adam.moment_buffers("points", 4 * n_inner)
+        device.launch(
+            device.kernel("mesh", "restore_marked_points"),
+            n_inner,
+            np.int32(n_inner),
+            marked,
+            mesh_points,
+            foam.device_buffers(device)["points"],
+            moment1,
+        )
+        flags = np.empty(n_inner, dtype=np.int32)
+        cl.enqueue_copy(device.queue, flags, marked)  # (the inner points come first)
+        return int(flags.sum())
+
     def rebuild_mesh(self) -> None:
         """Rebuild the mesh on the current points (Morton-ordered, shell last) and move
         every parameter, Adam moment and statistic with its point."""
@@ -629,6 +661,18 @@ class Trainer:
         inverted = self.count_inverted()
         rebuilt = False
         changes = {"pruned": 0, "added": 0}
+        scheduled = (
+            self.state.iteration in self.densify_steps
+            or self.state.iteration % self.config.rebuild_every == 0
+        )
+        restored = 0
+        # A restored point can leave a tet inverted against neighbours that moved on: a
+        # few rounds, each restoring the points of what is still inverted.
+        for _ in range(RESTORE_ROUNDS if self.config.restore_inverted and not scheduled else 0):
+            if inverted == 0:
+                break
+            restored += self.restore_inverted()
+            inverted = self.count_inverted()
         if self.state.iteration in self.densify_steps:
             with self._stage("densify"):
                 changes = self.densify()
@@ -646,6 +690,7 @@ class Trainer:
             "psnr": values.psnr,
             "points": self.state.foam.n_points,
             "inverted": inverted,
+            "restored": restored,
             "rebuilt": rebuilt,
             "distortion": (
                 self.distortion.mean_value() if self.config.distortion_weight > 0 else 0.0
@@ -768,6 +813,9 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
     points[repeats] += rng.normal(0, scale, (len(repeats), 3))
     return points
 
+
+# Rounds of TrainConfig.restore_inverted per check (Trainer.check).
+RESTORE_ROUNDS = 3
 
 # Device bytes per point beyond its SH values: position (float4), density, sigma,
 # contribution and statistics, their fixed-point gradients and Adam moments, and the

@@ -288,3 +288,34 @@ def test_half_resolution_of_a_distorted_camera_averages_its_rays(rng):
     assert (half.width, half.height, half.model) == (3, 2, "opencv") and small.shape == (2, 3, 3)
     block = table.reshape(4, 6, 3)[2:4, 2:4].reshape(-1, 3).mean(axis=0)
     np.testing.assert_allclose(half.ray_table[1 * 3 + 1], block / np.linalg.norm(block))
+
+
+def test_restoring_the_points_of_inverted_tets(device, dataset):
+    """TrainConfig.restore_inverted: a point pushed through its neighbours inverts tets;
+    restoring puts it (and only the points of inverted tets) back where the mesh was
+    built, with zero position momentum, and the tets are positive again."""
+    from radfoam_cl.device import as_float4
+
+    trainer = Trainer(tiny_config(iterations=10, restore_inverted=True), dataset, device)
+    trainer.train(progress=False)
+    state = trainer.state
+    foam = state.foam
+    buffers = foam.device_buffers(device)
+    n_inner = foam.n_points - state.n_shell
+    moment1, _ = state.adam.moment_buffers("points", 4 * n_inner)
+    cl.enqueue_fill_buffer(device.queue, moment1, np.float32(1.0), 0, 16 * n_inner)
+    moved = state.mesh_points.astype(np.float32)
+    victim = int(np.argmin(np.linalg.norm(moved[:n_inner], axis=1)))
+    moved[victim] += 0.4  # far beyond its neighbours
+    cl.enqueue_copy(device.queue, buffers["points"], as_float4(moved))
+    assert trainer.count_inverted() > 0
+    restored = trainer.restore_inverted()
+    assert 0 < restored < n_inner // 10
+    assert trainer.count_inverted() == 0
+    points = np.empty((foam.n_points, 4), np.float32)
+    cl.enqueue_copy(device.queue, points, buffers["points"])
+    m = np.empty((n_inner, 4), np.float32)
+    cl.enqueue_copy(device.queue, m, moment1)
+    back = np.all(points[:, :3] == state.mesh_points.astype(np.float32), axis=1)
+    assert back[victim] and back.sum() == foam.n_points  # the others had not moved
+    assert (m == 0).all(axis=1).sum() == restored and not m[victim].any()

@@ -48,6 +48,20 @@ class Field(ABC):
         cl.enqueue_copy(device.queue, count, counter)
         return int(count[0])
 
+    def mark_inverted(self, foam, device, tolerance: float, marked) -> None:
+        """Set marked[i] = 1 (an int32 device buffer per point, not cleared here) for
+        the vertices of the mesh's inverted tets (as count_inverted counts them)."""
+        buffers = foam.device_buffers(device)
+        device.launch(
+            device.kernel("mesh", "mark_inverted_vertices"),
+            foam.mesh.n_tets,
+            np.int32(foam.mesh.n_tets),
+            buffers["points"],
+            buffers["tets"],
+            np.float32(tolerance),
+            marked,
+        )
+
     def describe(self, mesh) -> str:
         """What the foam's cells are, for repr: e.g. "81173 tets"."""
         return f"{mesh.n_tets} tets"
