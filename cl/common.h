@@ -292,6 +292,9 @@ INLINE SegmentIntegral segment_integral(float a, float b) {
  * the incoming gradients to |g| <= 1 first.  A non-finite or out-of-range contribution
  * is counted in status[0] / status[1] and the host raises: never silently dropped. */
 #pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+#ifndef CLANG_ATOMICS
+#define CLANG_ATOMICS 0
+#endif
 #define FIXED_POINT_SCALE 1073741824.0f /* 2^30 */
 #define FIXED_POINT_LIMIT 4.5e15f       /* ~2^52: far below overflow of the sums */
 
@@ -307,7 +310,14 @@ INLINE void atomic_add_fixed(volatile __global long *target, float value,
     }
     /* Round half away from zero with a plain cast: convert_long_rte is a slow library
      * call on PoCL, and was most of the backward pass's time. */
-    atom_add(target, (long)(scaled + (scaled >= 0.0f ? 0.5f : -0.5f)));
+    long fixed = (long)(scaled + (scaled >= 0.0f ? 0.5f : -0.5f));
+#if CLANG_ATOMICS
+    /* The host defines this for clang-built devices (PoCL): inline, relaxed order
+     * (integer sums need no ordering), the same sums. */
+    __atomic_fetch_add(target, fixed, __ATOMIC_RELAXED);
+#else
+    atom_add(target, fixed);
+#endif
 }
 
 /* Where a backward pass sums its per-point gradients (fixed point). */

@@ -178,6 +178,10 @@ class Device:
         # (RADFOAM_CL_PROFILE=1, or set this attribute), so a training step can be
         # enqueued ahead of the device.
         self.profiling = os.environ.get("RADFOAM_CL_PROFILE", "") not in ("", "0")
+        # Defines every program on this device is built with (beside each call's own).
+        # PoCL compiles with clang, whose __atomic builtins become one inline `lock add`;
+        # its atom_add is a library call (13% of a backward pass's samples).
+        self.build_defines = {"CLANG_ATOMICS": 1} if _is_pocl(platform) else {}
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
         self._local_sizes: dict[tuple, int] = {}
@@ -223,7 +227,7 @@ class Device:
         key = (stage, tuple(sorted(defines.items())))
         program = self._programs.get(key)
         if program is None:
-            program = _build(self.context, stage, defines)
+            program = _build(self.context, stage, {**self.build_defines, **defines})
             self._programs[key] = program
         return program
 
@@ -267,6 +271,10 @@ class Device:
         local_size = self.local_size(kernel) if local_size is None else local_size
         global_size = -(-n_items // local_size) * local_size
         return kernel(self.queue, (global_size,), (local_size,), *args)
+
+
+def _is_pocl(platform) -> bool:
+    return "portable computing language" in platform.name.lower()
 
 
 def kernel_source(stage: str) -> str:

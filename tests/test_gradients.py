@@ -184,6 +184,24 @@ def test_backward_is_deterministic_and_linear(device, rng):
     np.testing.assert_array_equal(zero.contribution, first.contribution)
 
 
+@pytest.mark.parametrize("field", ["tet", "voronoi"])
+def test_inline_and_library_atomics_give_the_same_sums(device, rng, field):
+    """Device.build_defines may pick the compiler's inline atomics (CLANG_ATOMICS);
+    the portable atom_add path must give the same fixed-point sums, bit for bit."""
+    base = random_foam(rng, n_points=200, sh_degree=2)
+    foam = rf.Foam(base.points, base.density_raw, base.sh, field=field)
+    origins, directions = mixed_rays(rng, 64, 64)
+    cotangents = cotangent(rng, len(origins))
+    sums = []
+    for flag in (0, 1):
+        traced = rf.trace(foam, origins, directions, device=device)
+        traced._defines = lambda flag=flag: {"SH_DEGREE": foam.sh_degree, "CLANG_ATOMICS": flag}
+        sums.append(traced.backward(*cotangents))
+    for name in ("points", "density_raw", "sh", "contribution"):
+        np.testing.assert_array_equal(getattr(sums[0], name), getattr(sums[1], name))
+    assert np.abs(sums[0].sh).max() > 0
+
+
 def test_non_finite_cotangent_is_rejected(device, rng):
     foam = random_foam(rng, n_points=100)
     origins, directions = inside_rays(rng, 8)
