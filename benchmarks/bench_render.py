@@ -38,6 +38,11 @@ def parse_args():
     parser.add_argument("--field", choices=["tet", "voronoi"], default="tet")
     parser.add_argument("--compare-native", action="store_true")
     parser.add_argument(
+        "--backward",
+        action="store_true",
+        help="also time rf.trace(...).backward(grad_rgb) on each camera's rays (issue 10)",
+    )
+    parser.add_argument(
         "--sigma", type=float, default=2.0, help="--compare-native: median density (anchor's)"
     )
     parser.add_argument(
@@ -135,6 +140,33 @@ def main():
             f"{best.total_seconds * 1e3:.1f} ms, kernels "
             f"{kernel * 1e3:.1f} ms ({parts} ms)"
         )
+        if args.backward:
+            time_backward(foam, camera, device, args.repeats, rng)
+
+
+def time_backward(foam, camera, device, repeats: int, rng) -> None:
+    """Best of ``repeats``: rf.trace of the camera's rays, then backward of a random
+    colour cotangent with the gradients read back; kernel times and whole calls."""
+    origins, directions = camera.rays()
+    grad_rgb = rng.normal(0.0, 1.0, (len(origins), 3))
+    best = None
+    for _ in range(repeats + 1):  # the first call builds the backward kernel
+        t0 = time.perf_counter()
+        traced = rf.trace(foam, origins, directions, device=device)
+        forward_call = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        traced.backward(grad_rgb)
+        backward_call = time.perf_counter() - t0
+        times = (traced.kernel_seconds["trace"], traced.kernel_seconds["backward"],
+                 forward_call, backward_call)  # fmt: skip
+        if best is None or sum(times) < sum(best):
+            best = times
+    trace, backward, forward_call, backward_call = best
+    print(
+        f"          backward kernel {backward * 1e3:.1f} ms = {backward / trace:.2f}x the "
+        f"trace kernel; rf.trace {forward_call * 1e3:.1f} ms, .backward "
+        f"{backward_call * 1e3:.1f} ms = {backward_call / forward_call:.2f}x"
+    )
 
 
 if __name__ == "__main__":
