@@ -71,7 +71,7 @@ class TrainConfig:
     ssim_weight: float = 0.2
     # The data term beside SSIM: "l1", or "smooth_l1", the official Radiant Foam code's
     # SmoothL1 (Huber, beta 1: half the squared error on colours; it trains with
-    # ssim_weight 0). The defaults were not chosen between them by measurement yet.
+    # ssim_weight 0). Within noise of L1 for both fields (benchmarks/README.md).
     photometric: str = "l1"
     # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
     # the compositing weights' spread along each ray relative to its depth. It pulls
