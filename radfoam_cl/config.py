@@ -118,8 +118,10 @@ class TrainConfig:
     # At a check, the points of inverted tets first go back to where the mesh was built
     # (their position momentum zeroed), which makes those tets positive again; only
     # inversions left after that count toward inverted_rebuild_share. Between rebuilds
-    # a point then moves at most as far as it can without inverting a tet.
-    restore_inverted: bool = False
+    # a point then moves at most as far as it can without inverting a tet. At the quick
+    # preset: rebuilds 107 -> 32 (checker360) and 82 -> 32 (glossy), host mesh time
+    # 17% -> 6% of checker360's run, PSNR within noise (+0.06, -0.17 dB).
+    restore_inverted: bool = True
     check_every: int = 10
     checkpoint_every: int = 0  # 0: only at the end
     transmittance_threshold: float = 1e-4
