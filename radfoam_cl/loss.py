@@ -206,30 +206,47 @@ class PixelSamples:
         return self.grad_samples
 
 
-class DistortionLoss:
+class _RayRegularizer:
+    """Per-ray device buffers of a regularizer, allocated once per ray count, and the
+    mean of its per-ray ``value`` buffer."""
+
+    def __init__(self, device: Device):
+        self.device = device
+        self._n = 0
+
+    def _allocate(self, n: int, **bytes_per_ray: int) -> None:
+        """Buffers ``value`` (one float per ray) and each name in ``bytes_per_ray``."""
+        import pyopencl as cl
+
+        if n == self._n:
+            return
+        ctx, rw = self.device.context, cl.mem_flags.READ_WRITE
+        for name, size in {"value": 4, **bytes_per_ray}.items():
+            setattr(self, name, cl.Buffer(ctx, rw, size=size * n))
+        self._n = n
+
+    def mean_value(self) -> float:
+        """The regularizer (before its weight) averaged over the last call's rays."""
+        import pyopencl as cl
+
+        values = np.empty(self._n, dtype=np.float32)
+        cl.enqueue_copy(self.device.queue, values, self.value)
+        return float(values.mean()) if self._n else 0.0
+
+
+class DistortionLoss(_RayRegularizer):
     """The distortion regularizer (cl/loss.cl ``distortion_gradient``): per ray, the
     spread of the compositing weights along it relative to their mean depth. ``add``
     puts ``weight`` x its mean gradient over the rays into the photometric gradient's
     dL/dalpha and returns the depth and depth_sq gradient buffers for the backward."""
 
     def __init__(self, device: Device, eps: float = 0.05):
-        self.device, self.eps_sq = device, float(eps) ** 2
-        self._n = 0
-
-    def _allocate(self, n: int):
-        import pyopencl as cl
-
-        if n == self._n:
-            return
-        ctx, rw = self.device.context, cl.mem_flags.READ_WRITE
-        self.grad_depth = cl.Buffer(ctx, rw, size=4 * n)
-        self.grad_depth_sq = cl.Buffer(ctx, rw, size=4 * n)
-        self.value = cl.Buffer(ctx, rw, size=4 * n)
-        self._n = n
+        super().__init__(device)
+        self.eps_sq = float(eps) ** 2
 
     def add(self, traced, grad_colour_buf, weight: float):
         n = traced.n_rays
-        self._allocate(n)
+        self._allocate(n, grad_depth=4, grad_depth_sq=4)
         self.device.launch(
             self.device.kernel("loss", "distortion_gradient"),
             n,
@@ -246,39 +263,17 @@ class DistortionLoss:
         )
         return self.grad_depth, self.grad_depth_sq
 
-    def mean_value(self) -> float:
-        """The regularizer (before its weight) averaged over the last ``add``'s rays."""
-        import pyopencl as cl
 
-        values = np.empty(self._n, dtype=np.float32)
-        cl.enqueue_copy(self.device.queue, values, self.value)
-        return float(values.mean()) if self._n else 0.0
-
-
-class QuantileLoss:
+class QuantileLoss(_RayRegularizer):
     """The depth-quantile regularizer (cl/loss.cl ``quantile_gradient``; the official
     Radiant Foam code's): per ray |D(q0) - D(q1)| for two transmittance levels drawn
     per ray and step (``levels``, on the device from a hash of the seed). ``gradient``
-    returns weight x its mean gradient over the rays, for the backward pass."""
-
-    def __init__(self, device: Device):
-        self.device = device
-        self._n = 0
-
-    def _allocate(self, n: int):
-        import pyopencl as cl
-
-        if n == self._n:
-            return
-        ctx, rw = self.device.context, cl.mem_flags.READ_WRITE
-        self.levels_buf = cl.Buffer(ctx, rw, size=8 * n)
-        self.grad = cl.Buffer(ctx, rw, size=8 * n)
-        self.value = cl.Buffer(ctx, rw, size=4 * n)
-        self._n = n
+    returns weight x its mean gradient over the rays, for the backward pass (unreached
+    rays count 0 in ``mean_value``)."""
 
     def levels(self, n: int, seed: int):
         """A device buffer of n float2 transmittance levels (descending) for ``seed``."""
-        self._allocate(n)
+        self._allocate(n, levels_buf=8, grad=8)
         self.device.launch(
             self.device.kernel("loss", "draw_quantile_levels"),
             n,
@@ -300,14 +295,6 @@ class QuantileLoss:
             self.value,
         )
         return self.grad
-
-    def mean_value(self) -> float:
-        """|D0 - D1| averaged over the last ``gradient``'s rays (unreached rays as 0)."""
-        import pyopencl as cl
-
-        values = np.empty(self._n, dtype=np.float32)
-        cl.enqueue_copy(self.device.queue, values, self.value)
-        return float(values.mean()) if self._n else 0.0
 
 
 def photometric_loss(

@@ -34,16 +34,7 @@ class Field(ABC):
         import pyopencl as cl
 
         cl.enqueue_fill_buffer(device.queue, counter, np.int32(0), 0, 4)
-        buffers = foam.device_buffers(device)
-        device.launch(
-            device.kernel("mesh", "count_inverted_tets"),
-            foam.mesh.n_tets,
-            np.int32(foam.mesh.n_tets),
-            buffers["points"],
-            buffers["tets"],
-            np.float32(tolerance),
-            counter,
-        )
+        self._inversion_pass("count_inverted_tets", foam, device, tolerance, counter)
         count = np.zeros(1, dtype=np.int32)
         cl.enqueue_copy(device.queue, count, counter)
         return int(count[0])
@@ -51,15 +42,20 @@ class Field(ABC):
     def mark_inverted(self, foam, device, tolerance: float, marked) -> None:
         """Set marked[i] = 1 (an int32 device buffer per point, not cleared here) for
         the vertices of the mesh's inverted tets (as count_inverted counts them)."""
+        self._inversion_pass("mark_inverted_vertices", foam, device, tolerance, marked)
+
+    @staticmethod
+    def _inversion_pass(kernel: str, foam, device, tolerance: float, out) -> None:
+        """cl/mesh.cl's ``kernel`` over the mesh's tets with the current positions."""
         buffers = foam.device_buffers(device)
         device.launch(
-            device.kernel("mesh", "mark_inverted_vertices"),
+            device.kernel("mesh", kernel),
             foam.mesh.n_tets,
             np.int32(foam.mesh.n_tets),
             buffers["points"],
             buffers["tets"],
             np.float32(tolerance),
-            marked,
+            out,
         )
 
     def describe(self, mesh) -> str:
