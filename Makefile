@@ -26,11 +26,13 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	mkdir -p $(POCL_CACHE_DIR)
+	sh tests/ensure_pocl.sh $(BIN)/python
 	sh tests/ensure_chromium.sh
 	$(BIN)/pytest -q tests
 
 demo: $(STAMP)
 	mkdir -p $(POCL_CACHE_DIR)
+	sh tests/ensure_pocl.sh $(BIN)/python
 	$(BIN)/radfoam demo --out demo_out
 
 bench: $(STAMP)

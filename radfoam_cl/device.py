@@ -16,6 +16,9 @@ from importlib import resources
 import numpy as np
 
 ENV_VAR = "RADFOAM_CL_DEVICE"
+# Rays per work-item of the packet forward on CPU devices (1: the scalar kernel).
+LANES_ENV_VAR = "RADFOAM_CL_LANES"
+CPU_LANES = 8
 LOCAL_SIZE = 64
 
 NO_PLATFORM_HELP = (
@@ -122,6 +125,54 @@ def _rank(info: DeviceInfo):
     )
 
 
+PROBE_SOURCE = "__kernel void probe(__global int *out) { out[get_global_id(0)] = 1; }"
+
+
+@functools.cache
+def build_failure(info: DeviceInfo) -> str | None:
+    """Why ``info``'s compiler cannot build a one-line kernel (the log's first error
+    line), or None where it can. A PoCL whose LLVM predates the CPU fails every build
+    this way ("unknown target CPU 'generic'": PyPI's PoCL 3.0 has LLVM 14, which does
+    not know AMD Zen 5), so the automatic choice skips such a device."""
+    cl = _cl()
+    try:
+        device = _cl().get_platforms()[info.platform_index].get_devices()[info.device_index]
+        cl.Program(cl.Context([device]), PROBE_SOURCE).build()
+    except Exception as exc:  # any failure means: not usable
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        errors = [line for line in lines if "error" in line.lower() and "clBuild" not in line]
+        return (errors or lines or [type(exc).__name__])[0][:200]
+    return None
+
+
+def _automatic_choice(infos: list[DeviceInfo]) -> DeviceChoice:
+    """The first device by _rank whose compiler works."""
+    ranked = sorted(infos, key=_rank)
+    best = next((info for info in ranked if build_failure(info) is None), ranked[0])
+    why = "first GPU" if best.device_type == "gpu" else "no GPU found; first CPU device"
+    return _first_that_builds(ranked, f"{why} (set {ENV_VAR} to choose another)")
+
+
+def _first_that_builds(candidates: list[DeviceInfo], why: str) -> DeviceChoice:
+    """The first of ``candidates`` that builds kernels, the others' failures in the
+    reason; a DeviceError saying what failed and what to install if none does."""
+    skipped = []
+    for info in candidates:
+        failure = build_failure(info)
+        if failure is None:
+            if skipped:
+                why += f"; skipped, as it cannot build kernels: {'; '.join(skipped)}"
+            return DeviceChoice(info, why)
+        skipped.append(f"{info.label} {info.description}: {failure}")
+    raise DeviceError(
+        "no OpenCL device can build kernels: "
+        + "; ".join(skipped)
+        + ". PyPI's PoCL (LLVM 14) does not know CPUs newer than it (AMD Zen 5): install "
+        "your distribution's PoCL (Debian/Ubuntu: `apt-get install pocl-opencl-icd`) "
+        "or a GPU driver"
+    )
+
+
 def choose_device(spec: str | None = None) -> DeviceChoice:
     """The device radfoam_cl would use, and why.
 
@@ -135,9 +186,7 @@ def choose_device(spec: str | None = None) -> DeviceChoice:
     if spec is None:
         spec = os.environ.get(ENV_VAR) or None
     if spec is None:
-        best = min(infos, key=_rank)
-        why = "first GPU" if best.device_type == "gpu" else "no GPU found; first CPU device"
-        return DeviceChoice(best, f"{why} (set {ENV_VAR} to choose another)")
+        return _automatic_choice(infos)
     spec = spec.strip()
     match = re.fullmatch(r"(\d+):(\d+)", spec)
     if match:
@@ -153,12 +202,16 @@ def choose_device(spec: str | None = None) -> DeviceChoice:
             return DeviceChoice(ranked[index], f"{ENV_VAR}={spec}")
         raise DeviceError(f"{ENV_VAR}={spec}: only {len(ranked)} device(s) (see `radfoam devices`)")
     needle = spec.lower()
-    for info in ranked:
-        haystack = (
-            f"{info.platform_name} {info.platform_version} {info.device_name} {info.device_type}"
-        )
-        if needle in haystack.lower():
-            return DeviceChoice(info, f"{ENV_VAR}={spec} matches")
+    matches = [
+        info
+        for info in ranked
+        if needle
+        in f"{info.platform_name} {info.platform_version} {info.device_name} "
+        f"{info.device_type}".lower()
+    ]
+    if matches:
+        # Of several matches (two PoCLs, say), the first whose compiler works.
+        return _first_that_builds(matches, f"{ENV_VAR}={spec} matches")
     raise DeviceError(f"{ENV_VAR}={spec}: matches no OpenCL device (see `radfoam devices`)")
 
 
@@ -182,6 +235,7 @@ class Device:
         # PoCL compiles with clang, whose __atomic builtins become one inline `lock add`;
         # its atom_add is a library call (13% of a backward pass's samples).
         self.build_defines = {"CLANG_ATOMICS": 1} if _is_pocl(platform) else {}
+        self.packet_lanes = _packet_lanes(choice.info.device_type)
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
         self._local_sizes: dict[tuple, int] = {}
@@ -271,6 +325,18 @@ class Device:
         local_size = self.local_size(kernel) if local_size is None else local_size
         global_size = -(-n_items // local_size) * local_size
         return kernel(self.queue, (global_size,), (local_size,), *args)
+
+
+def _packet_lanes(device_type: str) -> int:
+    """Rays one work-item walks in vector lanes in the forward pass: CPU_LANES on a CPU
+    (whose cores run a work-item's walk as scalar code), 1 elsewhere (a GPU's SIMT
+    hardware packs work-items itself); RADFOAM_CL_LANES (1, 8 or 16) overrides."""
+    spec = os.environ.get(LANES_ENV_VAR, "").strip()
+    if not spec:
+        return CPU_LANES if device_type == "cpu" else 1
+    if spec not in ("1", "8", "16"):
+        raise DeviceError(f"{LANES_ENV_VAR}={spec}: must be 1, 8 or 16")
+    return int(spec)
 
 
 def _is_pocl(platform) -> bool:

@@ -17,7 +17,13 @@ def fake_devices():
     ]
 
 
-def test_gpu_preferred_and_choice_independent_of_platform_order(monkeypatch):
+@pytest.fixture
+def compilers_work(monkeypatch):
+    """The fake devices' compilers all build kernels."""
+    monkeypatch.setattr(device_module, "build_failure", lambda info: None)
+
+
+def test_gpu_preferred_and_choice_independent_of_platform_order(monkeypatch, compilers_work):
     monkeypatch.delenv(device_module.ENV_VAR, raising=False)
     monkeypatch.setattr(device_module, "list_devices", fake_devices)
     assert rf.choose_device().info.device_type == "gpu"
@@ -31,7 +37,7 @@ def test_gpu_preferred_and_choice_independent_of_platform_order(monkeypatch):
     assert "no GPU" in rf.choose_device().reason
 
 
-def test_spec_forms(monkeypatch):
+def test_spec_forms(monkeypatch, compilers_work):
     monkeypatch.setattr(device_module, "list_devices", fake_devices)
     assert rf.choose_device("1:0").info.platform_version.endswith("3.0-rc2")
     assert rf.choose_device("nvidia").info.device_type == "gpu"
@@ -43,6 +49,33 @@ def test_spec_forms(monkeypatch):
     for bad in ("7:0", "amd", "9"):
         with pytest.raises(rf.DeviceError, match="radfoam devices"):
             rf.choose_device(bad)
+
+
+def test_devices_that_cannot_build_are_skipped(monkeypatch):
+    """PyPI's PoCL (LLVM 14) fails every build on CPUs its LLVM does not know (AMD Zen
+    5); the automatic choice and a substring match take the next device that builds."""
+    monkeypatch.delenv(device_module.ENV_VAR, raising=False)
+    cpus = [d for d in fake_devices() if d.device_type == "cpu"]
+    monkeypatch.setattr(device_module, "list_devices", lambda: cpus)
+    broken = "error: unknown target CPU 'generic'"
+    monkeypatch.setattr(
+        device_module,
+        "build_failure",
+        lambda info: broken if "3.0-rc2" in info.platform_version else None,
+    )
+    for choice in (rf.choose_device(), rf.choose_device("pocl")):
+        assert choice.info.platform_version.endswith("5.0+debian")
+        assert broken in choice.reason
+    assert rf.choose_device("1:0").info.platform_version.endswith("3.0-rc2")  # as asked
+    monkeypatch.setattr(device_module, "build_failure", lambda info: broken)
+    with pytest.raises(rf.DeviceError, match="apt-get install pocl-opencl-icd"):
+        rf.choose_device()
+    with pytest.raises(rf.DeviceError, match="unknown target CPU"):
+        rf.choose_device("pocl")
+
+
+def test_real_device_probe_builds():
+    assert device_module.build_failure(rf.choose_device("pocl").info) is None
 
 
 def test_no_platform_is_one_clear_error(monkeypatch):
