@@ -51,17 +51,23 @@ INLINE float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
  * mutually consistent and the walk cannot cycle around a vertex.  Both terms vanish
  * only when the edge projects to a point (the ray runs along it); that case falls
  * back to a fixed sign and relies on the step cap. */
-INLINE float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
-    bool flip = ida > idb;
-    vec2 u = flip ? qb : qa;
-    vec2 v = flip ? qa : qb;
-    float c = cross2(u, v);
-    if (c == 0.0f) {
-        float first = u.y - v.y, second = v.x - u.x;
-        float tie = first != 0.0f ? first : (second != 0.0f ? second : 1.0f);
-        c = tie > 0.0f ? TIE_VALUE : -TIE_VALUE;
+#define DEFINE_EDGE_CROSS(NAME, T, IT)                                                   \
+    INLINE T NAME(T ax, T ay, IT ida, T bx, T by, IT idb) {                             \
+        IT flip = ida > idb;                                                            \
+        T ux = flip ? bx : ax, uy = flip ? by : ay;                                     \
+        T vx = flip ? ax : bx, vy = flip ? ay : by;                                     \
+        T c = ux * vy - uy * vx;                                                        \
+        T first = uy - vy, second = vx - ux;                                            \
+        T tie = first != 0.0f ? first : (second != 0.0f ? second : (T)(1.0f));          \
+        c = c == 0.0f ? (tie > 0.0f ? (T)(TIE_VALUE) : (T)(-TIE_VALUE)) : c;            \
+        return flip ? -c : c;                                                           \
     }
-    return flip ? -c : c;
+/* A macro over the float type T and its int type IT, so the packet walk (LANES rays in
+ * vector lanes, tet_trace.cl) tests edges with exactly this code. */
+DEFINE_EDGE_CROSS(edge_cross_xy, float, int)
+
+INLINE float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
+    return edge_cross_xy(qa.x, qa.y, ida, qb.x, qb.y, idb);
 }
 
 /* Orthonormal basis (e1, e2) with e1 x e2 = d for a unit d, without branches on the
@@ -74,33 +80,50 @@ INLINE void ray_basis(float4 d, float4 *e1, float4 *e2) {
     *e2 = (float4)(b, sgn + d.y * d.y * a, -d.y, 0.0f);
 }
 
-/* Real SH basis, 3DGS sign convention, evaluated at a unit direction. */
-INLINE void sh_basis(float4 d, float *basis) {
-    basis[0] = 0.28209479f;
+/* Real SH basis, 3DGS sign convention, evaluated at a unit direction (x, y, z).  A
+ * macro over the float type T, so the packet walk (LANES rays in vector lanes) uses
+ * this very code with T a vector type. */
+#define DEFINE_SH_BASIS(NAME, T)                                                         \
+    INLINE void NAME(T x, T y, T z, T *basis) {                                         \
+        basis[0] = (T)(0.28209479f);                                                    \
+        SH_BASIS_DEGREE1(T)                                                             \
+        SH_BASIS_DEGREE2(T)                                                             \
+        SH_BASIS_DEGREE3(T)                                                             \
+    }
 #if SH_DEGREE >= 1
-    float x = d.x, y = d.y, z = d.z;
-    basis[1] = -0.48860251f * y;
-    basis[2] = 0.48860251f * z;
+#define SH_BASIS_DEGREE1(T)                                                              \
+    basis[1] = -0.48860251f * y;                                                        \
+    basis[2] = 0.48860251f * z;                                                         \
     basis[3] = -0.48860251f * x;
+#else
+#define SH_BASIS_DEGREE1(T)
 #endif
 #if SH_DEGREE >= 2
-    float xx = x * x, yy = y * y, zz = z * z;
-    basis[4] = 1.09254843f * x * y;
-    basis[5] = -1.09254843f * y * z;
-    basis[6] = 0.31539157f * (2.0f * zz - xx - yy);
-    basis[7] = -1.09254843f * x * z;
+#define SH_BASIS_DEGREE2(T)                                                              \
+    T xx = x * x, yy = y * y, zz = z * z;                                               \
+    basis[4] = 1.09254843f * x * y;                                                     \
+    basis[5] = -1.09254843f * y * z;                                                    \
+    basis[6] = 0.31539157f * (2.0f * zz - xx - yy);                                     \
+    basis[7] = -1.09254843f * x * z;                                                    \
     basis[8] = 0.54627422f * (xx - yy);
+#else
+#define SH_BASIS_DEGREE2(T)
 #endif
 #if SH_DEGREE >= 3
-    basis[9] = -0.59004359f * y * (3.0f * xx - yy);
-    basis[10] = 2.89061144f * x * y * z;
-    basis[11] = -0.45704580f * y * (4.0f * zz - xx - yy);
-    basis[12] = 0.37317633f * z * (2.0f * zz - 3.0f * xx - 3.0f * yy);
-    basis[13] = -0.45704580f * x * (4.0f * zz - xx - yy);
-    basis[14] = 1.44530572f * z * (xx - yy);
+#define SH_BASIS_DEGREE3(T)                                                              \
+    basis[9] = -0.59004359f * y * (3.0f * xx - yy);                                     \
+    basis[10] = 2.89061144f * x * y * z;                                                \
+    basis[11] = -0.45704580f * y * (4.0f * zz - xx - yy);                               \
+    basis[12] = 0.37317633f * z * (2.0f * zz - 3.0f * xx - 3.0f * yy);                  \
+    basis[13] = -0.45704580f * x * (4.0f * zz - xx - yy);                               \
+    basis[14] = 1.44530572f * z * (xx - yy);                                            \
     basis[15] = -0.59004359f * x * (xx - 3.0f * yy);
+#else
+#define SH_BASIS_DEGREE3(T)
 #endif
-}
+DEFINE_SH_BASIS(sh_basis_xyz, float)
+
+INLINE void sh_basis(float4 d, float *basis) { sh_basis_xyz(d.x, d.y, d.z, basis); }
 
 /* Vertex colour seen along the ray: max(0, 0.5 + sum_k Y_k sh_k), per channel.
  * Also returns the unclamped value so the backward pass can tell where the clamp bit.

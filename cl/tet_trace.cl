@@ -513,6 +513,459 @@ __kernel void tet_trace_forward(const int n_rays,
 #endif
 }
 
+#if defined(LANES) && LANES > 1
+/* ---- Packets: LANES rays per work-item, in the lanes of vector registers ----------
+ * For CPU devices (the host builds this with -DLANES=8 there): a CPU runs a work-item's
+ * walk as scalar code, and PoCL cannot put work-items in vector lanes when their walks
+ * take different numbers of steps.  Here one work-item walks LANES rays in lock step,
+ * each value of the walk a vector with one lane per ray; a lane whose ray has finished
+ * (left the mesh, faded, hit the step cap) is masked off and the packet goes on while
+ * any lane is live.  Vertex data are gathered lane by lane.  The edge tests, the SH
+ * basis and the exponentials are the scalar walk's own macros instantiated for the
+ * lane type, and every other expression is written in the scalar walk's order, so the
+ * images are the scalar kernel's bit for bit (tests/test_render.py).  The start of
+ * each ray (the tet holding its origin, or its hull entry) is the scalar code, run
+ * lane by lane. */
+
+#if LANES == 8
+typedef float8 floatL;
+typedef int8 intL;
+#define VLOAD_L vload8
+#define VSTORE_L vstore8
+#define CONVERT_INT_L convert_int8
+#define CONVERT_FLOAT_L convert_float8
+#define AS_FLOAT_L as_float8
+#elif LANES == 16
+typedef float16 floatL;
+typedef int16 intL;
+#define VLOAD_L vload16
+#define VSTORE_L vstore16
+#define CONVERT_INT_L convert_int16
+#define CONVERT_FLOAT_L convert_float16
+#define AS_FLOAT_L as_float16
+#else
+#error "LANES must be 8 or 16"
+#endif
+
+DEFINE_EDGE_CROSS(edge_cross_lanes, floatL, intL)
+DEFINE_SH_BASIS(sh_basis_lanes, floatL)
+DEFINE_EXP_NEG(exp_neg_lanes, floatL, intL, CONVERT_INT_L, CONVERT_FLOAT_L, AS_FLOAT_L)
+DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg_lanes, floatL, intL, CONVERT_INT_L,
+                         CONVERT_FLOAT_L, AS_FLOAT_L)
+
+INLINE floatL clamp0_lanes(floatL a) { return a > 0.0f ? a : (floatL)(0.0f); }
+
+/* Lane-by-lane loads: index[l] of base, for every lane l. */
+INLINE floatL gather_float(__global const float *base, intL index) {
+    int id[LANES];
+    float value[LANES];
+    VSTORE_L(index, 0, id);
+#pragma unroll
+    for (int l = 0; l < LANES; ++l) value[l] = base[id[l]];
+    return VLOAD_L(0, value);
+}
+
+INLINE void gather_int4(__global const int4 *base, intL index, intL *x, intL *y, intL *z,
+                        intL *w) {
+    int id[LANES], vx[LANES], vy[LANES], vz[LANES], vw[LANES];
+    VSTORE_L(index, 0, id);
+#pragma unroll
+    for (int l = 0; l < LANES; ++l) {
+        int4 v = base[id[l]];
+        vx[l] = v.x;
+        vy[l] = v.y;
+        vz[l] = v.z;
+        vw[l] = v.w;
+    }
+    *x = VLOAD_L(0, vx);
+    *y = VLOAD_L(0, vy);
+    *z = VLOAD_L(0, vz);
+    *w = VLOAD_L(0, vw);
+}
+
+/* A ray vertex (RayVertex) in lanes. */
+typedef struct {
+    intL id;
+    floatL qx, qy, z, sigma, r, g, b;
+} VertexL;
+
+typedef struct {
+    floatL ox, oy, oz, dx, dy, dz, e1x, e1y, e1z, e2x, e2y, e2z;
+    floatL basis[SH_K];
+} RayL;
+
+/* make_vertex, in lanes: projection, density, clamped SH colour (sh_colour's order). */
+INLINE VertexL make_vertex_lanes(intL id, const RayL *ray,
+                                 __global const float4 *points,  // [N]
+                                 __global const float *sigma,    // [N]
+                                 __global const float *sh) {     // [N, SH_K, 3]
+    VertexL v;
+    v.id = id;
+    int ids[LANES];
+    float xs[LANES], ys[LANES], zs[LANES], sigmas[LANES];
+    VSTORE_L(id, 0, ids);
+#pragma unroll
+    for (int l = 0; l < LANES; ++l) {
+        float4 p = points[ids[l]];
+        xs[l] = p.x;
+        ys[l] = p.y;
+        zs[l] = p.z;
+        sigmas[l] = sigma[ids[l]];
+    }
+    floatL px = VLOAD_L(0, xs) - ray->ox, py = VLOAD_L(0, ys) - ray->oy,
+           pz = VLOAD_L(0, zs) - ray->oz;
+    v.qx = ray->e1x * px + ray->e1y * py + ray->e1z * pz;
+    v.qy = ray->e2x * px + ray->e2y * py + ray->e2z * pz;
+    v.z = ray->dx * px + ray->dy * py + ray->dz * pz;
+    v.sigma = VLOAD_L(0, sigmas);
+    floatL partial[3][4];
+#pragma unroll
+    for (int c = 0; c < 3; ++c)
+#pragma unroll
+        for (int j = 0; j < 4; ++j) partial[c][j] = (floatL)(0.0f);
+    intL base = id * (SH_K * 3);
+#pragma unroll
+    for (int k = 0; k < SH_K; ++k)
+#pragma unroll
+        for (int c = 0; c < 3; ++c)
+            partial[c][k % 4] += ray->basis[k] * gather_float(sh, base + (3 * k + c));
+    floatL raw[3];
+#pragma unroll
+    for (int c = 0; c < 3; ++c)
+        raw[c] = 0.5f + ((partial[c][0] + partial[c][1]) + (partial[c][2] + partial[c][3]));
+    v.r = clamp0_lanes(raw[0]);
+    v.g = clamp0_lanes(raw[1]);
+    v.b = clamp0_lanes(raw[2]);
+    return v;
+}
+
+INLINE floatL vertex_cross_lanes(const VertexL *a, const VertexL *b) {
+    return edge_cross_lanes(a->qx, a->qy, a->id, b->qx, b->qy, b->id);
+}
+
+INLINE VertexL pick_lanes(intL k, const VertexL *v0, const VertexL *v1, const VertexL *v2) {
+    VertexL v;
+    intL is0 = k == 0, is1 = k == 1;
+#define PICK_FIELD(F) v.F = is0 ? v0->F : (is1 ? v1->F : v2->F)
+    PICK_FIELD(id);
+    PICK_FIELD(qx);
+    PICK_FIELD(qy);
+    PICK_FIELD(z);
+    PICK_FIELD(sigma);
+    PICK_FIELD(r);
+    PICK_FIELD(g);
+    PICK_FIELD(b);
+#undef PICK_FIELD
+    return v;
+}
+
+/* A face point (FacePoint, forward part) in lanes. */
+typedef struct {
+    floatL t, sigma, r, g, b;
+} FacePointL;
+
+INLINE FacePointL face_point_lanes(const VertexL *a, const VertexL *b, const VertexL *c,
+                                   floatL cross_bc, floatL cross_ca, floatL cross_ab) {
+    FacePointL f;
+    floatL wa = clamp0_lanes(cross_bc), wb = clamp0_lanes(cross_ca), wc = clamp0_lanes(cross_ab);
+    floatL sum = wa + wb + wc;
+    intL positive = sum > 0.0f;
+    floatL inv = 1.0f / sum;
+    floatL third = (floatL)(1.0f / 3.0f);
+    wa = positive ? wa * inv : third;
+    wb = positive ? wb * inv : third;
+    wc = positive ? wc * inv : third;
+    f.t = wa * a->z + wb * b->z + wc * c->z;
+    f.sigma = wa * a->sigma + wb * b->sigma + wc * c->sigma;
+    f.r = wa * a->r + wb * b->r + wc * c->r;
+    f.g = wa * a->g + wb * b->g + wc * c->g;
+    f.b = wa * a->b + wb * b->b + wc * c->b;
+    return f;
+}
+
+typedef struct {
+    floatL transmittance, r, g, b, depth, depth_sq, near;
+} PixelL;
+
+/* Gauss-Legendre sum of 1 - T over n nodes (gauss_all's order: node i into partial
+ * sum i % 4). */
+INLINE floatL gauss_lanes(__constant const float *nodes, __constant const float *weights,
+                          int n, floatL a, floatL half_delta) {
+    floatL acc[4] = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
+    for (int i = 0; i < n; ++i) {
+        float x = nodes[i];
+        acc[i % 4] += weights[i] * one_minus_exp_neg_lanes((a + half_delta * x) * x);
+    }
+    return (acc[0] + acc[1]) + (acc[2] + acc[3]);
+}
+
+/* segment_integral_moments' forward values, lanes choosing their node tier as the
+ * scalar code does; a tier is evaluated only when a live lane needs it. */
+INLINE void segment_integral_lanes(floatL a, floatL b, intL live, floatL *one_minus_psi,
+                                   floatL *psi_minus_zeta, floatL *zeta,
+                                   floatL *one_minus_zeta) {
+    floatL half_delta = 0.5f * (b - a);
+    floatL thickness = 0.5f * (a + b);
+    *one_minus_zeta = one_minus_exp_neg_lanes(thickness);
+    *zeta = exp_neg_lanes(-thickness);
+    intL thin = (a <= 1.0f) & (b <= 1.0f);
+    intL moderate = thickness <= 4.0f;
+    intL middle = moderate & ~thin;
+    floatL r = (floatL)(0.0f);
+    if (any(live & thin)) r = thin ? gauss_lanes(GL4_X, GL4_W, 4, a, half_delta) : r;
+    if (any(live & middle)) r = middle ? gauss_lanes(GL8_X, GL8_W, 8, a, half_delta) : r;
+    *one_minus_psi = r;
+    *psi_minus_zeta = *one_minus_zeta - r;
+    intL thick = ~moderate;
+    if (any(live & thick)) {
+        floatL disc = clamp0_lanes(a * a + 80.0f * half_delta);
+        floatL x_cut = 40.0f / (a + sqrt(disc));
+        x_cut = x_cut < 1.0f ? x_cut : (floatL)(1.0f);
+        floatL x_max = thickness > 20.0f ? x_cut : (floatL)(1.0f);
+        floatL acc[4] = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
+        for (int i = 0; i < 16; ++i) {
+            floatL x = GL16_X[i] * x_max;
+            acc[i % 4] += GL16_W[i] * exp_neg_lanes(-(a + half_delta * x) * x);
+        }
+        floatL psi = ((acc[0] + acc[1]) + (acc[2] + acc[3])) * x_max;
+        *one_minus_psi = thick ? 1.0f - psi : *one_minus_psi;
+        *psi_minus_zeta = thick ? psi - *zeta : *psi_minus_zeta;
+    }
+}
+
+/* composite_segment, in lanes: only live lanes change. */
+INLINE void composite_lanes(PixelL *px, intL live, floatL t_in, floatL t_out,
+                            const FacePointL *in, const FacePointL *out) {
+    live &= t_out > px->near;
+    floatL sigma_in = in->sigma, r_in = in->r, g_in = in->g, b_in = in->b;
+    /* clip_to_near */
+    intL cut = t_in < px->near;
+    floatL f = (px->near - t_in) / (t_out - t_in);
+    sigma_in = cut ? sigma_in + (out->sigma - sigma_in) * f : sigma_in;
+    r_in = cut ? r_in + (out->r - r_in) * f : r_in;
+    g_in = cut ? g_in + (out->g - g_in) * f : g_in;
+    b_in = cut ? b_in + (out->b - b_in) * f : b_in;
+    t_in = cut ? px->near : t_in;
+    floatL length = clamp0_lanes(t_out - t_in);
+    floatL one_minus_psi, psi_minus_zeta, zeta, one_minus_zeta;
+    segment_integral_lanes(sigma_in * length, out->sigma * length, live, &one_minus_psi,
+                           &psi_minus_zeta, &zeta, &one_minus_zeta);
+    floatL t = px->transmittance;
+    floatL seg_r = one_minus_psi * r_in + psi_minus_zeta * out->r;
+    floatL seg_g = one_minus_psi * g_in + psi_minus_zeta * out->g;
+    floatL seg_b = one_minus_psi * b_in + psi_minus_zeta * out->b;
+    floatL seg_depth = t_in * one_minus_zeta + length * psi_minus_zeta;
+    floatL seg_depth_sq = t_in * t_in * one_minus_psi + t_out * t_out * psi_minus_zeta;
+    px->r = live ? px->r + t * seg_r : px->r;
+    px->g = live ? px->g + t * seg_g : px->g;
+    px->b = live ? px->b + t * seg_b : px->b;
+    px->depth = live ? px->depth + t * seg_depth : px->depth;
+    px->depth_sq = live ? px->depth_sq + t * seg_depth_sq : px->depth_sq;
+    px->transmittance = live ? t * zeta : t;
+}
+
+/* Walk state of a packet, lane l of every field being ray l's WalkState. */
+typedef struct {
+    intL tet;
+    VertexL face[3];
+    FacePointL entry;
+} WalkStateL;
+
+/* Lane l of each value of a scalar walk's start, collected before they are loaded
+ * into vectors. */
+typedef struct {
+    int tet[LANES], id[3][LANES], live[LANES], steps[LANES];
+    float q_x[3][LANES], q_y[3][LANES], z[3][LANES], sigma[3][LANES], colour[3][3][LANES];
+    float entry[5][LANES]; /* t, sigma, r, g, b */
+    float pixel[6][LANES]; /* transmittance, r, g, b, depth, depth_sq */
+} PacketStart;
+
+INLINE void collect_start(PacketStart *ps, int l, bool live, const WalkState *st,
+                          const Pixel *px, int steps) {
+    ps->live[l] = live ? -1 : 0;
+    ps->tet[l] = live ? st->tet : 0;
+    ps->steps[l] = steps;
+    for (int k = 0; k < 3; ++k) {
+        const RayVertex *v = &st->face[k];
+        ps->id[k][l] = live ? v->id : 0;
+        ps->q_x[k][l] = live ? v->q.x : 0.0f;
+        ps->q_y[k][l] = live ? v->q.y : 0.0f;
+        ps->z[k][l] = live ? v->z : 0.0f;
+        ps->sigma[k][l] = live ? v->sigma : 0.0f;
+        ps->colour[k][0][l] = live ? v->colour.x : 0.0f;
+        ps->colour[k][1][l] = live ? v->colour.y : 0.0f;
+        ps->colour[k][2][l] = live ? v->colour.z : 0.0f;
+    }
+    ps->entry[0][l] = live ? st->entry.t : 0.0f;
+    ps->entry[1][l] = live ? st->entry.sigma : 0.0f;
+    ps->entry[2][l] = live ? st->entry.colour.x : 0.0f;
+    ps->entry[3][l] = live ? st->entry.colour.y : 0.0f;
+    ps->entry[4][l] = live ? st->entry.colour.z : 0.0f;
+    ps->pixel[0][l] = px->transmittance;
+    ps->pixel[1][l] = px->colour.x;
+    ps->pixel[2][l] = px->colour.y;
+    ps->pixel[3][l] = px->colour.z;
+    ps->pixel[4][l] = px->depth;
+    ps->pixel[5][l] = px->depth_sq;
+}
+
+__kernel void tet_trace_forward_packet(const int n_rays,
+                                       __global const float4 *points,       // [N] xyz
+                                       __global const float *sigma,         // [N]
+                                       __global const float *sh,            // [N, SH_K, 3]
+                                       __global const int4 *tets,           // [T]
+                                       __global const int4 *neighbors,      // [T]
+                                       __global const float4 *ray_origins,  // [R]
+                                       __global const float4 *ray_dirs,     // [R] unit
+                                       __global const int *start_tet,       // [R] -1 = miss
+                                       __global const int *start_face,      // [R] -1 = inside
+                                       const float4 background,
+                                       const float transmittance_threshold,
+                                       const int max_steps, const float near,
+                                       __global float4 *out_colour,   // [R] rgb + T*bg, T
+                                       __global float *out_depth,     // [R]
+                                       __global float *out_depth_sq,  // [R]
+                                       __global int *out_steps) {     // [R]
+    int first = get_global_id(0) * LANES;
+    if (first >= n_rays) return;
+
+    /* Each lane's start, by the scalar code. */
+    PacketStart ps;
+    float ray_values[6][LANES];
+    for (int l = 0; l < LANES; ++l) {
+        int gid = first + l < n_rays ? first + l : n_rays - 1;
+        Pixel px;
+        px.transmittance = 1.0f;
+        px.colour = (float4)(0.0f);
+        px.depth = 0.0f;
+        px.depth_sq = 0.0f;
+        px.near = near;
+        int steps = 0;
+        Ray ray;
+        init_ray(&ray, ray_origins, ray_dirs, gid);
+        WalkState st;
+        bool live = start_walk(&st, &px, &steps, &ray, start_tet[gid], start_face[gid], points,
+                               sigma, sh, tets, neighbors);
+        live = live && first + l < n_rays;
+        collect_start(&ps, l, live, &st, &px, steps);
+        ray_values[0][l] = ray.origin.x;
+        ray_values[1][l] = ray.origin.y;
+        ray_values[2][l] = ray.origin.z;
+        ray_values[3][l] = ray.dir.x;
+        ray_values[4][l] = ray.dir.y;
+        ray_values[5][l] = ray.dir.z;
+    }
+
+    RayL ray;
+    ray.ox = VLOAD_L(0, ray_values[0]);
+    ray.oy = VLOAD_L(0, ray_values[1]);
+    ray.oz = VLOAD_L(0, ray_values[2]);
+    ray.dx = VLOAD_L(0, ray_values[3]);
+    ray.dy = VLOAD_L(0, ray_values[4]);
+    ray.dz = VLOAD_L(0, ray_values[5]);
+    {
+        /* ray_basis, in lanes */
+        floatL sgn = ray.dz >= 0.0f ? (floatL)(1.0f) : (floatL)(-1.0f);
+        floatL a = -1.0f / (sgn + ray.dz);
+        floatL b = ray.dx * ray.dy * a;
+        ray.e1x = 1.0f + sgn * ray.dx * ray.dx * a;
+        ray.e1y = sgn * b;
+        ray.e1z = -sgn * ray.dx;
+        ray.e2x = b;
+        ray.e2y = sgn + ray.dy * ray.dy * a;
+        ray.e2z = -ray.dy;
+    }
+    sh_basis_lanes(ray.dx, ray.dy, ray.dz, ray.basis);
+
+    WalkStateL st;
+    st.tet = VLOAD_L(0, ps.tet);
+    for (int k = 0; k < 3; ++k) {
+        st.face[k].id = VLOAD_L(0, ps.id[k]);
+        st.face[k].qx = VLOAD_L(0, ps.q_x[k]);
+        st.face[k].qy = VLOAD_L(0, ps.q_y[k]);
+        st.face[k].z = VLOAD_L(0, ps.z[k]);
+        st.face[k].sigma = VLOAD_L(0, ps.sigma[k]);
+        st.face[k].r = VLOAD_L(0, ps.colour[k][0]);
+        st.face[k].g = VLOAD_L(0, ps.colour[k][1]);
+        st.face[k].b = VLOAD_L(0, ps.colour[k][2]);
+    }
+    st.entry.t = VLOAD_L(0, ps.entry[0]);
+    st.entry.sigma = VLOAD_L(0, ps.entry[1]);
+    st.entry.r = VLOAD_L(0, ps.entry[2]);
+    st.entry.g = VLOAD_L(0, ps.entry[3]);
+    st.entry.b = VLOAD_L(0, ps.entry[4]);
+    PixelL px;
+    px.transmittance = VLOAD_L(0, ps.pixel[0]);
+    px.r = VLOAD_L(0, ps.pixel[1]);
+    px.g = VLOAD_L(0, ps.pixel[2]);
+    px.b = VLOAD_L(0, ps.pixel[3]);
+    px.depth = VLOAD_L(0, ps.pixel[4]);
+    px.depth_sq = VLOAD_L(0, ps.pixel[5]);
+    px.near = (floatL)(near);
+    intL steps = VLOAD_L(0, ps.steps);
+    intL live = VLOAD_L(0, ps.live);
+
+    /* The scalar walk's loop condition, per lane. */
+    live &= (st.tet >= 0) & (steps < max_steps) & (px.transmittance >= transmittance_threshold);
+    while (any(live)) {
+        /* step_geometry, in lanes (a finished lane walks tet 0, its results unused) */
+        intL tet = live ? st.tet : (intL)(0);
+        intL t0, t1, t2, t3;
+        gather_int4(tets, tet, &t0, &t1, &t2, &t3);
+        intL id_a = st.face[0].id, id_b = st.face[1].id, id_c = st.face[2].id;
+#define IS_NEW(T) (((T) != id_a) & ((T) != id_b) & ((T) != id_c))
+        intL new0 = IS_NEW(t0), new1 = IS_NEW(t1), new2 = IS_NEW(t2), new3 = IS_NEW(t3);
+#undef IS_NEW
+        /* The last new slot's vertex, as the scalar loop finds it; none: a broken mesh. */
+        intL id_n = new3 ? t3 : (new2 ? t2 : (new1 ? t1 : t0));
+        intL broken = ~(new0 | new1 | new2 | new3);
+        live &= ~broken;
+        VertexL n = make_vertex_lanes(id_n, &ray, points, sigma, sh);
+        intL s_a = vertex_cross_lanes(&n, &st.face[0]) >= 0.0f;
+        intL s_b = vertex_cross_lanes(&n, &st.face[1]) >= 0.0f;
+        intL s_c = vertex_cross_lanes(&n, &st.face[2]) >= 0.0f;
+        intL drop = s_a ? (s_b ? (intL)(0) : (intL)(2)) : (s_c ? (intL)(1) : (intL)(0));
+        intL xk = drop == 0 ? (intL)(1) : (drop == 1 ? (intL)(2) : (intL)(0));
+        intL yk = drop == 0 ? (intL)(2) : (drop == 1 ? (intL)(0) : (intL)(1));
+        VertexL x = pick_lanes(xk, &st.face[0], &st.face[1], &st.face[2]);
+        VertexL y = pick_lanes(yk, &st.face[0], &st.face[1], &st.face[2]);
+        FacePointL exit = face_point_lanes(&n, &x, &y, vertex_cross_lanes(&x, &y),
+                                           vertex_cross_lanes(&y, &n),
+                                           vertex_cross_lanes(&n, &x));
+        floatL t_out = exit.t > st.entry.t ? exit.t : st.entry.t;
+        intL id_drop = drop == 0 ? id_a : (drop == 1 ? id_b : id_c);
+        intL m0, m1, m2, m3;
+        gather_int4(neighbors, tet, &m0, &m1, &m2, &m3);
+        intL next = id_drop == t0 ? m0 : (id_drop == t1 ? m1 : (id_drop == t2 ? m2 : m3));
+        composite_lanes(&px, live, st.entry.t, t_out, &st.entry, &exit);
+        /* advance */
+        st.face[0] = n;
+        st.face[1] = x;
+        st.face[2] = y;
+        st.entry = exit;
+        st.entry.t = t_out;
+        st.tet = live ? next : st.tet;
+        steps = live ? steps + 1 : steps;
+        live &= (st.tet >= 0) & (steps < max_steps) &
+                (px.transmittance >= transmittance_threshold);
+    }
+
+    float out[6][LANES];
+    int out_n[LANES];
+    VSTORE_L(px.transmittance, 0, out[0]);
+    VSTORE_L(px.r, 0, out[1]);
+    VSTORE_L(px.g, 0, out[2]);
+    VSTORE_L(px.b, 0, out[3]);
+    VSTORE_L(px.depth, 0, out[4]);
+    VSTORE_L(px.depth_sq, 0, out[5]);
+    VSTORE_L(steps, 0, out_n);
+    for (int l = 0; l < LANES && first + l < n_rays; ++l)
+        store_ray_output(first + l, (float4)(out[1][l], out[2][l], out[3][l], 0.0f), out[0][l],
+                         out[4][l], out[5][l], out_n[l], background, out_colour, out_depth,
+                         out_depth_sq, out_steps);
+}
+#endif /* LANES */
+
 #ifdef WITH_OBJECTS
 #include "objects.h"
 

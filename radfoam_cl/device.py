@@ -18,7 +18,7 @@ import numpy as np
 ENV_VAR = "RADFOAM_CL_DEVICE"
 # Rays per work-item of the packet forward on CPU devices (1: the scalar kernel).
 LANES_ENV_VAR = "RADFOAM_CL_LANES"
-CPU_LANES = 8
+CPU_LANES = 16
 LOCAL_SIZE = 64
 
 NO_PLATFORM_HELP = (

@@ -222,14 +222,27 @@ class TracedRays:
         if quantile_levels is not None:
             self._use_quantile_levels(quantile_levels)
             quantile_args = [self.quantile_levels_buf, self.quantiles_buf]
+        kernel, n_items = self._forward_kernel(quantile_levels is not None)
         ev = self.device.launch(
-            self._kernel("forward"),
-            self.n_rays,
+            kernel,
+            n_items,
             *self._forward_inputs(),
             *self._forward_outputs(),
             *quantile_args,
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
+
+    def _forward_kernel(self, with_quantiles: bool):
+        """The forward kernel and its work-item count: on a device that walks packets
+        (Device.packet_lanes > 1) and a field that has them, LANES rays per work-item;
+        the depth quantiles are traced by the scalar kernel only."""
+        lanes = self.device.packet_lanes
+        if lanes > 1 and self.foam.field_model.supports_packets and not with_quantiles:
+            stage = self.foam.field_model.stage
+            kernel = self.device.kernel(stage, f"{stage}_forward_packet", LANES=lanes,
+                                        **self._defines())  # fmt: skip
+            return kernel, -(-self.n_rays // lanes)
+        return self._kernel("forward"), self.n_rays
 
     def output(self) -> RenderOutput:
         import pyopencl as cl

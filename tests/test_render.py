@@ -46,11 +46,18 @@ def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True, nea
     return out
 
 
+@pytest.fixture(params=[1, 8], ids=["scalar", "packets"])
+def lanes(request, device, monkeypatch):
+    """Both forward kernels: one ray per work-item, and LANES rays in vector lanes."""
+    monkeypatch.setattr(device, "packet_lanes", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
 @pytest.mark.parametrize(
     "density_mean", [-6.0, 0.0, 3.0, 8.0], ids=["transparent", "medium", "dense", "opaque"]
 )
-def test_random_foam_matches_reference(device, rng, sh_degree, density_mean):
+def test_random_foam_matches_reference(device, rng, sh_degree, density_mean, lanes):
     foam = random_foam(rng, n_points=250, sh_degree=sh_degree, density_mean=density_mean)
     o_in, d_in = inside_rays(rng, 12)
     o_out, d_out = outside_rays(rng, 12)
@@ -93,7 +100,7 @@ def test_directions_need_not_be_unit(device, rng):
     np.testing.assert_allclose(scaled.depth, unit.depth, atol=1e-6)
 
 
-def test_rays_through_vertices_and_edges(device, rng):
+def test_rays_through_vertices_and_edges(device, rng, lanes):
     """Constructed hits on vertices, on edge points, and rays lying along edges.
 
     Along-edge rays use interior edges only: a ray along a hull edge grazes the
@@ -190,7 +197,7 @@ def test_windows_of_several_cameras_trace_as_each_camera_alone(device, rng):
 
 
 @pytest.mark.parametrize("near", [0.05, 0.4])
-def test_near_distance_cuts_the_ray(device, rng, near):
+def test_near_distance_cuts_the_ray(device, rng, near, lanes):
     """Only the ray beyond ``near`` is composited (cut inside a tet where it falls)."""
     foam = random_foam(rng, n_points=200, sh_degree=1, density_mean=1.0)
     o_in, d_in = inside_rays(rng, 20)
@@ -206,3 +213,51 @@ def test_no_rays_give_empty_outputs(device, rng):
     out = rf.render_rays(foam, np.zeros((0, 3)), np.zeros((0, 3)), device=device)
     assert out.rgb.shape == (0, 3)
     assert all(len(v) == 0 for v in (out.alpha, out.depth, out.steps, out.depth_sq))
+
+
+def render_with_lanes(device, monkeypatch, lanes, foam, origins, directions, **options):
+    monkeypatch.setattr(device, "packet_lanes", lanes)
+    return rf.render_rays(foam, origins, directions, device=device, **options)
+
+
+@pytest.mark.parametrize("packet_lanes", [8, 16])
+@pytest.mark.parametrize("sh_degree", [0, 3])
+def test_packet_walk_is_the_scalar_walk_bit_for_bit(device, rng, monkeypatch, packet_lanes,
+                                                    sh_degree):  # fmt: skip
+    """The packet kernel (tet_trace_forward_packet) shares the scalar walk's edge tests,
+    SH basis and exponentials and writes every other expression in its order: the same
+    images, steps and moments exactly, for thin, thick and opaque segments (every
+    quadrature tier), near cuts, thresholds, rays that miss, and a ray count that is
+    not a multiple of the lanes."""
+    for density_mean in (-4.0, 1.0, 6.0):
+        foam = random_foam(rng, n_points=300, sh_degree=sh_degree, density_mean=density_mean)
+        o_in, d_in = inside_rays(rng, 37)
+        o_out, d_out = outside_rays(rng, 29)
+        o_miss = np.full((3, 3), 5.0)
+        origins = np.concatenate([o_in, o_out, o_miss])
+        directions = np.concatenate([d_in, d_out, np.ones((3, 3))])
+        for options in (
+            {},
+            {"near": 0.3, "transmittance_threshold": 0.05, "background": BACKGROUND},
+            {"max_steps": 7},
+        ):
+            scalar = render_with_lanes(device, monkeypatch, 1, foam, origins, directions, **options)
+            packet = render_with_lanes(
+                device, monkeypatch, packet_lanes, foam, origins, directions, **options
+            )
+            assert_finite(packet.rgb, packet.alpha, packet.depth, packet.depth_sq)
+            for name in ("rgb", "alpha", "depth", "depth_sq", "steps"):
+                np.testing.assert_array_equal(getattr(packet, name), getattr(scalar, name), name)
+
+
+def test_device_lanes_choice(monkeypatch):
+    from radfoam_cl import device as device_module
+
+    monkeypatch.delenv(device_module.LANES_ENV_VAR, raising=False)
+    assert device_module._packet_lanes("cpu") == device_module.CPU_LANES
+    assert device_module._packet_lanes("gpu") == 1
+    monkeypatch.setenv(device_module.LANES_ENV_VAR, "16")
+    assert device_module._packet_lanes("gpu") == 16
+    monkeypatch.setenv(device_module.LANES_ENV_VAR, "5")
+    with pytest.raises(rf.DeviceError, match="1, 8 or 16"):
+        device_module._packet_lanes("cpu")

@@ -22,6 +22,9 @@ class Field(ABC):
     stage: str
     #: whether cl/<stage>.cl has <stage>_forward_objects (inserted mirrors and glass)
     supports_objects: bool = False
+    #: whether cl/<stage>.cl has <stage>_forward_packet (LANES rays per work-item in
+    #: vector lanes, built with -DLANES: the forward on CPU devices, Device.packet_lanes)
+    supports_packets: bool = False
 
     def upload_mesh(self, mesh, upload) -> dict:
         """The Delaunay mesh itself, for every field: training checks its tets for

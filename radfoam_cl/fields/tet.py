@@ -12,6 +12,7 @@ from .base import Field
 class TetField(Field):
     name = "tet"
     stage = "tet_trace"
+    supports_packets = True
     supports_objects = True
 
     def upload_topology(self, mesh, upload) -> dict:
