@@ -15,6 +15,38 @@
 #include "depth_quantiles.h"
 #endif
 
+/* The walk's decisions, as macros over the float type T and its int type IT: the
+ * scalar walk instantiates them with (float, int), the packet walk (below, -DLANES)
+ * with vector types, so both choose exit faces and weigh face points with one code.
+ *
+ * Face weights: the barycentrics `lam` of the point where the ray crosses face (a, b,
+ * c), from its three edge crosses clamped at 0 (`raw`, summing to `sum`); all zero (a
+ * face the ray only grazes): the centroid. */
+#define DEFINE_FACE_WEIGHTS(NAME, T, IT)                                                 \
+    INLINE void NAME(T cross_bc, T cross_ca, T cross_ab, T *raw, T *sum, T *lam) {      \
+        raw[0] = cross_bc > 0.0f ? cross_bc : (T)(0.0f);                                \
+        raw[1] = cross_ca > 0.0f ? cross_ca : (T)(0.0f);                                \
+        raw[2] = cross_ab > 0.0f ? cross_ab : (T)(0.0f);                                \
+        *sum = raw[0] + raw[1] + raw[2];                                                \
+        IT positive = *sum > 0.0f;                                                      \
+        T inv = 1.0f / *sum;                                                            \
+        for (int k = 0; k < 3; ++k) lam[k] = positive ? raw[k] * inv : (T)(1.0f / 3.0f); \
+    }
+
+/* DESIGN.md 4.1: at most two sign tests pick the exit face (N, X, Y) from the crosses
+ * of the new vertex N with the entry face's vertices a, b, c: `drop` (the index in the
+ * entry face of the vertex not on the exit face), and the indices of X and Y. */
+#define DEFINE_EXIT_CHOICE(NAME, T, IT)                                                  \
+    INLINE void NAME(T cross_na, T cross_nb, T cross_nc, IT *drop, IT *x, IT *y) {      \
+        IT s_a = cross_na >= 0.0f, s_b = cross_nb >= 0.0f, s_c = cross_nc >= 0.0f;      \
+        *drop = s_a ? (s_b ? (IT)(0) : (IT)(2)) : (s_c ? (IT)(1) : (IT)(0));            \
+        *x = *drop == 0 ? (IT)(1) : (*drop == 1 ? (IT)(2) : (IT)(0));                   \
+        *y = *drop == 0 ? (IT)(2) : (*drop == 1 ? (IT)(0) : (IT)(1));                   \
+    }
+
+DEFINE_FACE_WEIGHTS(face_weights, float, int)
+DEFINE_EXIT_CHOICE(exit_choice, float, int)
+
 /* A tet vertex as the ray sees it. */
 typedef struct {
     int id;
@@ -65,23 +97,8 @@ typedef struct {
 INLINE FacePoint face_point(const RayVertex *a, const RayVertex *b, const RayVertex *c,
                             float cross_bc, float cross_ca, float cross_ab) {
     FacePoint f;
-    float wa = clamp0(cross_bc), wb = clamp0(cross_ca), wc = clamp0(cross_ab);
-    float sum = wa + wb + wc;
-    f.weight[0] = wa;
-    f.weight[1] = wb;
-    f.weight[2] = wc;
-    f.weight_sum = sum;
-    if (sum > 0.0f) {
-        float inv = 1.0f / sum;
-        wa *= inv;
-        wb *= inv;
-        wc *= inv;
-    } else {
-        wa = wb = wc = 1.0f / 3.0f;
-    }
-    f.lam[0] = wa;
-    f.lam[1] = wb;
-    f.lam[2] = wc;
+    face_weights(cross_bc, cross_ca, cross_ab, f.weight, &f.weight_sum, f.lam);
+    float wa = f.lam[0], wb = f.lam[1], wc = f.lam[2];
     f.t = wa * a->z + wb * b->z + wc * c->z;
     f.sigma = wa * a->sigma + wb * b->sigma + wc * c->sigma;
     f.colour = wa * a->colour + wb * b->colour + wc * c->colour;
@@ -315,13 +332,8 @@ INLINE Step step_geometry(const WalkState *st, const Ray *ray,
     }
     s.n = make_vertex(tet_vertex(tv, slot_n), ray, points, sigma, sh);
 
-    /* DESIGN.md 4.1: at most two sign tests pick the exit face (N, X, Y). */
-    bool s_a = vertex_cross(&s.n, &st->face[0]) >= 0.0f;
-    bool s_b = vertex_cross(&s.n, &st->face[1]) >= 0.0f;
-    bool s_c = vertex_cross(&s.n, &st->face[2]) >= 0.0f;
-    s.drop = s_a ? (s_b ? 0 : 2) : (s_c ? 1 : 0);
-    s.x = s.drop == 0 ? 1 : (s.drop == 1 ? 2 : 0);
-    s.y = s.drop == 0 ? 2 : (s.drop == 1 ? 0 : 1);
+    exit_choice(vertex_cross(&s.n, &st->face[0]), vertex_cross(&s.n, &st->face[1]),
+                vertex_cross(&s.n, &st->face[2]), &s.drop, &s.x, &s.y);
     RayVertex x = pick_vertex(st, s.x), y = pick_vertex(st, s.y);
     s.exit = face_point(&s.n, &x, &y, vertex_cross(&x, &y), vertex_cross(&y, &s.n),
                         vertex_cross(&s.n, &x));
@@ -548,6 +560,8 @@ typedef int16 intL;
 #endif
 
 DEFINE_EDGE_CROSS(edge_cross_lanes, floatL, intL)
+DEFINE_FACE_WEIGHTS(face_weights_lanes, floatL, intL)
+DEFINE_EXIT_CHOICE(exit_choice_lanes, floatL, intL)
 DEFINE_SH_BASIS(sh_basis_lanes, floatL)
 DEFINE_EXP_NEG(exp_neg_lanes, floatL, intL, CONVERT_INT_L, CONVERT_FLOAT_L, AS_FLOAT_L)
 DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg_lanes, floatL, intL, CONVERT_INT_L,
@@ -667,14 +681,9 @@ typedef struct {
 INLINE FacePointL face_point_lanes(const VertexL *a, const VertexL *b, const VertexL *c,
                                    floatL cross_bc, floatL cross_ca, floatL cross_ab) {
     FacePointL f;
-    floatL wa = clamp0_lanes(cross_bc), wb = clamp0_lanes(cross_ca), wc = clamp0_lanes(cross_ab);
-    floatL sum = wa + wb + wc;
-    intL positive = sum > 0.0f;
-    floatL inv = 1.0f / sum;
-    floatL third = (floatL)(1.0f / 3.0f);
-    wa = positive ? wa * inv : third;
-    wb = positive ? wb * inv : third;
-    wc = positive ? wc * inv : third;
+    floatL raw[3], sum, lam[3];
+    face_weights_lanes(cross_bc, cross_ca, cross_ab, raw, &sum, lam);
+    floatL wa = lam[0], wb = lam[1], wc = lam[2];
     f.t = wa * a->z + wb * b->z + wc * c->z;
     f.sigma = wa * a->sigma + wb * b->sigma + wc * c->sigma;
     f.r = wa * a->r + wb * b->r + wc * c->r;
@@ -921,12 +930,9 @@ __kernel void tet_trace_forward_packet(const int n_rays,
         intL broken = ~(new0 | new1 | new2 | new3);
         live &= ~broken;
         VertexL n = make_vertex_lanes(id_n, &ray, points, sigma, sh);
-        intL s_a = vertex_cross_lanes(&n, &st.face[0]) >= 0.0f;
-        intL s_b = vertex_cross_lanes(&n, &st.face[1]) >= 0.0f;
-        intL s_c = vertex_cross_lanes(&n, &st.face[2]) >= 0.0f;
-        intL drop = s_a ? (s_b ? (intL)(0) : (intL)(2)) : (s_c ? (intL)(1) : (intL)(0));
-        intL xk = drop == 0 ? (intL)(1) : (drop == 1 ? (intL)(2) : (intL)(0));
-        intL yk = drop == 0 ? (intL)(2) : (drop == 1 ? (intL)(0) : (intL)(1));
+        intL drop, xk, yk;
+        exit_choice_lanes(vertex_cross_lanes(&n, &st.face[0]), vertex_cross_lanes(&n, &st.face[1]),
+                          vertex_cross_lanes(&n, &st.face[2]), &drop, &xk, &yk);
         VertexL x = pick_lanes(xk, &st.face[0], &st.face[1], &st.face[2]);
         VertexL y = pick_lanes(yk, &st.face[0], &st.face[1], &st.face[2]);
         FacePointL exit = face_point_lanes(&n, &x, &y, vertex_cross_lanes(&x, &y),
