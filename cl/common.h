@@ -72,12 +72,25 @@ INLINE float edge_cross(vec2 qa, int ida, vec2 qb, int idb) {
 
 /* Orthonormal basis (e1, e2) with e1 x e2 = d for a unit d, without branches on the
  * hot path (Duff et al. 2017, "Building an orthonormal basis, revisited"). */
+#define DEFINE_RAY_BASIS(NAME, T)                                                        \
+    INLINE void NAME(T dx, T dy, T dz, T *e1, T *e2) { /* e1, e2: [3] */                \
+        T sgn = dz >= 0.0f ? (T)(1.0f) : (T)(-1.0f);                                    \
+        T a = -1.0f / (sgn + dz);                                                       \
+        T b = dx * dy * a;                                                              \
+        e1[0] = 1.0f + sgn * dx * dx * a;                                               \
+        e1[1] = sgn * b;                                                                \
+        e1[2] = -sgn * dx;                                                              \
+        e2[0] = b;                                                                      \
+        e2[1] = sgn + dy * dy * a;                                                      \
+        e2[2] = -dy;                                                                    \
+    }
+DEFINE_RAY_BASIS(ray_basis_xyz, float)
+
 INLINE void ray_basis(float4 d, float4 *e1, float4 *e2) {
-    float sgn = d.z >= 0.0f ? 1.0f : -1.0f;
-    float a = -1.0f / (sgn + d.z);
-    float b = d.x * d.y * a;
-    *e1 = (float4)(1.0f + sgn * d.x * d.x * a, sgn * b, -sgn * d.x, 0.0f);
-    *e2 = (float4)(b, sgn + d.y * d.y * a, -d.y, 0.0f);
+    float u[3], v[3];
+    ray_basis_xyz(d.x, d.y, d.z, u, v);
+    *e1 = (float4)(u[0], u[1], u[2], 0.0f);
+    *e2 = (float4)(v[0], v[1], v[2], 0.0f);
 }
 
 /* Real SH basis, 3DGS sign convention, evaluated at a unit direction (x, y, z).  A
@@ -235,6 +248,19 @@ __constant float GL16_W[16] = {
     0.062314485627766946f, 0.04757925584124642f,  0.031126761969323948f,
     0.013576229705877048f};
 
+/* Where a thick segment's T falls below e^-20 (the root x_m of a x + delta x^2 / 2 =
+ * 20, capped at 1), for thicknesses above 20; else 1.  A macro over the float type, for
+ * the packet walk's lanes too. */
+#define DEFINE_SUPPORT_END(NAME, T)                                                      \
+    INLINE T NAME(T a, T half_delta, T thickness) {                                     \
+        T disc = a * a + 80.0f * half_delta;                                            \
+        disc = disc > 0.0f ? disc : (T)(0.0f);                                          \
+        T x_cut = 40.0f / (a + sqrt(disc));                                             \
+        x_cut = x_cut < 1.0f ? x_cut : (T)(1.0f);                                       \
+        return thickness > 20.0f ? x_cut : (T)(1.0f);                                   \
+    }
+DEFINE_SUPPORT_END(support_end, float)
+
 typedef struct {
     float psi;            /* int_0^1 T */
     float one_minus_psi;  /* int_0^1 (1 - T), accurate when T ~ 1 */
@@ -279,12 +305,7 @@ INLINE SegmentIntegral segment_integral_moments(float a, float b, float2 *moment
         s.psi_minus_zeta = s.one_minus_zeta - r.x;
         *moments = (float2)(r.y, r.z);
     } else {
-        float x_max = 1.0f;
-        if (thickness > 20.0f) {
-            float disc = clamp0(a * a + 80.0f * half_delta);
-            x_max = 40.0f / (a + sqrt(disc));
-            x_max = x_max < 1.0f ? x_max : 1.0f;
-        }
+        float x_max = support_end(a, half_delta, thickness);
         float4 acc = (float4)(0.0f), m1 = (float4)(0.0f), m2 = (float4)(0.0f);
         for (int i = 0; i < 4; ++i) {
             float4 x = load4(GL16_X, i) * x_max, w = load4(GL16_W, i);

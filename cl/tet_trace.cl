@@ -562,6 +562,8 @@ typedef int16 intL;
 DEFINE_EDGE_CROSS(edge_cross_lanes, floatL, intL)
 DEFINE_FACE_WEIGHTS(face_weights_lanes, floatL, intL)
 DEFINE_EXIT_CHOICE(exit_choice_lanes, floatL, intL)
+DEFINE_SUPPORT_END(support_end_lanes, floatL)
+DEFINE_RAY_BASIS(ray_basis_lanes, floatL)
 DEFINE_SH_BASIS(sh_basis_lanes, floatL)
 DEFINE_EXP_NEG(exp_neg_lanes, floatL, intL, CONVERT_INT_L, CONVERT_FLOAT_L, AS_FLOAT_L)
 DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg_lanes, floatL, intL, CONVERT_INT_L,
@@ -601,6 +603,7 @@ INLINE void gather_int4(__global const int4 *base, intL index, intL *x, intL *y,
 typedef struct {
     intL id;
     floatL qx, qy, z, sigma, r, g, b;
+    intL unclamped; /* RayVertex.unclamped (the backward's) */
 } VertexL;
 
 typedef struct {
@@ -650,6 +653,8 @@ INLINE VertexL make_vertex_lanes(intL id, const RayL *ray,
     v.r = clamp0_lanes(raw[0]);
     v.g = clamp0_lanes(raw[1]);
     v.b = clamp0_lanes(raw[2]);
+    v.unclamped = (raw[0] > 0.0f ? (intL)(1) : (intL)(0)) | (raw[1] > 0.0f ? (intL)(2) : (intL)(0)) |
+                  (raw[2] > 0.0f ? (intL)(4) : (intL)(0));
     return v;
 }
 
@@ -669,6 +674,7 @@ INLINE VertexL pick_lanes(intL k, const VertexL *v0, const VertexL *v1, const Ve
     PICK_FIELD(r);
     PICK_FIELD(g);
     PICK_FIELD(b);
+    PICK_FIELD(unclamped);
 #undef PICK_FIELD
     return v;
 }
@@ -676,14 +682,14 @@ INLINE VertexL pick_lanes(intL k, const VertexL *v0, const VertexL *v1, const Ve
 /* A face point (FacePoint, forward part) in lanes. */
 typedef struct {
     floatL t, sigma, r, g, b;
+    floatL lam[3], weight[3], weight_sum; /* the backward's, as in FacePoint */
 } FacePointL;
 
 INLINE FacePointL face_point_lanes(const VertexL *a, const VertexL *b, const VertexL *c,
                                    floatL cross_bc, floatL cross_ca, floatL cross_ab) {
     FacePointL f;
-    floatL raw[3], sum, lam[3];
-    face_weights_lanes(cross_bc, cross_ca, cross_ab, raw, &sum, lam);
-    floatL wa = lam[0], wb = lam[1], wc = lam[2];
+    face_weights_lanes(cross_bc, cross_ca, cross_ab, f.weight, &f.weight_sum, f.lam);
+    floatL wa = f.lam[0], wb = f.lam[1], wc = f.lam[2];
     f.t = wa * a->z + wb * b->z + wc * c->z;
     f.sigma = wa * a->sigma + wb * b->sigma + wc * c->sigma;
     f.r = wa * a->r + wb * b->r + wc * c->r;
@@ -696,23 +702,31 @@ typedef struct {
     floatL transmittance, r, g, b, depth, depth_sq, near;
 } PixelL;
 
-/* Gauss-Legendre sum of 1 - T over n nodes (gauss_all's order: node i into partial
- * sum i % 4). */
-INLINE floatL gauss_lanes(__constant const float *nodes, __constant const float *weights,
-                          int n, floatL a, floatL half_delta) {
-    floatL acc[4] = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
+/* gauss_all in lanes: the sums of 1 - T and of the moments x T, x^2 T over n nodes,
+ * node i into partial sum i % 4 (gauss_all's float4 over four nodes). */
+INLINE void gauss_lanes(__constant const float *nodes, __constant const float *weights, int n,
+                        floatL a, floatL half_delta, floatL *sum, floatL *m1, floatL *m2) {
+    floatL acc[4], mom1[4], mom2[4];
+    for (int j = 0; j < 4; ++j) acc[j] = mom1[j] = mom2[j] = (floatL)(0.0f);
     for (int i = 0; i < n; ++i) {
-        float x = nodes[i];
-        acc[i % 4] += weights[i] * one_minus_exp_neg_lanes((a + half_delta * x) * x);
+        float x = nodes[i], w = weights[i];
+        floatL omt = one_minus_exp_neg_lanes((a + half_delta * x) * x);
+        acc[i % 4] += w * omt;
+        floatL wt = w * (1.0f - omt);
+        mom1[i % 4] += wt * x;
+        mom2[i % 4] += wt * x * x;
     }
-    return (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    *sum = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    *m1 = (mom1[0] + mom1[1]) + (mom1[2] + mom1[3]);
+    *m2 = (mom2[0] + mom2[1]) + (mom2[2] + mom2[3]);
 }
 
-/* segment_integral_moments' forward values, lanes choosing their node tier as the
- * scalar code does; a tier is evaluated only when a live lane needs it. */
+/* segment_integral_moments in lanes, each lane on its own node tier; a tier is
+ * evaluated only when a live lane needs it.  (The forward leaves the moments unused,
+ * and the compiler drops them.) */
 INLINE void segment_integral_lanes(floatL a, floatL b, intL live, floatL *one_minus_psi,
                                    floatL *psi_minus_zeta, floatL *zeta,
-                                   floatL *one_minus_zeta) {
+                                   floatL *one_minus_zeta, floatL *m1, floatL *m2) {
     floatL half_delta = 0.5f * (b - a);
     floatL thickness = 0.5f * (a + b);
     *one_minus_zeta = one_minus_exp_neg_lanes(thickness);
@@ -720,25 +734,40 @@ INLINE void segment_integral_lanes(floatL a, floatL b, intL live, floatL *one_mi
     intL thin = (a <= 1.0f) & (b <= 1.0f);
     intL moderate = thickness <= 4.0f;
     intL middle = moderate & ~thin;
-    floatL r = (floatL)(0.0f);
-    if (any(live & thin)) r = thin ? gauss_lanes(GL4_X, GL4_W, 4, a, half_delta) : r;
-    if (any(live & middle)) r = middle ? gauss_lanes(GL8_X, GL8_W, 8, a, half_delta) : r;
+    floatL r = (floatL)(0.0f), r1 = r, r2 = r, t, t1, t2;
+    if (any(live & thin)) {
+        gauss_lanes(GL4_X, GL4_W, 4, a, half_delta, &t, &t1, &t2);
+        r = thin ? t : r;
+        r1 = thin ? t1 : r1;
+        r2 = thin ? t2 : r2;
+    }
+    if (any(live & middle)) {
+        gauss_lanes(GL8_X, GL8_W, 8, a, half_delta, &t, &t1, &t2);
+        r = middle ? t : r;
+        r1 = middle ? t1 : r1;
+        r2 = middle ? t2 : r2;
+    }
     *one_minus_psi = r;
     *psi_minus_zeta = *one_minus_zeta - r;
+    *m1 = r1;
+    *m2 = r2;
     intL thick = ~moderate;
     if (any(live & thick)) {
-        floatL disc = clamp0_lanes(a * a + 80.0f * half_delta);
-        floatL x_cut = 40.0f / (a + sqrt(disc));
-        x_cut = x_cut < 1.0f ? x_cut : (floatL)(1.0f);
-        floatL x_max = thickness > 20.0f ? x_cut : (floatL)(1.0f);
-        floatL acc[4] = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
+        floatL x_max = support_end_lanes(a, half_delta, thickness);
+        floatL acc[4], mom1[4], mom2[4];
+        for (int j = 0; j < 4; ++j) acc[j] = mom1[j] = mom2[j] = (floatL)(0.0f);
         for (int i = 0; i < 16; ++i) {
             floatL x = GL16_X[i] * x_max;
-            acc[i % 4] += GL16_W[i] * exp_neg_lanes(-(a + half_delta * x) * x);
+            floatL wt = GL16_W[i] * exp_neg_lanes(-(a + half_delta * x) * x);
+            acc[i % 4] += wt;
+            mom1[i % 4] += wt * x;
+            mom2[i % 4] += wt * x * x;
         }
         floatL psi = ((acc[0] + acc[1]) + (acc[2] + acc[3])) * x_max;
         *one_minus_psi = thick ? 1.0f - psi : *one_minus_psi;
         *psi_minus_zeta = thick ? psi - *zeta : *psi_minus_zeta;
+        *m1 = thick ? ((mom1[0] + mom1[1]) + (mom1[2] + mom1[3])) * x_max : *m1;
+        *m2 = thick ? ((mom2[0] + mom2[1]) + (mom2[2] + mom2[3])) * x_max : *m2;
     }
 }
 
@@ -757,8 +786,9 @@ INLINE void composite_lanes(PixelL *px, intL live, floatL t_in, floatL t_out,
     t_in = cut ? px->near : t_in;
     floatL length = clamp0_lanes(t_out - t_in);
     floatL one_minus_psi, psi_minus_zeta, zeta, one_minus_zeta;
+    floatL unused_m1, unused_m2;
     segment_integral_lanes(sigma_in * length, out->sigma * length, live, &one_minus_psi,
-                           &psi_minus_zeta, &zeta, &one_minus_zeta);
+                           &psi_minus_zeta, &zeta, &one_minus_zeta, &unused_m1, &unused_m2);
     floatL t = px->transmittance;
     floatL seg_r = one_minus_psi * r_in + psi_minus_zeta * out->r;
     floatL seg_g = one_minus_psi * g_in + psi_minus_zeta * out->g;
@@ -780,42 +810,186 @@ typedef struct {
     FacePointL entry;
 } WalkStateL;
 
-/* Lane l of each value of a scalar walk's start, collected before they are loaded
- * into vectors. */
-typedef struct {
-    int tet[LANES], id[3][LANES], live[LANES], steps[LANES];
-    float q_x[3][LANES], q_y[3][LANES], z[3][LANES], sigma[3][LANES], colour[3][3][LANES];
-    float entry[5][LANES]; /* t, sigma, r, g, b */
-    float pixel[6][LANES]; /* transmittance, r, g, b, depth, depth_sq */
-} PacketStart;
+INLINE VertexL select_vertex(intL keep_new, const VertexL *fresh, const VertexL *old) {
+    VertexL v;
+#define SELECT_FIELD(F) v.F = keep_new ? fresh->F : old->F
+    SELECT_FIELD(id);
+    SELECT_FIELD(qx);
+    SELECT_FIELD(qy);
+    SELECT_FIELD(z);
+    SELECT_FIELD(sigma);
+    SELECT_FIELD(r);
+    SELECT_FIELD(g);
+    SELECT_FIELD(b);
+    SELECT_FIELD(unclamped);
+#undef SELECT_FIELD
+    return v;
+}
 
-INLINE void collect_start(PacketStart *ps, int l, bool live, const WalkState *st,
-                          const Pixel *px, int steps) {
-    ps->live[l] = live ? -1 : 0;
-    ps->tet[l] = live ? st->tet : 0;
-    ps->steps[l] = steps;
+INLINE FacePointL select_face_point(intL keep_new, const FacePointL *fresh,
+                                    const FacePointL *old) {
+    FacePointL f;
+#define SELECT_FIELD(F) f.F = keep_new ? fresh->F : old->F
+    SELECT_FIELD(t);
+    SELECT_FIELD(sigma);
+    SELECT_FIELD(r);
+    SELECT_FIELD(g);
+    SELECT_FIELD(b);
+    SELECT_FIELD(weight_sum);
+    for (int k = 0; k < 3; ++k) {
+        SELECT_FIELD(lam[k]);
+        SELECT_FIELD(weight[k]);
+    }
+#undef SELECT_FIELD
+    return f;
+}
+
+/* Lane l of each value of the scalar walks' starts, collected in private arrays before
+ * they are loaded into vectors. */
+typedef struct {
+    int tet[LANES], id[3][LANES], unclamped[3][LANES];
+    float q_x[3][LANES], q_y[3][LANES], z[3][LANES], sigma[3][LANES], colour[3][3][LANES];
+    float entry_t[LANES], entry_sigma[LANES], entry_colour[3][LANES];
+    float entry_lam[3][LANES], entry_weight[3][LANES], entry_weight_sum[LANES];
+} WalkStaging;
+
+INLINE void stage_walk(WalkStaging *ws, int l, bool live, const WalkState *st) {
+    /* A lane without a walk walks tet 0 unseen: any valid ids do. */
+    ws->tet[l] = live ? st->tet : 0;
     for (int k = 0; k < 3; ++k) {
         const RayVertex *v = &st->face[k];
-        ps->id[k][l] = live ? v->id : 0;
-        ps->q_x[k][l] = live ? v->q.x : 0.0f;
-        ps->q_y[k][l] = live ? v->q.y : 0.0f;
-        ps->z[k][l] = live ? v->z : 0.0f;
-        ps->sigma[k][l] = live ? v->sigma : 0.0f;
-        ps->colour[k][0][l] = live ? v->colour.x : 0.0f;
-        ps->colour[k][1][l] = live ? v->colour.y : 0.0f;
-        ps->colour[k][2][l] = live ? v->colour.z : 0.0f;
+        ws->id[k][l] = live ? v->id : 0;
+        ws->unclamped[k][l] = live ? v->unclamped : 0;
+        ws->q_x[k][l] = live ? v->q.x : 0.0f;
+        ws->q_y[k][l] = live ? v->q.y : 0.0f;
+        ws->z[k][l] = live ? v->z : 0.0f;
+        ws->sigma[k][l] = live ? v->sigma : 0.0f;
+        ws->colour[k][0][l] = live ? v->colour.x : 0.0f;
+        ws->colour[k][1][l] = live ? v->colour.y : 0.0f;
+        ws->colour[k][2][l] = live ? v->colour.z : 0.0f;
+        ws->entry_lam[k][l] = live ? st->entry.lam[k] : 0.0f;
+        ws->entry_weight[k][l] = live ? st->entry.weight[k] : 0.0f;
     }
-    ps->entry[0][l] = live ? st->entry.t : 0.0f;
-    ps->entry[1][l] = live ? st->entry.sigma : 0.0f;
-    ps->entry[2][l] = live ? st->entry.colour.x : 0.0f;
-    ps->entry[3][l] = live ? st->entry.colour.y : 0.0f;
-    ps->entry[4][l] = live ? st->entry.colour.z : 0.0f;
-    ps->pixel[0][l] = px->transmittance;
-    ps->pixel[1][l] = px->colour.x;
-    ps->pixel[2][l] = px->colour.y;
-    ps->pixel[3][l] = px->colour.z;
-    ps->pixel[4][l] = px->depth;
-    ps->pixel[5][l] = px->depth_sq;
+    ws->entry_weight_sum[l] = live ? st->entry.weight_sum : 0.0f;
+    ws->entry_t[l] = live ? st->entry.t : 0.0f;
+    ws->entry_sigma[l] = live ? st->entry.sigma : 0.0f;
+    ws->entry_colour[0][l] = live ? st->entry.colour.x : 0.0f;
+    ws->entry_colour[1][l] = live ? st->entry.colour.y : 0.0f;
+    ws->entry_colour[2][l] = live ? st->entry.colour.z : 0.0f;
+}
+
+INLINE WalkStateL load_walk(const WalkStaging *ws) {
+    WalkStateL st;
+    st.tet = VLOAD_L(0, ws->tet);
+    for (int k = 0; k < 3; ++k) {
+        st.face[k].id = VLOAD_L(0, ws->id[k]);
+        st.face[k].unclamped = VLOAD_L(0, ws->unclamped[k]);
+        st.face[k].qx = VLOAD_L(0, ws->q_x[k]);
+        st.face[k].qy = VLOAD_L(0, ws->q_y[k]);
+        st.face[k].z = VLOAD_L(0, ws->z[k]);
+        st.face[k].sigma = VLOAD_L(0, ws->sigma[k]);
+        st.face[k].r = VLOAD_L(0, ws->colour[k][0]);
+        st.face[k].g = VLOAD_L(0, ws->colour[k][1]);
+        st.face[k].b = VLOAD_L(0, ws->colour[k][2]);
+        st.entry.lam[k] = VLOAD_L(0, ws->entry_lam[k]);
+        st.entry.weight[k] = VLOAD_L(0, ws->entry_weight[k]);
+    }
+    st.entry.weight_sum = VLOAD_L(0, ws->entry_weight_sum);
+    st.entry.t = VLOAD_L(0, ws->entry_t);
+    st.entry.sigma = VLOAD_L(0, ws->entry_sigma);
+    st.entry.r = VLOAD_L(0, ws->entry_colour[0]);
+    st.entry.g = VLOAD_L(0, ws->entry_colour[1]);
+    st.entry.b = VLOAD_L(0, ws->entry_colour[2]);
+    return st;
+}
+
+/* Rays first .. first + LANES - 1 (the last real ray repeated past n_rays), with
+ * init_ray's basis and SH basis, in lanes. */
+INLINE RayL load_rays(int first, int n_rays, __global const float4 *origins,
+                      __global const float4 *dirs) {
+    float values[6][LANES];
+    for (int l = 0; l < LANES; ++l) {
+        int gid = first + l < n_rays ? first + l : n_rays - 1;
+        float4 o = origins[gid], d = dirs[gid];
+        values[0][l] = o.x;
+        values[1][l] = o.y;
+        values[2][l] = o.z;
+        values[3][l] = d.x;
+        values[4][l] = d.y;
+        values[5][l] = d.z;
+    }
+    RayL ray;
+    ray.ox = VLOAD_L(0, values[0]);
+    ray.oy = VLOAD_L(0, values[1]);
+    ray.oz = VLOAD_L(0, values[2]);
+    ray.dx = VLOAD_L(0, values[3]);
+    ray.dy = VLOAD_L(0, values[4]);
+    ray.dz = VLOAD_L(0, values[5]);
+    floatL e1[3], e2[3];
+    ray_basis_lanes(ray.dx, ray.dy, ray.dz, e1, e2);
+    ray.e1x = e1[0];
+    ray.e1y = e1[1];
+    ray.e1z = e1[2];
+    ray.e2x = e2[0];
+    ray.e2y = e2[1];
+    ray.e2z = e2[2];
+    sh_basis_lanes(ray.dx, ray.dy, ray.dz, ray.basis);
+    return ray;
+}
+
+/* step_geometry, in lanes (a finished lane walks tet 0, its results unused). */
+typedef struct {
+    VertexL n, x, y; /* the new vertex and the exit face's other two */
+    intL drop, xk, yk;
+    FacePointL exit;
+    floatL t_out;
+    intL next;
+    intL broken; /* the tet holds the entry face's vertices only: a broken mesh */
+} StepL;
+
+INLINE StepL step_lanes(const WalkStateL *st, intL live, const RayL *ray,
+                        __global const float4 *points,   // [N]
+                        __global const float *sigma,     // [N]
+                        __global const float *sh,        // [N, SH_K, 3]
+                        __global const int4 *tets,       // [T]
+                        __global const int4 *neighbors) {  // [T]
+    StepL s;
+    intL tet = live ? st->tet : (intL)(0);
+    intL t0, t1, t2, t3;
+    gather_int4(tets, tet, &t0, &t1, &t2, &t3);
+    intL id_a = st->face[0].id, id_b = st->face[1].id, id_c = st->face[2].id;
+#define IS_NEW(T) (((T) != id_a) & ((T) != id_b) & ((T) != id_c))
+    intL new0 = IS_NEW(t0), new1 = IS_NEW(t1), new2 = IS_NEW(t2), new3 = IS_NEW(t3);
+#undef IS_NEW
+    /* The last new slot's vertex, as the scalar loop finds it. */
+    intL id_n = new3 ? t3 : (new2 ? t2 : (new1 ? t1 : t0));
+    s.broken = ~(new0 | new1 | new2 | new3);
+    s.n = make_vertex_lanes(id_n, ray, points, sigma, sh);
+    exit_choice_lanes(vertex_cross_lanes(&s.n, &st->face[0]),
+                      vertex_cross_lanes(&s.n, &st->face[1]),
+                      vertex_cross_lanes(&s.n, &st->face[2]), &s.drop, &s.xk, &s.yk);
+    s.x = pick_lanes(s.xk, &st->face[0], &st->face[1], &st->face[2]);
+    s.y = pick_lanes(s.yk, &st->face[0], &st->face[1], &st->face[2]);
+    s.exit = face_point_lanes(&s.n, &s.x, &s.y, vertex_cross_lanes(&s.x, &s.y),
+                              vertex_cross_lanes(&s.y, &s.n), vertex_cross_lanes(&s.n, &s.x));
+    s.t_out = s.exit.t > st->entry.t ? s.exit.t : st->entry.t;
+    intL id_drop = s.drop == 0 ? id_a : (s.drop == 1 ? id_b : id_c);
+    intL m0, m1, m2, m3;
+    gather_int4(neighbors, tet, &m0, &m1, &m2, &m3);
+    s.next = id_drop == t0 ? m0 : (id_drop == t1 ? m1 : (id_drop == t2 ? m2 : m3));
+    return s;
+}
+
+/* advance(), for the live lanes only: the others keep the state they stopped in. */
+INLINE void advance_lanes(WalkStateL *st, const StepL *s, intL live) {
+    VertexL x = s->x, y = s->y;
+    st->face[0] = select_vertex(live, &s->n, &st->face[0]);
+    st->face[1] = select_vertex(live, &x, &st->face[1]);
+    st->face[2] = select_vertex(live, &y, &st->face[2]);
+    FacePointL entry = s->exit;
+    entry.t = s->t_out;
+    st->entry = select_face_point(live, &entry, &st->entry);
+    st->tet = live ? s->next : st->tet;
 }
 
 __kernel void tet_trace_forward_packet(const int n_rays,
@@ -839,8 +1013,9 @@ __kernel void tet_trace_forward_packet(const int n_rays,
     if (first >= n_rays) return;
 
     /* Each lane's start, by the scalar code. */
-    PacketStart ps;
-    float ray_values[6][LANES];
+    WalkStaging ws;
+    float pixel[6][LANES]; /* transmittance, r, g, b, depth, depth_sq */
+    int live_lanes[LANES], start_steps[LANES];
     for (int l = 0; l < LANES; ++l) {
         int gid = first + l < n_rays ? first + l : n_rays - 1;
         Pixel px;
@@ -856,101 +1031,36 @@ __kernel void tet_trace_forward_packet(const int n_rays,
         bool live = start_walk(&st, &px, &steps, &ray, start_tet[gid], start_face[gid], points,
                                sigma, sh, tets, neighbors);
         live = live && first + l < n_rays;
-        collect_start(&ps, l, live, &st, &px, steps);
-        ray_values[0][l] = ray.origin.x;
-        ray_values[1][l] = ray.origin.y;
-        ray_values[2][l] = ray.origin.z;
-        ray_values[3][l] = ray.dir.x;
-        ray_values[4][l] = ray.dir.y;
-        ray_values[5][l] = ray.dir.z;
+        stage_walk(&ws, l, live, &st);
+        live_lanes[l] = live ? -1 : 0;
+        start_steps[l] = steps;
+        pixel[0][l] = px.transmittance;
+        pixel[1][l] = px.colour.x;
+        pixel[2][l] = px.colour.y;
+        pixel[3][l] = px.colour.z;
+        pixel[4][l] = px.depth;
+        pixel[5][l] = px.depth_sq;
     }
-
-    RayL ray;
-    ray.ox = VLOAD_L(0, ray_values[0]);
-    ray.oy = VLOAD_L(0, ray_values[1]);
-    ray.oz = VLOAD_L(0, ray_values[2]);
-    ray.dx = VLOAD_L(0, ray_values[3]);
-    ray.dy = VLOAD_L(0, ray_values[4]);
-    ray.dz = VLOAD_L(0, ray_values[5]);
-    {
-        /* ray_basis, in lanes */
-        floatL sgn = ray.dz >= 0.0f ? (floatL)(1.0f) : (floatL)(-1.0f);
-        floatL a = -1.0f / (sgn + ray.dz);
-        floatL b = ray.dx * ray.dy * a;
-        ray.e1x = 1.0f + sgn * ray.dx * ray.dx * a;
-        ray.e1y = sgn * b;
-        ray.e1z = -sgn * ray.dx;
-        ray.e2x = b;
-        ray.e2y = sgn + ray.dy * ray.dy * a;
-        ray.e2z = -ray.dy;
-    }
-    sh_basis_lanes(ray.dx, ray.dy, ray.dz, ray.basis);
-
-    WalkStateL st;
-    st.tet = VLOAD_L(0, ps.tet);
-    for (int k = 0; k < 3; ++k) {
-        st.face[k].id = VLOAD_L(0, ps.id[k]);
-        st.face[k].qx = VLOAD_L(0, ps.q_x[k]);
-        st.face[k].qy = VLOAD_L(0, ps.q_y[k]);
-        st.face[k].z = VLOAD_L(0, ps.z[k]);
-        st.face[k].sigma = VLOAD_L(0, ps.sigma[k]);
-        st.face[k].r = VLOAD_L(0, ps.colour[k][0]);
-        st.face[k].g = VLOAD_L(0, ps.colour[k][1]);
-        st.face[k].b = VLOAD_L(0, ps.colour[k][2]);
-    }
-    st.entry.t = VLOAD_L(0, ps.entry[0]);
-    st.entry.sigma = VLOAD_L(0, ps.entry[1]);
-    st.entry.r = VLOAD_L(0, ps.entry[2]);
-    st.entry.g = VLOAD_L(0, ps.entry[3]);
-    st.entry.b = VLOAD_L(0, ps.entry[4]);
+    RayL ray = load_rays(first, n_rays, ray_origins, ray_dirs);
+    WalkStateL st = load_walk(&ws);
     PixelL px;
-    px.transmittance = VLOAD_L(0, ps.pixel[0]);
-    px.r = VLOAD_L(0, ps.pixel[1]);
-    px.g = VLOAD_L(0, ps.pixel[2]);
-    px.b = VLOAD_L(0, ps.pixel[3]);
-    px.depth = VLOAD_L(0, ps.pixel[4]);
-    px.depth_sq = VLOAD_L(0, ps.pixel[5]);
+    px.transmittance = VLOAD_L(0, pixel[0]);
+    px.r = VLOAD_L(0, pixel[1]);
+    px.g = VLOAD_L(0, pixel[2]);
+    px.b = VLOAD_L(0, pixel[3]);
+    px.depth = VLOAD_L(0, pixel[4]);
+    px.depth_sq = VLOAD_L(0, pixel[5]);
     px.near = (floatL)(near);
-    intL steps = VLOAD_L(0, ps.steps);
-    intL live = VLOAD_L(0, ps.live);
+    intL steps = VLOAD_L(0, start_steps);
+    intL live = VLOAD_L(0, live_lanes);
 
-    /* The scalar walk's loop condition, per lane. */
+    /* The scalar walk's loop, per lane. */
     live &= (st.tet >= 0) & (steps < max_steps) & (px.transmittance >= transmittance_threshold);
     while (any(live)) {
-        /* step_geometry, in lanes (a finished lane walks tet 0, its results unused) */
-        intL tet = live ? st.tet : (intL)(0);
-        intL t0, t1, t2, t3;
-        gather_int4(tets, tet, &t0, &t1, &t2, &t3);
-        intL id_a = st.face[0].id, id_b = st.face[1].id, id_c = st.face[2].id;
-#define IS_NEW(T) (((T) != id_a) & ((T) != id_b) & ((T) != id_c))
-        intL new0 = IS_NEW(t0), new1 = IS_NEW(t1), new2 = IS_NEW(t2), new3 = IS_NEW(t3);
-#undef IS_NEW
-        /* The last new slot's vertex, as the scalar loop finds it; none: a broken mesh. */
-        intL id_n = new3 ? t3 : (new2 ? t2 : (new1 ? t1 : t0));
-        intL broken = ~(new0 | new1 | new2 | new3);
-        live &= ~broken;
-        VertexL n = make_vertex_lanes(id_n, &ray, points, sigma, sh);
-        intL drop, xk, yk;
-        exit_choice_lanes(vertex_cross_lanes(&n, &st.face[0]), vertex_cross_lanes(&n, &st.face[1]),
-                          vertex_cross_lanes(&n, &st.face[2]), &drop, &xk, &yk);
-        VertexL x = pick_lanes(xk, &st.face[0], &st.face[1], &st.face[2]);
-        VertexL y = pick_lanes(yk, &st.face[0], &st.face[1], &st.face[2]);
-        FacePointL exit = face_point_lanes(&n, &x, &y, vertex_cross_lanes(&x, &y),
-                                           vertex_cross_lanes(&y, &n),
-                                           vertex_cross_lanes(&n, &x));
-        floatL t_out = exit.t > st.entry.t ? exit.t : st.entry.t;
-        intL id_drop = drop == 0 ? id_a : (drop == 1 ? id_b : id_c);
-        intL m0, m1, m2, m3;
-        gather_int4(neighbors, tet, &m0, &m1, &m2, &m3);
-        intL next = id_drop == t0 ? m0 : (id_drop == t1 ? m1 : (id_drop == t2 ? m2 : m3));
-        composite_lanes(&px, live, st.entry.t, t_out, &st.entry, &exit);
-        /* advance */
-        st.face[0] = n;
-        st.face[1] = x;
-        st.face[2] = y;
-        st.entry = exit;
-        st.entry.t = t_out;
-        st.tet = live ? next : st.tet;
+        StepL s = step_lanes(&st, live, &ray, points, sigma, sh, tets, neighbors);
+        live &= ~s.broken;
+        composite_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
+        advance_lanes(&st, &s, live);
         steps = live ? steps + 1 : steps;
         live &= (st.tet >= 0) & (steps < max_steps) &
                 (px.transmittance >= transmittance_threshold);
@@ -1354,6 +1464,53 @@ INLINE void start_inside_backward(BackPixel *px, const StartInside *s, const Ray
     for (int k = 0; k < 3; ++k) face_grad[k] = vg[FACE_VERTS[f][k]];
 }
 
+/* The backward pixel of ray `gid`: the forward's results and the loss's gradients
+ * (scaled into the fixed-point range). */
+INLINE void init_back_pixel(BackPixel *px, int gid, float near, float grad_scale,
+                            __global const float4 *out_colour,   // [R] forward output
+                            __global const float *out_depth,     // [R] forward output
+                            __global const float *out_depth_sq,  // [R] forward output
+                            __global const float4 *grad_colour,  // [R] dL/drgb, dL/dalpha
+                            __global const float *grad_depth,    // [R]
+                            __global const float *grad_depth_sq) {  // [R]
+    float4 g_in = grad_colour[gid] * grad_scale;
+    px->transmittance = 1.0f;
+    px->colour = (float4)(0.0f);
+    px->depth = 0.0f;
+    px->depth_sq = 0.0f;
+    px->grad_rgb = (float4)(g_in.x, g_in.y, g_in.z, 0.0f);
+    px->grad_depth = grad_depth[gid] * grad_scale;
+    px->grad_depth_sq = grad_depth_sq[gid] * grad_scale;
+    float4 final = out_colour[gid];
+    px->final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
+    px->final_depth = out_depth[gid];
+    px->final_depth_sq = out_depth_sq[gid];
+    px->near = near;
+    px->tail = -final.w * g_in.w; /* alpha = 1 - T_final */
+}
+
+/* The backward's start of a ray that enters the mesh (tet >= 0): the first segment of
+ * a ray starting inside, with its gradients; the entry face's pending gradients.
+ * Returns the step count so far. */
+INLINE int start_backward(WalkState *st, BackPixel *px, VertexGrad *face_grad,
+                          float *pending_lam, float *pending_t, const Ray *ray,
+                          const GradTargets *out, int tet, int face,
+                          __global const float4 *points, __global const float *sigma,
+                          __global const float *sh, __global const int4 *tets,
+                          __global const int4 *neighbors) {
+    for (int k = 0; k < 3; ++k) pending_lam[k] = 0.0f;
+    *pending_t = 0.0f;
+    if (face < 0) {
+        StartInside s = start_inside_geometry(ray, tet, points, sigma, sh, tets, neighbors);
+        start_inside_backward(px, &s, ray, out, face_grad, pending_lam, pending_t);
+        enter_from_inside(st, &s);
+        return 1;
+    }
+    enter_from_hull(st, ray, tet, face, points, sigma, sh, tets);
+    for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
+    return 0;
+}
+
 __kernel void tet_trace_backward(const int n_rays,
                                  __global const float4 *points,       // [N]
                                  __global const float *sigma,         // [N]
@@ -1389,21 +1546,9 @@ __kernel void tet_trace_backward(const int n_rays,
     if (tet < 0) return;
 
     GradTargets out = {grad_points, grad_sigma, grad_sh, status};
-    float4 g_in = grad_colour[gid] * grad_scale;
     BackPixel px;
-    px.transmittance = 1.0f;
-    px.colour = (float4)(0.0f);
-    px.depth = 0.0f;
-    px.depth_sq = 0.0f;
-    px.grad_rgb = (float4)(g_in.x, g_in.y, g_in.z, 0.0f);
-    px.grad_depth = grad_depth[gid] * grad_scale;
-    px.grad_depth_sq = grad_depth_sq[gid] * grad_scale;
-    float4 final = out_colour[gid];
-    px.final_rgb = (float4)(final.x, final.y, final.z, 0.0f);
-    px.final_depth = out_depth[gid];
-    px.final_depth_sq = out_depth_sq[gid];
-    px.near = near;
-    px.tail = -final.w * g_in.w; /* alpha = 1 - T_final */
+    init_back_pixel(&px, gid, near, grad_scale, out_colour, out_depth, out_depth_sq, grad_colour,
+                    grad_depth, grad_depth_sq);
 #ifdef DEPTH_QUANTILES
     quantile_grad_init(&px.quantiles, out_quantiles, grad_quantile_depth, grad_scale, gid);
 #endif
@@ -1412,20 +1557,10 @@ __kernel void tet_trace_backward(const int n_rays,
     init_ray(&ray, ray_origins, ray_dirs, gid);
     WalkState st;
     VertexGrad face_grad[3];
-    float pending_lam[3] = {0.0f, 0.0f, 0.0f};
-    float pending_t = 0.0f;
-    int steps;
-    int face = start_face[gid];
-    if (face < 0) {
-        StartInside s = start_inside_geometry(&ray, tet, points, sigma, sh, tets, neighbors);
-        start_inside_backward(&px, &s, &ray, &out, face_grad, pending_lam, &pending_t);
-        enter_from_inside(&st, &s);
-        steps = 1;
-    } else {
-        enter_from_hull(&st, &ray, tet, face, points, sigma, sh, tets);
-        for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
-        steps = 0;
-    }
+    float pending_lam[3];
+    float pending_t;
+    int steps = start_backward(&st, &px, face_grad, pending_lam, &pending_t, &ray, &out, tet,
+                               start_face[gid], points, sigma, sh, tets, neighbors);
 
     while (st.tet >= 0 && steps < max_steps && px.transmittance >= transmittance_threshold) {
         Step s = step_geometry(&st, &ray, points, sigma, sh, tets, neighbors);
@@ -1467,3 +1602,406 @@ __kernel void tet_trace_backward(const int n_rays,
                         &ray, &face_grad[0], &face_grad[1], &face_grad[2]);
     for (int k = 0; k < 3; ++k) flush_vertex(&out, &st.face[k], &face_grad[k], &ray);
 }
+
+#if defined(LANES) && LANES > 1
+/* ---- The backward pass in packets ---------------------------------------------------
+ * tet_trace_backward for LANES rays per work-item: the re-trace walks with step_lanes
+ * (the packet forward's step), the segment's gradients and their pull-back to the
+ * vertices are the scalar functions' expressions in lanes, and each vertex's gradient
+ * is written by the scalar flush_point_gradients, lane by lane, so every fixed-point
+ * contribution is the scalar kernel's bit for bit (and the sums, being integer, too).
+ * A lane whose ray stopped keeps its state, for the final flush after the loop. */
+
+typedef struct {
+    floatL px, py, pz, sigma, r, g, b, weight;
+} VertexGradL;
+
+INLINE VertexGradL zero_grad_lanes(void) {
+    VertexGradL g;
+    g.px = g.py = g.pz = g.sigma = g.r = g.g = g.b = g.weight = (floatL)(0.0f);
+    return g;
+}
+
+INLINE VertexGradL select_grad(intL keep_new, const VertexGradL *fresh, const VertexGradL *old) {
+    VertexGradL g;
+#define SELECT_FIELD(F) g.F = keep_new ? fresh->F : old->F
+    SELECT_FIELD(px);
+    SELECT_FIELD(py);
+    SELECT_FIELD(pz);
+    SELECT_FIELD(sigma);
+    SELECT_FIELD(r);
+    SELECT_FIELD(g);
+    SELECT_FIELD(b);
+    SELECT_FIELD(weight);
+#undef SELECT_FIELD
+    return g;
+}
+
+INLINE VertexGradL pick_grad_lanes(intL k, const VertexGradL *g) {  // g: [3]
+    intL is0 = k == 0, is1 = k == 1;
+    VertexGradL second = select_grad(is1, &g[1], &g[2]);
+    return select_grad(is0, &g[0], &second);
+}
+
+INLINE floatL dot3_lanes(floatL ax, floatL ay, floatL az, floatL bx, floatL by, floatL bz) {
+    return ax * bx + ay * by + az * bz;
+}
+
+/* BackPixel in lanes. */
+typedef struct {
+    floatL transmittance, r, g, b, depth, depth_sq;
+    floatL grad_r, grad_g, grad_b, grad_depth, grad_depth_sq;
+    floatL final_r, final_g, final_b, final_depth, final_depth_sq, near, tail;
+} BackPixelL;
+
+typedef struct {
+    floatL sigma_in, sigma_out, t_in, t_out, r_in, g_in, b_in, r_out, g_out, b_out;
+    floatL half_weight;
+} SegmentGradL;
+
+/* segment_backward in lanes: only live lanes (whose segment ends beyond `near`) change
+ * the pixel; the others get zero gradients. */
+INLINE SegmentGradL segment_backward_lanes(BackPixelL *px, intL live, floatL t_in, floatL t_out,
+                                           const FacePointL *in, const FacePointL *out) {
+    live &= t_out > px->near;
+    floatL sigma_in = in->sigma, sigma_out = out->sigma;
+    floatL r_in = in->r, g_in = in->g, b_in = in->b;
+    floatL t_in_uncut = t_in, sigma_in_uncut = sigma_in;
+    floatL r_in_uncut = r_in, g_in_uncut = g_in, b_in_uncut = b_in;
+    /* clip_to_near */
+    intL cut = t_in < px->near;
+    floatL f = (px->near - t_in) / (t_out - t_in);
+    sigma_in = cut ? sigma_in + (sigma_out - sigma_in) * f : sigma_in;
+    r_in = cut ? r_in + (out->r - r_in) * f : r_in;
+    g_in = cut ? g_in + (out->g - g_in) * f : g_in;
+    b_in = cut ? b_in + (out->b - b_in) * f : b_in;
+    t_in = cut ? px->near : t_in;
+    floatL clipped = cut ? f : (floatL)(0.0f);
+    floatL length = clamp0_lanes(t_out - t_in);
+    floatL a = sigma_in * length, b = sigma_out * length;
+    floatL one_minus_psi, psi_minus_zeta, zeta, one_minus_zeta, m1, m2;
+    segment_integral_lanes(a, b, live, &one_minus_psi, &psi_minus_zeta, &zeta, &one_minus_zeta,
+                           &m1, &m2);
+
+    floatL transmittance = px->transmittance;
+    SegmentGradL g;
+    g.half_weight = 0.5f * transmittance * one_minus_zeta;
+    floatL seg_r = one_minus_psi * r_in + psi_minus_zeta * out->r;
+    floatL seg_g = one_minus_psi * g_in + psi_minus_zeta * out->g;
+    floatL seg_b = one_minus_psi * b_in + psi_minus_zeta * out->b;
+    floatL seg_depth = t_in * one_minus_zeta + length * psi_minus_zeta;
+    floatL seg_depth_sq = t_in * t_in * one_minus_psi + t_out * t_out * psi_minus_zeta;
+    floatL colour_r = px->r + transmittance * seg_r;
+    floatL colour_g = px->g + transmittance * seg_g;
+    floatL colour_b = px->b + transmittance * seg_b;
+    floatL depth = px->depth + transmittance * seg_depth;
+    floatL depth_sq = px->depth_sq + transmittance * seg_depth_sq;
+    px->r = live ? colour_r : px->r;
+    px->g = live ? colour_g : px->g;
+    px->b = live ? colour_b : px->b;
+    px->depth = live ? depth : px->depth;
+    px->depth_sq = live ? depth_sq : px->depth_sq;
+    px->transmittance = live ? transmittance * zeta : transmittance;
+    floatL behind = dot3_lanes(px->grad_r, px->grad_g, px->grad_b, px->final_r - colour_r,
+                               px->final_g - colour_g, px->final_b - colour_b) +
+                    px->grad_depth * (px->final_depth - depth) +
+                    px->grad_depth_sq * (px->final_depth_sq - depth_sq) + px->tail;
+
+    floatL gc_r = transmittance * px->grad_r, gc_g = transmittance * px->grad_g,
+           gc_b = transmittance * px->grad_b;
+    floatL grad_d = transmittance * px->grad_depth;
+    floatL psi_a = -(m1 - 0.5f * m2), psi_b = -0.5f * m2, half_zeta = 0.5f * zeta;
+    floatL step_r = out->r - r_in, step_g = out->g - g_in, step_b = out->b - b_in;
+    floatL grad_a = dot3_lanes(gc_r, gc_g, gc_b, step_r * psi_a + out->r * half_zeta,
+                               step_g * psi_a + out->g * half_zeta,
+                               step_b * psi_a + out->b * half_zeta) +
+                    grad_d * (t_in * half_zeta + length * (psi_a + half_zeta)) - 0.5f * behind;
+    floatL grad_b = dot3_lanes(gc_r, gc_g, gc_b, step_r * psi_b + out->r * half_zeta,
+                               step_g * psi_b + out->g * half_zeta,
+                               step_b * psi_b + out->b * half_zeta) +
+                    grad_d * (t_in * half_zeta + length * (psi_b + half_zeta)) - 0.5f * behind;
+    floatL grad_q = transmittance * px->grad_depth_sq;
+    floatL t_in_sq = t_in * t_in, t_out_sq = t_out * t_out;
+    grad_a += grad_q * ((t_out_sq - t_in_sq) * psi_a + t_out_sq * half_zeta);
+    grad_b += grad_q * ((t_out_sq - t_in_sq) * psi_b + t_out_sq * half_zeta);
+    floatL grad_length = grad_a * sigma_in + grad_b * sigma_out + grad_d * psi_minus_zeta;
+    g.sigma_in = grad_a * length;
+    g.sigma_out = grad_b * length;
+    g.r_in = gc_r * one_minus_psi;
+    g.g_in = gc_g * one_minus_psi;
+    g.b_in = gc_b * one_minus_psi;
+    g.r_out = gc_r * psi_minus_zeta;
+    g.g_out = gc_g * psi_minus_zeta;
+    g.b_out = gc_b * psi_minus_zeta;
+    g.t_out = grad_length + grad_q * psi_minus_zeta * 2.0f * t_out;
+    g.t_in = -grad_length + grad_d * one_minus_zeta + grad_q * one_minus_psi * 2.0f * t_in;
+
+    /* The near cut (segment_backward's `clipped > 0` branch). */
+    intL was_cut = clipped > 0.0f;
+    floatL grad_f = g.sigma_in * (sigma_out - sigma_in_uncut) +
+                    dot3_lanes(g.r_in, g.g_in, g.b_in, out->r - r_in_uncut, out->g - g_in_uncut,
+                               out->b - b_in_uncut);
+    floatL span = t_out - t_in_uncut;
+    floatL grad_f_span = grad_f / (span * span);
+    floatL keep = 1.0f - clipped;
+    g.sigma_out = was_cut ? g.sigma_out + g.sigma_in * clipped : g.sigma_out;
+    g.sigma_in = was_cut ? g.sigma_in * keep : g.sigma_in;
+    g.r_out = was_cut ? g.r_out + g.r_in * clipped : g.r_out;
+    g.g_out = was_cut ? g.g_out + g.g_in * clipped : g.g_out;
+    g.b_out = was_cut ? g.b_out + g.b_in * clipped : g.b_out;
+    g.r_in = was_cut ? g.r_in * keep : g.r_in;
+    g.g_in = was_cut ? g.g_in * keep : g.g_in;
+    g.b_in = was_cut ? g.b_in * keep : g.b_in;
+    g.t_in = was_cut ? grad_f_span * (px->near - t_out) : g.t_in;
+    g.t_out = was_cut ? g.t_out - grad_f_span * (px->near - t_in_uncut) : g.t_out;
+
+    floatL zero = (floatL)(0.0f);
+#define MASK_FIELD(F) g.F = live ? g.F : zero
+    MASK_FIELD(sigma_in);
+    MASK_FIELD(sigma_out);
+    MASK_FIELD(t_in);
+    MASK_FIELD(t_out);
+    MASK_FIELD(r_in);
+    MASK_FIELD(g_in);
+    MASK_FIELD(b_in);
+    MASK_FIELD(r_out);
+    MASK_FIELD(g_out);
+    MASK_FIELD(b_out);
+    MASK_FIELD(half_weight);
+#undef MASK_FIELD
+    return g;
+}
+
+/* grad_lam_of's value for one vertex. */
+INLINE floatL grad_lam_lanes(const VertexL *v, floatL grad_sigma, floatL gr, floatL gg,
+                             floatL gb) {
+    return grad_sigma * v->sigma + dot3_lanes(gr, gg, gb, v->r, v->g, v->b);
+}
+
+INLINE void add_field_grad_lanes(VertexGradL *g, floatL lam, floatL grad_sigma, floatL gr,
+                                 floatL gg, floatL gb, floatL half_weight) {
+    g->sigma += lam * grad_sigma;
+    g->r += lam * gr;
+    g->g += lam * gg;
+    g->b += lam * gb;
+    g->weight += lam * half_weight;
+}
+
+/* vec2_to_world's value added to a vertex's position gradient. */
+INLINE void add_position_lanes(VertexGradL *g, const RayL *ray, floatL gx, floatL gy,
+                               floatL gz) {
+    g->px += gx * ray->e1x + gy * ray->e2x + gz * ray->dx;
+    g->py += gx * ray->e1y + gy * ray->e2y + gz * ray->dy;
+    g->pz += gx * ray->e1z + gy * ray->e2z + gz * ray->dz;
+}
+
+/* face_point_backward in lanes (lanes without weights, or not in `live`, unchanged). */
+INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const VertexL *v0,
+                                      const VertexL *v1, const VertexL *v2,
+                                      const floatL *grad_lam, floatL grad_t, const RayL *ray,
+                                      VertexGradL *g) {  // g: [3]
+    intL on = live & (f->weight_sum > 0.0f);
+    floatL z[3] = {v0->z, v1->z, v2->z};
+    floatL gl[3];
+    for (int k = 0; k < 3; ++k) gl[k] = grad_lam[k] + grad_t * z[k];
+    floatL mean = f->lam[0] * gl[0] + f->lam[1] * gl[1] + f->lam[2] * gl[2];
+    floatL inv = 1.0f / f->weight_sum;
+    floatL gw[3];
+    for (int k = 0; k < 3; ++k) gw[k] = f->weight[k] > 0.0f ? (gl[k] - mean) * inv : (floatL)(0.0f);
+    floatL g0x = gw[2] * v1->qy - gw[1] * v2->qy;
+    floatL g0y = gw[1] * v2->qx - gw[2] * v1->qx;
+    floatL g1x = gw[0] * v2->qy - gw[2] * v0->qy;
+    floatL g1y = gw[2] * v0->qx - gw[0] * v2->qx;
+    floatL g2x = gw[1] * v0->qy - gw[0] * v1->qy;
+    floatL g2y = gw[0] * v1->qx - gw[1] * v0->qx;
+    VertexGradL moved[3] = {g[0], g[1], g[2]};
+    add_position_lanes(&moved[0], ray, g0x, g0y, grad_t * f->lam[0]);
+    add_position_lanes(&moved[1], ray, g1x, g1y, grad_t * f->lam[1]);
+    add_position_lanes(&moved[2], ray, g2x, g2y, grad_t * f->lam[2]);
+    for (int k = 0; k < 3; ++k) g[k] = select_grad(on, &moved[k], &g[k]);
+}
+
+/* flush_vertex for the lanes in `mask`: the scalar flush, lane by lane. */
+INLINE void flush_lanes(const GradTargets *out, intL mask, const VertexL *v,
+                        const VertexGradL *g, float (*basis)[SH_K]) {  // basis: [LANES]
+    int on[LANES], id[LANES], unclamped[LANES];
+    float values[8][LANES];
+    VSTORE_L(mask, 0, on);
+    VSTORE_L(v->id, 0, id);
+    VSTORE_L(v->unclamped, 0, unclamped);
+    VSTORE_L(g->px, 0, values[0]);
+    VSTORE_L(g->py, 0, values[1]);
+    VSTORE_L(g->pz, 0, values[2]);
+    VSTORE_L(g->weight, 0, values[3]);
+    VSTORE_L(g->sigma, 0, values[4]);
+    VSTORE_L(g->r, 0, values[5]);
+    VSTORE_L(g->g, 0, values[6]);
+    VSTORE_L(g->b, 0, values[7]);
+    for (int l = 0; l < LANES; ++l) {
+        if (!on[l]) continue;
+        flush_point_gradients(out, id[l], (float4)(values[0][l], values[1][l], values[2][l], 0.0f),
+                              values[3][l], values[4][l],
+                              (float4)(values[5][l], values[6][l], values[7][l], 0.0f),
+                              unclamped[l], basis[l]);
+    }
+}
+
+__kernel void tet_trace_backward_packet(const int n_rays,
+                                        __global const float4 *points,       // [N]
+                                        __global const float *sigma,         // [N]
+                                        __global const float *sh,            // [N, SH_K, 3]
+                                        __global const int4 *tets,           // [T]
+                                        __global const int4 *neighbors,      // [T]
+                                        __global const float4 *ray_origins,  // [R]
+                                        __global const float4 *ray_dirs,     // [R]
+                                        __global const int *start_tet,       // [R]
+                                        __global const int *start_face,      // [R]
+                                        const float transmittance_threshold,
+                                        const int max_steps, const float near,
+                                        __global const float4 *out_colour,   // [R] forward
+                                        __global const float *out_depth,     // [R] forward
+                                        __global const float *out_depth_sq,  // [R] forward
+                                        __global const float4 *grad_colour,  // [R] rgb, alpha
+                                        __global const float *grad_depth,    // [R]
+                                        __global const float *grad_depth_sq, // [R]
+                                        const float grad_scale,
+                                        __global long *grad_points,  // [N, 4] fixed point
+                                        __global long *grad_sigma,   // [N] fixed point
+                                        __global long *grad_sh,      // [N, SH_K, 3] fixed pt
+                                        __global int *status) {      // [2]
+    int first = get_global_id(0) * LANES;
+    if (first >= n_rays) return;
+    GradTargets out = {grad_points, grad_sigma, grad_sh, status};
+
+    /* Each lane's start, by the scalar code (start_backward flushes the first tet's
+     * vertex of a ray starting inside). */
+    WalkStaging ws;
+    float basis[LANES][SH_K];
+    float pixel[18][LANES];
+    float grads[3][8][LANES], pending[4][LANES];
+    int started_lanes[LANES], start_steps[LANES];
+    for (int l = 0; l < LANES; ++l) {
+        int gid = first + l < n_rays ? first + l : n_rays - 1;
+        int tet = start_tet[gid];
+        bool started = first + l < n_rays && tet >= 0;
+        BackPixel px;
+        init_back_pixel(&px, gid, near, grad_scale, out_colour, out_depth, out_depth_sq,
+                        grad_colour, grad_depth, grad_depth_sq);
+        Ray ray;
+        init_ray(&ray, ray_origins, ray_dirs, gid);
+        for (int k = 0; k < SH_K; ++k) basis[l][k] = ray.basis[k];
+        WalkState st;
+        VertexGrad face_grad[3];
+        float pending_lam[3] = {0.0f, 0.0f, 0.0f}, pending_t = 0.0f;
+        int steps = 0;
+        if (started)
+            steps = start_backward(&st, &px, face_grad, pending_lam, &pending_t, &ray, &out, tet,
+                                   start_face[gid], points, sigma, sh, tets, neighbors);
+        else
+            for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
+        stage_walk(&ws, l, started, &st);
+        started_lanes[l] = started ? -1 : 0;
+        start_steps[l] = steps;
+        float values[18] = {px.transmittance, px.colour.x,    px.colour.y,     px.colour.z,
+                            px.depth,         px.depth_sq,    px.grad_rgb.x,   px.grad_rgb.y,
+                            px.grad_rgb.z,    px.grad_depth,  px.grad_depth_sq, px.final_rgb.x,
+                            px.final_rgb.y,   px.final_rgb.z, px.final_depth,  px.final_depth_sq,
+                            px.near,          px.tail};
+        for (int i = 0; i < 18; ++i) pixel[i][l] = values[i];
+        for (int k = 0; k < 3; ++k) {
+            const VertexGrad *g = &face_grad[k];
+            float gv[8] = {g->position.x, g->position.y, g->position.z, g->sigma,
+                           g->colour.x,   g->colour.y,   g->colour.z,   g->weight};
+            for (int i = 0; i < 8; ++i) grads[k][i][l] = gv[i];
+            pending[k][l] = pending_lam[k];
+        }
+        pending[3][l] = pending_t;
+    }
+    RayL ray = load_rays(first, n_rays, ray_origins, ray_dirs);
+    WalkStateL st = load_walk(&ws);
+    BackPixelL px;
+    px.transmittance = VLOAD_L(0, pixel[0]);
+    px.r = VLOAD_L(0, pixel[1]);
+    px.g = VLOAD_L(0, pixel[2]);
+    px.b = VLOAD_L(0, pixel[3]);
+    px.depth = VLOAD_L(0, pixel[4]);
+    px.depth_sq = VLOAD_L(0, pixel[5]);
+    px.grad_r = VLOAD_L(0, pixel[6]);
+    px.grad_g = VLOAD_L(0, pixel[7]);
+    px.grad_b = VLOAD_L(0, pixel[8]);
+    px.grad_depth = VLOAD_L(0, pixel[9]);
+    px.grad_depth_sq = VLOAD_L(0, pixel[10]);
+    px.final_r = VLOAD_L(0, pixel[11]);
+    px.final_g = VLOAD_L(0, pixel[12]);
+    px.final_b = VLOAD_L(0, pixel[13]);
+    px.final_depth = VLOAD_L(0, pixel[14]);
+    px.final_depth_sq = VLOAD_L(0, pixel[15]);
+    px.near = VLOAD_L(0, pixel[16]);
+    px.tail = VLOAD_L(0, pixel[17]);
+    VertexGradL face_grad[3];
+    floatL pending_lam[3];
+    for (int k = 0; k < 3; ++k) {
+        face_grad[k].px = VLOAD_L(0, grads[k][0]);
+        face_grad[k].py = VLOAD_L(0, grads[k][1]);
+        face_grad[k].pz = VLOAD_L(0, grads[k][2]);
+        face_grad[k].sigma = VLOAD_L(0, grads[k][3]);
+        face_grad[k].r = VLOAD_L(0, grads[k][4]);
+        face_grad[k].g = VLOAD_L(0, grads[k][5]);
+        face_grad[k].b = VLOAD_L(0, grads[k][6]);
+        face_grad[k].weight = VLOAD_L(0, grads[k][7]);
+        pending_lam[k] = VLOAD_L(0, pending[k]);
+    }
+    floatL pending_t = VLOAD_L(0, pending[3]);
+    intL steps = VLOAD_L(0, start_steps);
+    intL started = VLOAD_L(0, started_lanes);
+
+    intL live = started & (st.tet >= 0) & (steps < max_steps) &
+                (px.transmittance >= transmittance_threshold);
+    while (any(live)) {
+        StepL s = step_lanes(&st, live, &ray, points, sigma, sh, tets, neighbors);
+        live &= ~s.broken;
+        SegmentGradL g = segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
+        /* Entry point: finish its gradient and pull it back to the entry face. */
+        VertexGradL fg[3] = {face_grad[0], face_grad[1], face_grad[2]};
+        floatL lam_in[3];
+        for (int k = 0; k < 3; ++k) {
+            add_field_grad_lanes(&fg[k], st.entry.lam[k], g.sigma_in, g.r_in, g.g_in, g.b_in,
+                                 g.half_weight);
+            lam_in[k] = pending_lam[k] +
+                        grad_lam_lanes(&st.face[k], g.sigma_in, g.r_in, g.g_in, g.b_in);
+        }
+        face_point_backward_lanes(live, &st.entry, &st.face[0], &st.face[1], &st.face[2], lam_in,
+                                  pending_t + g.t_in, &ray, fg);
+        /* Exit point, on (N, X, Y). */
+        VertexGradL n_grad = zero_grad_lanes();
+        VertexGradL gx = pick_grad_lanes(s.xk, fg), gy = pick_grad_lanes(s.yk, fg);
+        add_field_grad_lanes(&n_grad, s.exit.lam[0], g.sigma_out, g.r_out, g.g_out, g.b_out,
+                             g.half_weight);
+        add_field_grad_lanes(&gx, s.exit.lam[1], g.sigma_out, g.r_out, g.g_out, g.b_out,
+                             g.half_weight);
+        add_field_grad_lanes(&gy, s.exit.lam[2], g.sigma_out, g.r_out, g.g_out, g.b_out,
+                             g.half_weight);
+        VertexL v_drop = pick_lanes(s.drop, &st.face[0], &st.face[1], &st.face[2]);
+        VertexGradL g_drop = pick_grad_lanes(s.drop, fg);
+        flush_lanes(&out, live, &v_drop, &g_drop, basis);
+        floatL next_lam[3] = {
+            grad_lam_lanes(&s.n, g.sigma_out, g.r_out, g.g_out, g.b_out),
+            grad_lam_lanes(&s.x, g.sigma_out, g.r_out, g.g_out, g.b_out),
+            grad_lam_lanes(&s.y, g.sigma_out, g.r_out, g.g_out, g.b_out)};
+        VertexGradL next_grad[3] = {n_grad, gx, gy};
+        for (int k = 0; k < 3; ++k) {
+            face_grad[k] = select_grad(live, &next_grad[k], &face_grad[k]);
+            pending_lam[k] = live ? next_lam[k] : pending_lam[k];
+        }
+        pending_t = live ? g.t_out : pending_t;
+        advance_lanes(&st, &s, live);
+        steps = live ? steps + 1 : steps;
+        live &= (st.tet >= 0) & (steps < max_steps) &
+                (px.transmittance >= transmittance_threshold);
+    }
+    /* The last exit point, and the vertices still on the face. */
+    face_point_backward_lanes(started, &st.entry, &st.face[0], &st.face[1], &st.face[2],
+                              pending_lam, pending_t, &ray, face_grad);
+    for (int k = 0; k < 3; ++k) flush_lanes(&out, started, &st.face[k], &face_grad[k], basis);
+}
+#endif /* LANES (backward) */

@@ -222,7 +222,7 @@ class TracedRays:
         if quantile_levels is not None:
             self._use_quantile_levels(quantile_levels)
             quantile_args = [self.quantile_levels_buf, self.quantiles_buf]
-        kernel, n_items = self._forward_kernel(quantile_levels is not None)
+        kernel, n_items = self._packet_or_scalar("forward")
         ev = self.device.launch(
             kernel,
             n_items,
@@ -232,17 +232,18 @@ class TracedRays:
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
 
-    def _forward_kernel(self, with_quantiles: bool):
-        """The forward kernel and its work-item count: on a device that walks packets
-        (Device.packet_lanes > 1) and a field that has them, LANES rays per work-item;
-        the depth quantiles are traced by the scalar kernel only."""
+    def _packet_or_scalar(self, direction: str):
+        """The kernel for ``direction`` and its work-item count: on a device that walks
+        packets (Device.packet_lanes > 1) and a field that has them, LANES rays per
+        work-item (<stage>_<direction>_packet); the depth quantiles are traced by the
+        scalar kernels only."""
         lanes = self.device.packet_lanes
-        if lanes > 1 and self.foam.field_model.supports_packets and not with_quantiles:
-            stage = self.foam.field_model.stage
-            kernel = self.device.kernel(stage, f"{stage}_forward_packet", LANES=lanes,
-                                        **self._defines())  # fmt: skip
+        field = self.foam.field_model
+        if lanes > 1 and field.supports_packets and self.quantile_levels_buf is None:
+            kernel = self.device.kernel(field.stage, f"{field.stage}_{direction}_packet",
+                                        LANES=lanes, **self._defines())  # fmt: skip
             return kernel, -(-self.n_rays // lanes)
-        return self._kernel("forward"), self.n_rays
+        return self._kernel(direction), self.n_rays
 
     def output(self) -> RenderOutput:
         import pyopencl as cl
@@ -302,9 +303,10 @@ class TracedRays:
             quantile_args = [self.quantiles_buf, grad_quantile_buf]
         elif grad_quantile_buf is not None:
             raise ValueError("a quantile depth gradient needs rays traced with depth quantiles")
+        kernel, n_items = self._packet_or_scalar("backward")
         ev = device.launch(
-            self._kernel("backward"),
-            self.n_rays,
+            kernel,
+            n_items,
             np.int32(self.n_rays),
             *self._foam_args(),
             self.origins_buf,

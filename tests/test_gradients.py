@@ -120,9 +120,16 @@ def test_reference_gradients_match_finite_differences(rng):
             )
 
 
+@pytest.fixture(params=[1, 16], ids=["scalar", "packets"])
+def lanes(request, device, monkeypatch):
+    """Both backward kernels: one ray per work-item, and LANES rays in vector lanes."""
+    monkeypatch.setattr(device, "packet_lanes", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
 @pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])
-def test_kernel_backward_matches_reference(device, sh_degree, density_mean):
+def test_kernel_backward_matches_reference(device, sh_degree, density_mean, lanes):
     rng = np.random.default_rng(100 + sh_degree)
     foam = random_foam(rng, n_points=150, sh_degree=sh_degree, density_mean=density_mean)
     origins, directions = mixed_rays(rng, 20, 20)
@@ -134,7 +141,7 @@ def test_kernel_backward_matches_reference(device, sh_degree, density_mean):
 
 @pytest.mark.parametrize("sh_degree", [1, 3])
 @pytest.mark.parametrize("density_mean", [-3.0, 0.5, 4.0], ids=["thin", "medium", "dense"])
-def test_kernel_depth_sq_backward_matches_reference(device, sh_degree, density_mean):
+def test_kernel_depth_sq_backward_matches_reference(device, sh_degree, density_mean, lanes):
     """The second moment's gradient (the distortion regularizer's path), alone. Looser
     than the test above: depth_sq ~ t^2 ~ 16 for rays from outside, and the kernel gets
     what lies behind a segment as (final - partial) float32 sums (measured worst
@@ -214,7 +221,7 @@ def test_non_finite_cotangent_is_rejected(device, rng):
         traced.backward(np.ones((7, 3)))
 
 
-def test_near_cut_gradients(device, rng):
+def test_near_cut_gradients(device, rng, lanes):
     """Rays cut at ``near`` inside a tet: the reference against finite differences, and
     the kernel (whose cut point interpolates the tet's entry and exit) against it."""
     foam = random_foam(rng, n_points=60, sh_degree=1, density_mean=0.5)
@@ -244,3 +251,30 @@ def test_near_cut_gradients(device, rng):
         minus[i, axis] -= h
         numeric = (loss(plus) - loss(minus)) / (2 * h)
         assert abs(expected[0][i, axis] - numeric) <= 1e-6 + 1e-5 * abs(numeric)
+
+
+@pytest.mark.parametrize("packet_lanes", [8, 16])
+@pytest.mark.parametrize("sh_degree", [0, 3])
+def test_packet_backward_is_the_scalar_backward_bit_for_bit(device, rng, monkeypatch,
+                                                            packet_lanes, sh_degree):  # fmt: skip
+    """tet_trace_backward_packet writes each vertex's gradient with the scalar flush from
+    the scalar expressions in lanes: the same fixed-point sums exactly, for every
+    quadrature tier, near cuts, thresholds, step caps, misses, and a ray count that is
+    not a multiple of the lanes."""
+    for density_mean in (-4.0, 1.0, 6.0):
+        foam = random_foam(rng, n_points=300, sh_degree=sh_degree, density_mean=density_mean)
+        origins, directions = mixed_rays(rng, 37, 29)
+        origins = np.concatenate([origins, np.full((3, 3), 5.0)])
+        directions = np.concatenate([directions, np.ones((3, 3))])
+        cotangents = cotangent_with_depth_sq(rng, len(origins))
+        for options in ({}, {"near": 0.3, "transmittance_threshold": 0.05}, {"max_steps": 7}):
+            sums = []
+            for lanes in (1, packet_lanes):
+                monkeypatch.setattr(device, "packet_lanes", lanes)
+                traced = rf.trace(foam, origins, directions, device=device, **options)
+                sums.append(traced.backward(*cotangents))
+            for name in ("points", "density_raw", "sh", "contribution"):
+                got, want = getattr(sums[1], name), getattr(sums[0], name)
+                assert np.isfinite(got).all()
+                np.testing.assert_array_equal(got, want, name)
+            assert np.abs(sums[0].points).max() > 0
