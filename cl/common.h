@@ -342,19 +342,23 @@ INLINE SegmentIntegral segment_integral(float a, float b) {
 #define FIXED_POINT_SCALE 1073741824.0f /* 2^30 */
 #define FIXED_POINT_LIMIT 4.5e15f       /* ~2^52: far below overflow of the sums */
 
-INLINE void atomic_add_fixed(volatile __global long *target, float value,
-                             __global int *status) {  // [2] non-finite, overflow
-    if (value == 0.0f) return;
+/* One contribution in fixed point; 0 for a zero, and for a non-finite or out-of-range
+ * value, which is counted in status instead. */
+INLINE long to_fixed(float value, __global int *status) {  // [2] non-finite, overflow
+    if (value == 0.0f) return 0;
     float scaled = value * FIXED_POINT_SCALE;
     /* One comparison rejects NaN, infinities and out-of-range values alike. */
     if (!(scaled > -FIXED_POINT_LIMIT && scaled < FIXED_POINT_LIMIT)) {
         bool finite = scaled - scaled == 0.0f; /* NaN for NaN and for infinities */
         atomic_inc(&status[finite ? 1 : 0]);
-        return;
+        return 0;
     }
     /* Round half away from zero with a plain cast: convert_long_rte is a slow library
      * call on PoCL, and was most of the backward pass's time. */
-    long fixed = (long)(scaled + (scaled >= 0.0f ? 0.5f : -0.5f));
+    return (long)(scaled + (scaled >= 0.0f ? 0.5f : -0.5f));
+}
+
+INLINE void atomic_add_long(volatile __global long *target, long fixed) {
 #if CLANG_ATOMICS
     /* The host defines this for clang-built devices (PoCL): inline, relaxed order
      * (integer sums need no ordering), the same sums. */
@@ -362,6 +366,12 @@ INLINE void atomic_add_fixed(volatile __global long *target, float value,
 #else
     atom_add(target, fixed);
 #endif
+}
+
+INLINE void atomic_add_fixed(volatile __global long *target, float value,
+                             __global int *status) {  // [2] non-finite, overflow
+    long fixed = to_fixed(value, status);
+    if (fixed != 0) atomic_add_long(target, fixed);
 }
 
 /* Where a backward pass sums its per-point gradients (fixed point). */

@@ -1821,8 +1821,69 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
     for (int k = 0; k < 3; ++k) g[k] = select_grad(on, &moved[k], &g[k]);
 }
 
-/* flush_vertex for the lanes in `mask`: the scalar flush, lane by lane. */
-INLINE void flush_lanes(const GradTargets *out, intL mask, const VertexL *v,
+/* Per-vertex gradients summed in the work-item before they go to global memory.  The
+ * rays of a packet are neighbouring pixels: they cross the same vertices, and the
+ * contended 64-bit atomic adds of writing each vertex once per ray were most of the
+ * backward's time.  A small direct-mapped table (slot = id mod GRAD_CACHE; point ids
+ * are Morton-ordered, so a packet's vertices spread over the slots) holds each
+ * vertex's sums in fixed point: every contribution is converted exactly as
+ * atomic_add_fixed converts it (to_fixed, same rounding, same status counts), and
+ * integer sums do not depend on their order, so the gradients are the scalar
+ * kernel's bit for bit.  A slot is written out (one atomic per nonzero sum) when
+ * another vertex needs it, and all of them at the end. */
+#ifndef GRAD_CACHE
+#define GRAD_CACHE 32
+#endif
+#define GRAD_VALUES (5 + 3 * SH_K) /* position xyz, weight, sigma, SH coefficients */
+
+typedef struct {
+    int id[GRAD_CACHE]; /* -1: empty */
+    long sum[GRAD_CACHE][GRAD_VALUES];
+} GradCache;
+
+INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) {
+    int id = cache->id[slot];
+    if (id < 0) return;
+    size_t point = (size_t)id;
+    const long *sum = cache->sum[slot];
+    for (int i = 0; i < 4; ++i)
+        if (sum[i] != 0) atomic_add_long(&out->points[4 * point + i], sum[i]);
+    if (sum[4] != 0) atomic_add_long(&out->sigma[point], sum[4]);
+    __global long *sh_grad = out->sh + point * (SH_K * 3);
+    for (int j = 0; j < 3 * SH_K; ++j)
+        if (sum[5 + j] != 0) atomic_add_long(&sh_grad[j], sum[5 + j]);
+    cache->id[slot] = -1;
+}
+
+/* flush_point_gradients' contributions, into the table. */
+INLINE void cache_add(GradCache *cache, const GradTargets *out, int point, float4 position,
+                      float weight, float sigma, float4 colour, int unclamped,
+                      const float *basis) {  // [SH_K] of the ray's direction
+    int slot = point & (GRAD_CACHE - 1);
+    if (cache->id[slot] != point) {
+        cache_write_out(cache, slot, out);
+        cache->id[slot] = point;
+        for (int i = 0; i < GRAD_VALUES; ++i) cache->sum[slot][i] = 0;
+    }
+    long *sum = cache->sum[slot];
+    __global int *status = out->status;
+    sum[0] += to_fixed(position.x, status);
+    sum[1] += to_fixed(position.y, status);
+    sum[2] += to_fixed(position.z, status);
+    sum[3] += to_fixed(weight, status);
+    sum[4] += to_fixed(sigma, status);
+    float gr = (unclamped & 1) ? colour.x : 0.0f;
+    float gg = (unclamped & 2) ? colour.y : 0.0f;
+    float gb = (unclamped & 4) ? colour.z : 0.0f;
+    for (int k = 0; k < SH_K; ++k) {
+        sum[5 + 3 * k + 0] += to_fixed(basis[k] * gr, status);
+        sum[5 + 3 * k + 1] += to_fixed(basis[k] * gg, status);
+        sum[5 + 3 * k + 2] += to_fixed(basis[k] * gb, status);
+    }
+}
+
+/* flush_vertex for the lanes in `mask`, lane by lane, into the table. */
+INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, const VertexL *v,
                         const VertexGradL *g, float (*basis)[SH_K]) {  // basis: [LANES]
     int on[LANES], id[LANES], unclamped[LANES];
     float values[8][LANES];
@@ -1839,10 +1900,10 @@ INLINE void flush_lanes(const GradTargets *out, intL mask, const VertexL *v,
     VSTORE_L(g->b, 0, values[7]);
     for (int l = 0; l < LANES; ++l) {
         if (!on[l]) continue;
-        flush_point_gradients(out, id[l], (float4)(values[0][l], values[1][l], values[2][l], 0.0f),
-                              values[3][l], values[4][l],
-                              (float4)(values[5][l], values[6][l], values[7][l], 0.0f),
-                              unclamped[l], basis[l]);
+        cache_add(cache, out, id[l], (float4)(values[0][l], values[1][l], values[2][l], 0.0f),
+                  values[3][l], values[4][l],
+                  (float4)(values[5][l], values[6][l], values[7][l], 0.0f), unclamped[l],
+                  basis[l]);
     }
 }
 
@@ -1872,6 +1933,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     int first = get_global_id(0) * LANES;
     if (first >= n_rays) return;
     GradTargets out = {grad_points, grad_sigma, grad_sh, status};
+    GradCache cache;
+    for (int i = 0; i < GRAD_CACHE; ++i) cache.id[i] = -1;
 
     /* Each lane's start, by the scalar code (start_backward flushes the first tet's
      * vertex of a ray starting inside). */
@@ -1983,7 +2046,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                              g.half_weight);
         VertexL v_drop = pick_lanes(s.drop, &st.face[0], &st.face[1], &st.face[2]);
         VertexGradL g_drop = pick_grad_lanes(s.drop, fg);
-        flush_lanes(&out, live, &v_drop, &g_drop, basis);
+        flush_lanes(&cache, &out, live, &v_drop, &g_drop, basis);
         floatL next_lam[3] = {
             grad_lam_lanes(&s.n, g.sigma_out, g.r_out, g.g_out, g.b_out),
             grad_lam_lanes(&s.x, g.sigma_out, g.r_out, g.g_out, g.b_out),
@@ -2002,6 +2065,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     /* The last exit point, and the vertices still on the face. */
     face_point_backward_lanes(started, &st.entry, &st.face[0], &st.face[1], &st.face[2],
                               pending_lam, pending_t, &ray, face_grad);
-    for (int k = 0; k < 3; ++k) flush_lanes(&out, started, &st.face[k], &face_grad[k], basis);
+    for (int k = 0; k < 3; ++k)
+        flush_lanes(&cache, &out, started, &st.face[k], &face_grad[k], basis);
+    for (int slot = 0; slot < GRAD_CACHE; ++slot) cache_write_out(&cache, slot, &out);
 }
 #endif /* LANES (backward) */
