@@ -14,6 +14,8 @@ from .fields.delaunay import check_coordinate_range
 from .foam import FIXED_POINT_SCALE, Foam, Gradients
 
 DEFAULT_MAX_STEPS = 100_000
+# Work-items (packets of Device.packet_lanes rays) per work-group of the packet kernels.
+PACKET_LOCAL_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -222,28 +224,32 @@ class TracedRays:
         if quantile_levels is not None:
             self._use_quantile_levels(quantile_levels)
             quantile_args = [self.quantile_levels_buf, self.quantiles_buf]
-        kernel, n_items = self._packet_or_scalar("forward")
+        kernel, n_items, local_size = self._packet_or_scalar("forward")
         ev = self.device.launch(
             kernel,
             n_items,
             *self._forward_inputs(),
             *self._forward_outputs(),
             *quantile_args,
+            local_size=local_size,
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
 
     def _packet_or_scalar(self, direction: str):
-        """The kernel for ``direction`` and its work-item count: on a device that walks
-        packets (Device.packet_lanes > 1) and a field that has them, LANES rays per
-        work-item (<stage>_<direction>_packet); the depth quantiles are traced by the
-        scalar kernels only."""
+        """The kernel for ``direction``, its work-item count and work-group size: on a
+        device that walks packets (Device.packet_lanes > 1) and a field that has them,
+        LANES rays per work-item (<stage>_<direction>_packet) in small work-groups (a
+        training step's few thousand rays make only a few hundred packets: groups of 64
+        would leave one of two cores idle for a third of the time); the depth quantiles
+        are traced by the scalar kernels only."""
         lanes = self.device.packet_lanes
         field = self.foam.field_model
         if lanes > 1 and field.supports_packets and self.quantile_levels_buf is None:
             kernel = self.device.kernel(field.stage, f"{field.stage}_{direction}_packet",
                                         LANES=lanes, **self._defines())  # fmt: skip
-            return kernel, -(-self.n_rays // lanes)
-        return self._kernel(direction), self.n_rays
+            local_size = self.device.local_size(kernel, PACKET_LOCAL_SIZE)
+            return kernel, -(-self.n_rays // lanes), local_size
+        return self._kernel(direction), self.n_rays, None
 
     def output(self) -> RenderOutput:
         import pyopencl as cl
@@ -303,7 +309,7 @@ class TracedRays:
             quantile_args = [self.quantiles_buf, grad_quantile_buf]
         elif grad_quantile_buf is not None:
             raise ValueError("a quantile depth gradient needs rays traced with depth quantiles")
-        kernel, n_items = self._packet_or_scalar("backward")
+        kernel, n_items, local_size = self._packet_or_scalar("backward")
         ev = device.launch(
             kernel,
             n_items,
@@ -327,6 +333,7 @@ class TracedRays:
             grads["sh_fx"],
             grads["status"],
             *quantile_args,
+            local_size=local_size,
         )
         self.kernel_seconds["backward"] = device.event_seconds(ev)
         unscale = np.float32(1.0 / (grad_scale * FIXED_POINT_SCALE))
