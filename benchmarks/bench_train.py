@@ -48,7 +48,7 @@ def end_to_end(args, device) -> None:
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     config = config_for_dataset(dataset, args.preset, overrides)
     until = max(1, round(args.until * config.iterations))
-    profile = StageTimes(device)
+    profile = StageTimes(device, drain=args.stages)
     trainer = Trainer(config, dataset, device, profiler=profile)
     start = time.perf_counter()
     trainer.train(until=until, progress=False)
@@ -63,6 +63,12 @@ def end_to_end(args, device) -> None:
         f"{profile.calls.get('rebuild', 0)} rebuilds, {profile.calls.get('densify', 0)} "
         "densifications)"
     )
+    if args.stages:
+        # Each stage timed with the queue drained around it (the whole run is slower).
+        for name, seconds in sorted(profile.seconds.items(), key=lambda item: -item[1]):
+            calls = profile.calls[name]
+            each = seconds / calls * 1e3
+            print(f"  {name:9s} {seconds:7.1f} s  {calls:5d} calls  {each:8.2f} ms each")
 
 
 def per_stage(args, device) -> None:
@@ -107,6 +113,11 @@ def main():
     parser.add_argument("--preset", default="default")
     parser.add_argument("--until", type=float, default=1.0, help="fraction of the iterations")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
+    parser.add_argument(
+        "--stages",
+        action="store_true",
+        help="with --scene: time each stage of every step, the queue drained around it",
+    )
     parser.add_argument("--points", type=int, nargs="+", default=[30_000, 100_000])
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--iterations", type=int, default=10)
