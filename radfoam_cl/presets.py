@@ -30,15 +30,17 @@ class Preset:
 
 # Points and iterations grow together: on checker360 (benchmarks/README.md) 40k points
 # in 2,344 iterations scored 17.6 dB where 12.6k points in 4,000 scored 18.9 dB: each
-# point needs enough steps in which it is seen. The default's 16 epochs (8 before
-# session 6) spend the ~25 minutes a 200x200, 80-view scene may take on this 2-core
-# CPU: twice the iterations gave +1 dB on checker360's validation views.
+# point needs enough steps in which it is seen. The default's epochs spend the time a
+# 200x200, 80-view scene may take on a 2-core CPU (issue 9: 30 minutes): 8 until
+# session 6, 16 until session 9, 32 since the packet kernels halved a step's time
+# (checker360's validation views: 16 -> 32 epochs +0.5 dB, SSIM +0.01, LPIPS -0.01,
+# 9.3 -> 16.6 min; 8 -> 16 had given +1 dB).
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=200),
     "default": Preset(
-        epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100
+        epochs=32.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100
     ),
-    "high": Preset(epochs=20.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
+    "high": Preset(epochs=48.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
 }
 
 
