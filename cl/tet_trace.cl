@@ -1832,7 +1832,7 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
  * kernel's bit for bit.  A slot is written out (one atomic per nonzero sum) when
  * another vertex needs it, and all of them at the end. */
 #ifndef GRAD_CACHE
-#define GRAD_CACHE 32
+#define GRAD_CACHE 128
 #endif
 #define GRAD_VALUES (5 + 3 * SH_K) /* position xyz, weight, sigma, SH coefficients */
 
