@@ -16,7 +16,7 @@ from importlib import resources
 import numpy as np
 
 ENV_VAR = "RADFOAM_CL_DEVICE"
-# Rays per work-item of the packet forward on CPU devices (1: the scalar kernel).
+# Rays per work-item of the packet kernels on CPU devices (1: the scalar kernels).
 LANES_ENV_VAR = "RADFOAM_CL_LANES"
 CPU_LANES = 16
 LOCAL_SIZE = 64
@@ -328,7 +328,7 @@ class Device:
 
 
 def _packet_lanes(device_type: str) -> int:
-    """Rays one work-item walks in vector lanes in the forward pass: CPU_LANES on a CPU
+    """Rays one work-item walks in vector lanes (forward and backward): CPU_LANES on a CPU
     (whose cores run a work-item's walk as scalar code), 1 elsewhere (a GPU's SIMT
     hardware packs work-items itself); RADFOAM_CL_LANES (1, 8 or 16) overrides."""
     spec = os.environ.get(LANES_ENV_VAR, "").strip()
