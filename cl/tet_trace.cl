@@ -527,17 +527,18 @@ __kernel void tet_trace_forward(const int n_rays,
 
 #if defined(LANES) && LANES > 1
 /* ---- Packets: LANES rays per work-item, in the lanes of vector registers ----------
- * For CPU devices (the host builds this with -DLANES=8 there): a CPU runs a work-item's
- * walk as scalar code, and PoCL cannot put work-items in vector lanes when their walks
- * take different numbers of steps.  Here one work-item walks LANES rays in lock step,
- * each value of the walk a vector with one lane per ray; a lane whose ray has finished
- * (left the mesh, faded, hit the step cap) is masked off and the packet goes on while
- * any lane is live.  Vertex data are gathered lane by lane.  The edge tests, the SH
- * basis and the exponentials are the scalar walk's own macros instantiated for the
- * lane type, and every other expression is written in the scalar walk's order, so the
+ * For CPU devices (the host builds this with -DLANES=16 there, Device.packet_lanes): a
+ * CPU runs a work-item's walk as scalar code, and PoCL cannot put work-items in vector
+ * lanes when their walks take different numbers of steps.  Here one work-item walks
+ * LANES rays in lock step, each value of the walk a vector with one lane per ray; a
+ * lane whose ray has finished (left the mesh, faded, hit the step cap) is masked off
+ * and the packet goes on while any lane is live.  Vertex data are gathered lane by
+ * lane.  The edge tests, exit choice, face weights, ray and SH bases, exponentials and
+ * thick-segment support are the scalar walk's own macros instantiated for the lane
+ * type, and every other expression is written in the scalar walk's order, so the
  * images are the scalar kernel's bit for bit (tests/test_render.py).  The start of
  * each ray (the tet holding its origin, or its hull entry) is the scalar code, run
- * lane by lane. */
+ * lane by lane.  The backward's packets are at the end of this file. */
 
 #if LANES == 8
 typedef float8 floatL;
