@@ -8,7 +8,10 @@
  * (softplus), and the sigma a surface needs grows as the cells shrink (~5 / cell size);
  * a relative step reaches it in a number of steps that does not depend on the scale,
  * as a step in log(sigma) would, while small densities keep the additive step (where
- * softplus is already exponential, the additive step is the relative one). */
+ * softplus is already exponential, the additive step is the relative one).
+ * row_scale (or NULL) multiplies each row's rate: positions step in units of their
+ * point's spacing, so a point among cells a hundred times larger than the median moves
+ * as many cells per step as any other (TrainConfig.position_step_by_spacing). */
 
 __kernel void adam_step(const int n,               /* number of floats */
                         const int row_length, const int head_length,
@@ -25,7 +28,9 @@ __kernel void adam_step(const int n,               /* number of floats */
                         const float bias_correction1,  /* 1 - beta1^t */
                         const float bias_correction2,  /* 1 - beta2^t */
                         const float relative_above,  /* 0: plain Adam */
-                        const float decay) {         /* 0: none */
+                        const float decay,           /* 0: none */
+                        __global const float *row_scale) {  // [n / row_length] or NULL
+
     int gid = get_global_id(0);
     if (gid >= n) return;
     float g = grad[gid];
@@ -36,6 +41,7 @@ __kernel void adam_step(const int n,               /* number of floats */
     float lr = (gid % row_length) < head_length ? lr_head : lr_tail;
     float p = param[gid];
     if (relative_above > 0.0f && p > relative_above) lr *= p / relative_above;
+    if (row_scale) lr *= row_scale[gid / row_length];
     float denom = sqrt(v / bias_correction2) + eps;
     param[gid] = p - lr * ((m / bias_correction1) / denom + decay);
 }

@@ -85,6 +85,14 @@ class TrainConfig:
     # over the first half of the run as the official code does. 0 turns it off.
     quantile_weight: float = 0.0
     lr_positions: tuple[float, float] = (2e-4, 1e-5)
+    # Position steps in units of each point's spacing: the rate times the point's
+    # nearest-neighbour distance over the inner points' median (clipped to
+    # position_step_clip), refreshed at every rebuild. Adam moves a parameter by about
+    # the rate per step whatever its gradient, so with one rate for all a point among
+    # the far floor's cells (tens of times the median spacing) barely moves while one
+    # among the finest cells inverts them.
+    position_step_by_spacing: bool = False
+    position_step_clip: tuple[float, float] = (0.1, 10.0)
     # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
     # needs sigma ~ 5 / h: hundreds for cells of 0.01-0.05 (the normalized camera
     # radius is 1). Adam moves a parameter by about lr per step it is seen in, and a
@@ -230,6 +238,7 @@ CONFIG_RANGES = {
     "distortion_eps": POSITIVE,
     "quantile_weight": AT_LEAST_0,
     "lr_positions": AT_LEAST_0,
+    "position_step_clip": POSITIVE,
     "lr_density": AT_LEAST_0,
     "density_relative_above": AT_LEAST_0,
     "density_decay": AT_LEAST_0,

@@ -62,9 +62,11 @@ class AdamState:
 
 class Adam:
     """Adam over named device buffers: ``params`` maps a name to (param_buf, grad_buf,
-    n_floats, row_length, head_length, head_group, tail_group[, relative_above[, decay]]);
-    ``relative_above`` > 0 scales the rate by max(1, param / relative_above), ``decay``
-    > 0 subtracts rate x decay per step beside the Adam step (cl/adam.cl)."""
+    n_floats, row_length, head_length, head_group, tail_group[, relative_above[, decay[,
+    row_scale]]]); ``relative_above`` > 0 scales the rate by max(1, param /
+    relative_above), ``decay`` > 0 subtracts rate x decay per step beside the Adam step,
+    ``row_scale`` (a device buffer of one float per row, or None) multiplies each row's
+    rate (cl/adam.cl)."""
 
     def __init__(self, device, beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15):
         self.device, self.beta1, self.beta2, self.eps = device, beta1, beta2, eps
@@ -93,6 +95,7 @@ class Adam:
             param, grad, n, row, head, head_group, tail_group = group[:7]
             relative_above = group[7] if len(group) > 7 else 0.0
             decay = group[8] if len(group) > 8 else 0.0
+            row_scale = group[9] if len(group) > 9 else None
             m, v = self._moment_buffers(name, n)
             self.device.launch(
                 kernel,
@@ -115,6 +118,7 @@ class Adam:
                 np.float32(bias2),
                 np.float32(relative_above),
                 np.float32(decay),
+                row_scale,
             )
 
     def moment_buffers(self, name: str, n_floats: int):

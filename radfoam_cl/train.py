@@ -294,6 +294,23 @@ class Trainer:
             config.train_near * focus_point(dataset.cameras)[1],
         )
         self.timings: dict[str, float] = {}
+        self._position_scale = None  # device buffer (n_inner,) or None
+        self._refresh_position_scale()
+
+    def _refresh_position_scale(self) -> None:
+        """The per-point position step multipliers for the current mesh
+        (TrainConfig.position_step_by_spacing)."""
+        import pyopencl as cl
+
+        if not self.config.position_step_by_spacing:
+            return
+        foam = self.state.foam
+        scale = spacing_scale(
+            self.state.mesh_points, foam.n_points - self.state.n_shell,
+            *self.config.position_step_clip,
+        )  # fmt: skip
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        self._position_scale = cl.Buffer(self.device.context, flags, hostbuf=scale)
 
     # -- one iteration ---------------------------------------------------------------
     def _window(self, camera, size: int | None = None):
@@ -315,7 +332,18 @@ class Trainer:
         k3 = foam.sh.shape[1] * 3
         return {
             # The shell stays put: only the inner points' rows are stepped.
-            "points": (b["points"], g["points"], 4 * n_inner, 4, 4, "positions", "positions"),
+            "points": (
+                b["points"],
+                g["points"],
+                4 * n_inner,
+                4,
+                4,
+                "positions",
+                "positions",
+                0.0,
+                0.0,
+                self._position_scale,
+            ),
             "density": (
                 b["density_raw"],
                 g["density_raw"],
@@ -579,6 +607,7 @@ class Trainer:
             self.stats.reset(new_foam.n_points)
         state.foam = new_foam
         state.mesh_points = new_points
+        self._refresh_position_scale()
 
     def densify(self) -> dict:
         """Prune negligible points, split where the error is, rebuild; reset statistics."""
@@ -771,6 +800,16 @@ class Trainer:
         device, as checkpoints read them."""
         self.state.foam.download(self.device)
         self.state.point_stats = self.stats.read()
+
+
+def spacing_scale(points: np.ndarray, n_inner: int, low: float, high: float) -> np.ndarray:
+    """(n_inner,) float32: each inner point's distance to its nearest neighbour (shell
+    included) over the inner points' median distance, clipped to [low, high]."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(points).query(points[:n_inner], k=2)
+    nearest = distance[:, 1]
+    return np.clip(nearest / max(np.median(nearest), 1e-12), low, high).astype(np.float32)
 
 
 def _block_means(values: np.ndarray, h: int, w: int) -> np.ndarray:

@@ -117,6 +117,27 @@ def test_decay_is_decoupled_from_the_moments(device, rng):
     np.testing.assert_allclose(download(device, param_buf, 4), reference.param, rtol=1e-5)
 
 
+def test_row_scale_multiplies_each_rows_rate(device, rng):
+    """row_scale gives each row of 4 its own rate multiplier (position steps in units
+    of the point's spacing), as an array rate does in the reference."""
+    rows, row = 30, 4
+    param = rng.normal(size=(rows, row))
+    scale = rng.uniform(0.1, 10, rows).astype(np.float32)
+    param_buf, scale_buf = buffer(device, param), buffer(device, scale)
+    adam = Adam(device, eps=1e-15)
+    reference = ReferenceAdam(param, eps=1e-15)
+    for step in range(15):
+        grad = rng.normal(size=(rows, row))
+        group = (param_buf, buffer(device, grad), rows * row, row, 4, "lr", "lr", 0.0, 0.0)
+        adam.step({"p": group + (scale_buf,)}, {"lr": 1e-2})
+        reference.step(grad.astype(np.float32).astype(np.float64), 1e-2 * scale[:, None])
+        if step == 0:  # Adam's first step is lr * sign(g): here lr * scale per row
+            moved = np.abs(download(device, param_buf, (rows, row)) - param)
+            np.testing.assert_allclose(moved, np.repeat(1e-2 * scale[:, None], row, 1), rtol=1e-3)
+    got = download(device, param_buf, (rows, row))
+    np.testing.assert_allclose(got, reference.param, rtol=1e-5, atol=1e-6)
+
+
 def test_schedules():
     cosine = Schedule(1.0, 0.1, "cosine", total=100)
     assert cosine(0) == pytest.approx(1.0) and cosine(100) == pytest.approx(0.1)

@@ -9,7 +9,7 @@ from conftest import tiny_config
 
 from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import StageTimes, Trainer, load_train_state
+from radfoam_cl.train import StageTimes, Trainer, load_train_state, spacing_scale
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +106,16 @@ def test_same_seed_same_run(device, dataset):
     assert not np.array_equal(other.foam.points, runs[0].foam.points)
 
 
-def test_resume_equals_uninterrupted(device, dataset, tmp_path):
+@pytest.mark.parametrize("by_spacing", [False, True])
+def test_resume_equals_uninterrupted(device, dataset, tmp_path, by_spacing):
     """N + N iterations with a checkpoint and resume in between equal 2N without one,
     with densification before and after the resume (its statistics are checkpointed).
-    Gradients are summed in fixed point, so the runs agree bit for bit."""
+    Gradients are summed in fixed point, so the runs agree bit for bit. With position
+    steps by spacing the scales are rebuilt from the checkpointed mesh points."""
     config = tiny_config(
-        iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.75, target_points=2000
-    )
+        iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.75,
+        target_points=2000, position_step_by_spacing=by_spacing,
+    )  # fmt: skip
     straight = Trainer(config, dataset, device).train(progress=False)
     assert [r["iteration"] for r in straight.log if r["added"]] == [10, 30]
 
@@ -127,6 +130,34 @@ def test_resume_equals_uninterrupted(device, dataset, tmp_path):
         np.testing.assert_array_equal(
             getattr(resumed.foam, name), getattr(straight.foam, name), err_msg=name
         )
+
+
+def test_spacing_scale_is_the_nearest_neighbour_distance_over_the_median():
+    grid = np.stack(np.meshgrid(*[np.arange(4.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    points = np.concatenate([grid * 0.1, [[5.0, 5.0, 5.0]], [[20.0, 0.0, 0.0]]])
+    scale = spacing_scale(points, len(grid) + 1, 0.1, 10.0)  # the last point: shell
+    assert scale.shape == (len(grid) + 1,) and scale.dtype == np.float32
+    np.testing.assert_allclose(scale[:-1], 1.0, rtol=1e-6)  # spacing 0.1 = the median
+    assert scale[-1] == 10.0  # 5.2 / 0.1 = 52, clipped
+
+
+def test_position_steps_by_spacing_move_sparse_points_farther(device, dataset):
+    """One step from the same state: with the option, each point's move over its move
+    without it is its spacing scale (Adam's first step is lr * sign(g) per coordinate)."""
+    moves = {}
+    for by_spacing in (False, True):
+        trainer = Trainer(tiny_config(iterations=5, warmup=0, position_step_by_spacing=by_spacing),
+                          dataset, device)  # fmt: skip
+        before = trainer.state.foam.points.copy()
+        trainer.step()
+        trainer.sync_host()
+        moves[by_spacing] = np.abs(trainer.state.foam.points - before).max(axis=1)
+    n_inner = len(moves[True]) - trainer.state.n_shell
+    scale = spacing_scale(trainer.state.mesh_points, n_inner, 0.1, 10.0)
+    moved = moves[False][:n_inner] > 0
+    assert moved.sum() > 50 and scale.min() < 0.9 and scale.max() > 1.5
+    np.testing.assert_allclose(moves[True][:n_inner][moved] / moves[False][:n_inner][moved],
+                               scale[moved], rtol=2e-2)  # fmt: skip
 
 
 def test_periodic_checkpoints_see_current_parameters(device, dataset):
