@@ -904,13 +904,33 @@ INLINE WalkStateL load_walk(const WalkStaging *ws) {
     return st;
 }
 
-/* Rays first .. first + LANES - 1 (the last real ray repeated past n_rays), with
- * init_ray's basis and SH basis, in lanes. */
-INLINE RayL load_rays(int first, int n_rays, __global const float4 *origins,
+/* A packet's rays: with tile_width > 0 the rays are a window's pixels in row-major
+ * order, tile_width wide (a multiple of TILE_W), and packet lanes take TILE_W x TILE_H
+ * tiles of it instead of LANES pixels of one row: neighbouring pixels cross the same
+ * cells, so the lanes of a tile stay together longer and share more vertices in the
+ * backward's gradient table (benchmarks/README.md). Rows past the last whole band of
+ * TILE_H rows keep their order. A bijection of [0, n_rays): every ray is still
+ * traced once, by the same scalar arithmetic, so results do not depend on it. */
+#define TILE_W 4
+#define TILE_H (LANES / TILE_W)
+
+INLINE int packet_ray(int index, int n_rays, int tile_width) {
+    if (index >= n_rays) index = n_rays - 1; /* lanes past the end repeat the last ray */
+    if (tile_width <= 0) return index;
+    int band = tile_width * TILE_H;
+    if (index >= (n_rays / band) * band) return index;
+    int band_index = index / band, in_band = index - band_index * band;
+    int tile = in_band / LANES, lane = in_band - tile * LANES;
+    return band_index * band + (lane / TILE_W) * tile_width + tile * TILE_W + lane % TILE_W;
+}
+
+/* The rays of packet lanes first .. first + LANES - 1 (packet_ray), with init_ray's
+ * basis and SH basis, in lanes. */
+INLINE RayL load_rays(int first, int n_rays, int tile_width, __global const float4 *origins,
                       __global const float4 *dirs) {
     float values[6][LANES];
     for (int l = 0; l < LANES; ++l) {
-        int gid = first + l < n_rays ? first + l : n_rays - 1;
+        int gid = packet_ray(first + l, n_rays, tile_width);
         float4 o = origins[gid], d = dirs[gid];
         values[0][l] = o.x;
         values[1][l] = o.y;
@@ -1009,7 +1029,8 @@ __kernel void tet_trace_forward_packet(const int n_rays,
                                        __global float4 *out_colour,   // [R] rgb + T*bg, T
                                        __global float *out_depth,     // [R]
                                        __global float *out_depth_sq,  // [R]
-                                       __global int *out_steps) {     // [R]
+                                       __global int *out_steps,       // [R]
+                                       const int tile_width) {  /* packet_ray; 0: in order */
     int first = get_global_id(0) * LANES;
     if (first >= n_rays) return;
 
@@ -1018,7 +1039,7 @@ __kernel void tet_trace_forward_packet(const int n_rays,
     float pixel[6][LANES]; /* transmittance, r, g, b, depth, depth_sq */
     int live_lanes[LANES], start_steps[LANES];
     for (int l = 0; l < LANES; ++l) {
-        int gid = first + l < n_rays ? first + l : n_rays - 1;
+        int gid = packet_ray(first + l, n_rays, tile_width);
         Pixel px;
         px.transmittance = 1.0f;
         px.colour = (float4)(0.0f);
@@ -1042,7 +1063,7 @@ __kernel void tet_trace_forward_packet(const int n_rays,
         pixel[4][l] = px.depth;
         pixel[5][l] = px.depth_sq;
     }
-    RayL ray = load_rays(first, n_rays, ray_origins, ray_dirs);
+    RayL ray = load_rays(first, n_rays, tile_width, ray_origins, ray_dirs);
     WalkStateL st = load_walk(&ws);
     PixelL px;
     px.transmittance = VLOAD_L(0, pixel[0]);
@@ -1077,7 +1098,8 @@ __kernel void tet_trace_forward_packet(const int n_rays,
     VSTORE_L(px.depth_sq, 0, out[5]);
     VSTORE_L(steps, 0, out_n);
     for (int l = 0; l < LANES && first + l < n_rays; ++l)
-        store_ray_output(first + l, (float4)(out[1][l], out[2][l], out[3][l], 0.0f), out[0][l],
+        store_ray_output(packet_ray(first + l, n_rays, tile_width),
+                         (float4)(out[1][l], out[2][l], out[3][l], 0.0f), out[0][l],
                          out[4][l], out[5][l], out_n[l], background, out_colour, out_depth,
                          out_depth_sq, out_steps);
 }
@@ -1930,7 +1952,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                                         __global long *grad_points,  // [N, 4] fixed point
                                         __global long *grad_sigma,   // [N] fixed point
                                         __global long *grad_sh,      // [N, SH_K, 3] fixed pt
-                                        __global int *status) {      // [2]
+                                        __global int *status,        // [2]
+                                        const int tile_width) {  /* packet_ray; 0: in order */
     int first = get_global_id(0) * LANES;
     if (first >= n_rays) return;
     GradTargets out = {grad_points, grad_sigma, grad_sh, status};
@@ -1945,7 +1968,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     float grads[3][8][LANES], pending[4][LANES];
     int started_lanes[LANES], start_steps[LANES];
     for (int l = 0; l < LANES; ++l) {
-        int gid = first + l < n_rays ? first + l : n_rays - 1;
+        int gid = packet_ray(first + l, n_rays, tile_width);
         int tet = start_tet[gid];
         bool started = first + l < n_rays && tet >= 0;
         BackPixel px;
@@ -1981,7 +2004,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
         }
         pending[3][l] = pending_t;
     }
-    RayL ray = load_rays(first, n_rays, ray_origins, ray_dirs);
+    RayL ray = load_rays(first, n_rays, tile_width, ray_origins, ray_dirs);
     WalkStateL st = load_walk(&ws);
     BackPixelL px;
     px.transmittance = VLOAD_L(0, pixel[0]);

@@ -102,6 +102,11 @@ class TracedRays:
         # float2 and the forward's D0, D1, sigma(D0), sigma(D1) [R] float4.
         self.quantile_levels_buf = None
         self.quantiles_buf = None
+        # > 0: the rays are the pixels of windows this wide, row-major, whole bands of
+        # TILE_ROWS rows of them (any rows after the last band in order): packet kernels
+        # then walk TILE_ROWS x 4 tiles of pixels rather than runs of one row
+        # (cl/tet_trace.cl packet_ray). 0: any rays, in order.
+        self.tile_width = 0
 
     def _zeros(self, floats_per_ray: int = 1):
         """Zero floats per ray (made once per width)."""
@@ -224,13 +229,14 @@ class TracedRays:
         if quantile_levels is not None:
             self._use_quantile_levels(quantile_levels)
             quantile_args = [self.quantile_levels_buf, self.quantiles_buf]
-        kernel, n_items, local_size = self._packet_or_scalar("forward")
+        kernel, n_items, local_size, packet_args = self._packet_or_scalar("forward")
         ev = self.device.launch(
             kernel,
             n_items,
             *self._forward_inputs(),
             *self._forward_outputs(),
             *quantile_args,
+            *packet_args,
             local_size=local_size,
         )
         self.kernel_seconds["trace"] = self.device.event_seconds(ev)
@@ -241,15 +247,16 @@ class TracedRays:
         LANES rays per work-item (<stage>_<direction>_packet) in small work-groups (a
         training step's few thousand rays make only a few hundred packets: groups of 64
         would leave one of two cores idle for a third of the time); the depth quantiles
-        are traced by the scalar kernels only."""
+        are traced by the scalar kernels only. The last item: the packet kernels' extra
+        arguments (the tile width, see ``tile_width``)."""
         lanes = self.device.packet_lanes
         field = self.foam.field_model
         if lanes > 1 and field.supports_packets and self.quantile_levels_buf is None:
             kernel = self.device.kernel(field.stage, f"{field.stage}_{direction}_packet",
                                         LANES=lanes, **self._defines())  # fmt: skip
             local_size = self.device.local_size(kernel, PACKET_LOCAL_SIZE)
-            return kernel, -(-self.n_rays // lanes), local_size
-        return self._kernel(direction), self.n_rays, None
+            return kernel, -(-self.n_rays // lanes), local_size, [np.int32(self.tile_width)]
+        return self._kernel(direction), self.n_rays, None, []
 
     def output(self) -> RenderOutput:
         import pyopencl as cl
@@ -309,7 +316,7 @@ class TracedRays:
             quantile_args = [self.quantiles_buf, grad_quantile_buf]
         elif grad_quantile_buf is not None:
             raise ValueError("a quantile depth gradient needs rays traced with depth quantiles")
-        kernel, n_items, local_size = self._packet_or_scalar("backward")
+        kernel, n_items, local_size, packet_args = self._packet_or_scalar("backward")
         ev = device.launch(
             kernel,
             n_items,
@@ -333,6 +340,7 @@ class TracedRays:
             grads["sh_fx"],
             grads["status"],
             *quantile_args,
+            *packet_args,
             local_size=local_size,
         )
         self.kernel_seconds["backward"] = device.event_seconds(ev)
@@ -672,6 +680,8 @@ def trace_camera(
     entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry, scratch)
     traced.kernel_seconds["rays"] = ray_seconds
+    traced.tile_width = window_tile_width([camera.width if window is None else window[2]],
+                                          [camera.height if window is None else window[3]])  # fmt: skip
     traced.forward(objects, max_bounces, depth_quantiles)
     return traced
 
@@ -712,8 +722,27 @@ def trace_windows(
     starts = locate_starts(foam, np.array([c.centre for c in cameras]))
     located = np.repeat(np.asarray(starts, dtype=np.int32), counts)
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, scratch=scratch)
+    traced.tile_width = window_tile_width([w for _, _, w, _ in windows], [h for *_, h in windows])
     traced.forward(objects, max_bounces, depth_quantiles)
     return traced
+
+
+# Rows of a packet tile (cl/tet_trace.cl TILE_H for 16 lanes; 8 lanes use 2, which
+# divides it): windows whose heights are multiples of it are whole bands of tiles.
+TILE_ROWS = 4
+
+
+def window_tile_width(widths: list[int], heights: list[int]) -> int:
+    """TracedRays.tile_width for rays that are the pixels of windows of these sizes,
+    one after another: their common width when it is a multiple of 4 and every window
+    but the last is a whole number of bands (the last may end in rows kept in order);
+    else 0."""
+    width = widths[0]
+    if width % 4 or any(w != width for w in widths):
+        return 0
+    if any(h % TILE_ROWS for h in heights[:-1]):
+        return 0
+    return int(width)
 
 
 def subpixel_offsets(samples: int, jitter=(0.5, 0.5)) -> list[tuple[float, float]]:

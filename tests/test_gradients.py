@@ -254,6 +254,28 @@ def test_near_cut_gradients(device, rng, lanes):
 
 
 @pytest.mark.parametrize("packet_lanes", [8, 16])
+def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, packet_lanes):
+    """A camera window walked in tiles of pixels (cl/tet_trace.cl packet_ray) sums the
+    scalar backward's gradients exactly, rows after the last whole band included."""
+    from radfoam_cl.rendering import trace_camera
+
+    foam = random_foam(rng, n_points=300, sh_degree=1, density_mean=1.0)
+    for eye in ([0.1, -0.2, 0.05], [0.0, -3.0, 0.5]):
+        camera = rf.Camera.pinhole(24, 16, 20.0, 20.0, 12.0, 8.0, rf.look_at(eye, [0, 0, 0]))
+        cotangents = cotangent_with_depth_sq(rng, 20 * 13)
+        sums = []
+        for lanes in (1, packet_lanes):
+            monkeypatch.setattr(device, "packet_lanes", lanes)
+            traced = trace_camera(foam, camera, device=device, window=(2, 1, 20, 13))
+            assert traced.tile_width == 20
+            sums.append(traced.backward(*cotangents))
+        for name in ("points", "density_raw", "sh", "contribution"):
+            np.testing.assert_array_equal(getattr(sums[1], name), getattr(sums[0], name), name)
+        assert np.abs(sums[0].points).max() > 0
+
+
+
+@pytest.mark.parametrize("packet_lanes", [8, 16])
 @pytest.mark.parametrize("sh_degree", [0, 3])
 def test_packet_backward_is_the_scalar_backward_bit_for_bit(device, rng, monkeypatch,
                                                             packet_lanes, sh_degree):  # fmt: skip
