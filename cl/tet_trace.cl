@@ -1850,7 +1850,8 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
  * backward's time.  A small direct-mapped table (slot = id mod GRAD_CACHE; point ids
  * are Morton-ordered, so a packet's vertices spread over the slots) holds each
  * vertex's sums in fixed point: every contribution is converted exactly as
- * atomic_add_fixed converts it (to_fixed, same rounding, same status counts), and
+ * atomic_add_fixed converts it (to_fixed_lanes: to_fixed's float operations in lanes,
+ * same rounding, same status counts), and
  * integer sums do not depend on their order, so the gradients are the scalar
  * kernel's bit for bit.  A slot is written out (one atomic per nonzero sum) when
  * another vertex needs it, and all of them at the end. */
@@ -1878,55 +1879,72 @@ INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) 
     cache->id[slot] = -1;
 }
 
-/* flush_point_gradients' contributions, into the table. */
-INLINE void cache_add(GradCache *cache, const GradTargets *out, int point, float4 position,
-                      float weight, float sigma, float4 colour, int unclamped,
-                      const float *basis) {  // [SH_K] of the ray's direction
-    int slot = point & (GRAD_CACHE - 1);
-    if (cache->id[slot] != point) {
-        cache_write_out(cache, slot, out);
-        cache->id[slot] = point;
-        for (int i = 0; i < GRAD_VALUES; ++i) cache->sum[slot][i] = 0;
+#if LANES == 8
+typedef long8 longL;
+#define VSTORE_LONG_L vstore8
+#define CONVERT_LONG_L convert_long8
+#else
+typedef long16 longL;
+#define VSTORE_LONG_L vstore16
+#define CONVERT_LONG_L convert_long16
+#endif
+
+/* to_fixed in lanes: the same float operations in each lane (the same sums bit for
+ * bit), one vector conversion instead of LANES scalar ones with their branches; lanes
+ * off in `mask` give 0. Rejected values are counted lane by lane, as to_fixed counts. */
+INLINE longL to_fixed_lanes(floatL value, intL mask, __global int *status) {  // [2]
+    floatL scaled = value * FIXED_POINT_SCALE;
+    intL in_range = (scaled > -FIXED_POINT_LIMIT) & (scaled < FIXED_POINT_LIMIT);
+    intL rejected = mask & (value != 0.0f) & ~in_range;
+    if (any(rejected)) {
+        int flags[LANES];
+        float values[LANES];
+        VSTORE_L(rejected, 0, flags);
+        VSTORE_L(scaled, 0, values);
+        for (int l = 0; l < LANES; ++l)
+            if (flags[l]) atomic_inc(&status[values[l] - values[l] == 0.0f ? 1 : 0]);
     }
-    long *sum = cache->sum[slot];
-    __global int *status = out->status;
-    sum[0] += to_fixed(position.x, status);
-    sum[1] += to_fixed(position.y, status);
-    sum[2] += to_fixed(position.z, status);
-    sum[3] += to_fixed(weight, status);
-    sum[4] += to_fixed(sigma, status);
-    float gr = (unclamped & 1) ? colour.x : 0.0f;
-    float gg = (unclamped & 2) ? colour.y : 0.0f;
-    float gb = (unclamped & 4) ? colour.z : 0.0f;
-    for (int k = 0; k < SH_K; ++k) {
-        sum[5 + 3 * k + 0] += to_fixed(basis[k] * gr, status);
-        sum[5 + 3 * k + 1] += to_fixed(basis[k] * gg, status);
-        sum[5 + 3 * k + 2] += to_fixed(basis[k] * gb, status);
-    }
+    floatL rounded = scaled + select((floatL)(-0.5f), (floatL)(0.5f), scaled >= 0.0f);
+    /* Out-of-range lanes are zeroed before the conversion, whose result they would
+     * leave undefined. */
+    rounded = select((floatL)(0.0f), rounded, mask & in_range);
+    return CONVERT_LONG_L(rounded);
 }
 
-/* flush_vertex for the lanes in `mask`, lane by lane, into the table. */
+/* flush_vertex for the lanes in `mask` into the table: cache_add's contributions,
+ * converted in lanes, then added lane by lane to each lane's vertex slot. */
 INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, const VertexL *v,
-                        const VertexGradL *g, float (*basis)[SH_K]) {  // basis: [LANES]
-    int on[LANES], id[LANES], unclamped[LANES];
-    float values[8][LANES];
+                        const VertexGradL *g, const RayL *ray) {
+    if (!any(mask)) return;
+    __global int *status = out->status;
+    long fixed[GRAD_VALUES][LANES];
+    VSTORE_LONG_L(to_fixed_lanes(g->px, mask, status), 0, fixed[0]);
+    VSTORE_LONG_L(to_fixed_lanes(g->py, mask, status), 0, fixed[1]);
+    VSTORE_LONG_L(to_fixed_lanes(g->pz, mask, status), 0, fixed[2]);
+    VSTORE_LONG_L(to_fixed_lanes(g->weight, mask, status), 0, fixed[3]);
+    VSTORE_LONG_L(to_fixed_lanes(g->sigma, mask, status), 0, fixed[4]);
+    floatL zero = (floatL)(0.0f);
+    floatL gr = select(zero, g->r, (v->unclamped & 1) != 0);
+    floatL gg = select(zero, g->g, (v->unclamped & 2) != 0);
+    floatL gb = select(zero, g->b, (v->unclamped & 4) != 0);
+    for (int k = 0; k < SH_K; ++k) {
+        VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gr, mask, status), 0, fixed[5 + 3 * k]);
+        VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gg, mask, status), 0, fixed[6 + 3 * k]);
+        VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gb, mask, status), 0, fixed[7 + 3 * k]);
+    }
+    int on[LANES], id[LANES];
     VSTORE_L(mask, 0, on);
     VSTORE_L(v->id, 0, id);
-    VSTORE_L(v->unclamped, 0, unclamped);
-    VSTORE_L(g->px, 0, values[0]);
-    VSTORE_L(g->py, 0, values[1]);
-    VSTORE_L(g->pz, 0, values[2]);
-    VSTORE_L(g->weight, 0, values[3]);
-    VSTORE_L(g->sigma, 0, values[4]);
-    VSTORE_L(g->r, 0, values[5]);
-    VSTORE_L(g->g, 0, values[6]);
-    VSTORE_L(g->b, 0, values[7]);
     for (int l = 0; l < LANES; ++l) {
         if (!on[l]) continue;
-        cache_add(cache, out, id[l], (float4)(values[0][l], values[1][l], values[2][l], 0.0f),
-                  values[3][l], values[4][l],
-                  (float4)(values[5][l], values[6][l], values[7][l], 0.0f), unclamped[l],
-                  basis[l]);
+        int point = id[l], slot = point & (GRAD_CACHE - 1);
+        if (cache->id[slot] != point) {
+            cache_write_out(cache, slot, out);
+            cache->id[slot] = point;
+            for (int i = 0; i < GRAD_VALUES; ++i) cache->sum[slot][i] = 0;
+        }
+        long *sum = cache->sum[slot];
+        for (int i = 0; i < GRAD_VALUES; ++i) sum[i] += fixed[i][l];
     }
 }
 
@@ -1963,7 +1981,6 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     /* Each lane's start, by the scalar code (start_backward flushes the first tet's
      * vertex of a ray starting inside). */
     WalkStaging ws;
-    float basis[LANES][SH_K];
     float pixel[18][LANES];
     float grads[3][8][LANES], pending[4][LANES];
     int started_lanes[LANES], start_steps[LANES];
@@ -1976,7 +1993,6 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                         grad_colour, grad_depth, grad_depth_sq);
         Ray ray;
         init_ray(&ray, ray_origins, ray_dirs, gid);
-        for (int k = 0; k < SH_K; ++k) basis[l][k] = ray.basis[k];
         WalkState st;
         VertexGrad face_grad[3];
         float pending_lam[3] = {0.0f, 0.0f, 0.0f}, pending_t = 0.0f;
@@ -2070,7 +2086,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                              g.half_weight);
         VertexL v_drop = pick_lanes(s.drop, &st.face[0], &st.face[1], &st.face[2]);
         VertexGradL g_drop = pick_grad_lanes(s.drop, fg);
-        flush_lanes(&cache, &out, live, &v_drop, &g_drop, basis);
+        flush_lanes(&cache, &out, live, &v_drop, &g_drop, &ray);
         floatL next_lam[3] = {
             grad_lam_lanes(&s.n, g.sigma_out, g.r_out, g.g_out, g.b_out),
             grad_lam_lanes(&s.x, g.sigma_out, g.r_out, g.g_out, g.b_out),
@@ -2090,7 +2106,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     face_point_backward_lanes(started, &st.entry, &st.face[0], &st.face[1], &st.face[2],
                               pending_lam, pending_t, &ray, face_grad);
     for (int k = 0; k < 3; ++k)
-        flush_lanes(&cache, &out, started, &st.face[k], &face_grad[k], basis);
+        flush_lanes(&cache, &out, started, &st.face[k], &face_grad[k], &ray);
     for (int slot = 0; slot < GRAD_CACHE; ++slot) cache_write_out(&cache, slot, &out);
 }
 #endif /* LANES (backward) */
