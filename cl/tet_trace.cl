@@ -1882,10 +1882,12 @@ INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) 
 #if LANES == 8
 typedef long8 longL;
 #define VSTORE_LONG_L vstore8
+#define VLOAD_LONG_L vload8
 #define CONVERT_LONG_L convert_long8
 #else
 typedef long16 longL;
 #define VSTORE_LONG_L vstore16
+#define VLOAD_LONG_L vload16
 #define CONVERT_LONG_L convert_long16
 #endif
 
@@ -1911,8 +1913,44 @@ INLINE longL to_fixed_lanes(floatL value, intL mask, __global int *status) {  //
     return CONVERT_LONG_L(rounded);
 }
 
-/* flush_vertex for the lanes in `mask` into the table: cache_add's contributions,
- * converted in lanes, then added lane by lane to each lane's vertex slot. */
+/* The sum of a lane vector's elements, and the count of lanes set in a mask. */
+INLINE long sum_lanes_long(longL x) {
+#if LANES == 16
+    long8 x8 = x.lo + x.hi;
+#else
+    long8 x8 = x;
+#endif
+    long4 x4 = x8.lo + x8.hi;
+    long2 x2 = x4.lo + x4.hi;
+    return x2.x + x2.y;
+}
+
+INLINE int count_lanes(intL mask) {
+#if LANES == 16
+    int8 m8 = mask.lo + mask.hi;
+#else
+    int8 m8 = mask;
+#endif
+    int4 m4 = m8.lo + m8.hi;
+    int2 m2 = m4.lo + m4.hi;
+    return -(m2.x + m2.y); /* a set lane is -1 */
+}
+
+/* The table slot of `point`, written out and cleared first if another point holds it. */
+INLINE long *cache_slot(GradCache *cache, const GradTargets *out, int point) {
+    int slot = point & (GRAD_CACHE - 1);
+    if (cache->id[slot] != point) {
+        cache_write_out(cache, slot, out);
+        cache->id[slot] = point;
+        for (int i = 0; i < GRAD_VALUES; ++i) cache->sum[slot][i] = 0;
+    }
+    return cache->sum[slot];
+}
+
+/* flush_vertex for the lanes in `mask` into the table: the contributions converted in
+ * lanes, then, for each distinct vertex among the lanes (a 4x4 tile's lanes drop ~3
+ * lanes' worth of the same vertex at a step), the sum over its lanes added to its slot
+ * once: integer sums, so the same as adding lane by lane. */
 INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, const VertexL *v,
                         const VertexGradL *g, const RayL *ray) {
     if (!any(mask)) return;
@@ -1932,19 +1970,25 @@ INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, con
         VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gg, mask, status), 0, fixed[6 + 3 * k]);
         VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gb, mask, status), 0, fixed[7 + 3 * k]);
     }
-    int on[LANES], id[LANES];
-    VSTORE_L(mask, 0, on);
+    int id[LANES];
     VSTORE_L(v->id, 0, id);
+    intL todo = mask;
     for (int l = 0; l < LANES; ++l) {
-        if (!on[l]) continue;
-        int point = id[l], slot = point & (GRAD_CACHE - 1);
-        if (cache->id[slot] != point) {
-            cache_write_out(cache, slot, out);
-            cache->id[slot] = point;
-            for (int i = 0; i < GRAD_VALUES; ++i) cache->sum[slot][i] = 0;
+        int left[LANES];
+        VSTORE_L(todo, 0, left);
+        if (!left[l]) continue;
+        int point = id[l];
+        intL same = todo & (v->id == point);
+        todo &= ~same;
+        long *sum = cache_slot(cache, out, point);
+        if (count_lanes(same) == 1) {
+            for (int i = 0; i < GRAD_VALUES; ++i) sum[i] += fixed[i][l];
+        } else {
+            longL keep = CONVERT_LONG_L(same); /* sign-extended: -1 where set */
+            for (int i = 0; i < GRAD_VALUES; ++i)
+                sum[i] += sum_lanes_long(VLOAD_LONG_L(0, fixed[i]) & keep);
         }
-        long *sum = cache->sum[slot];
-        for (int i = 0; i < GRAD_VALUES; ++i) sum[i] += fixed[i][l];
+        if (!any(todo)) break;
     }
 }
 

@@ -6,6 +6,7 @@ with one random cotangent, against the reference. Rays are random, so they avoid
 faces and edges with probability one: no outliers are allowed."""
 
 import numpy as np
+import pyopencl as cl
 import pytest
 from conftest import inside_rays, outside_rays, random_foam
 
@@ -251,6 +252,27 @@ def test_near_cut_gradients(device, rng, lanes):
         minus[i, axis] -= h
         numeric = (loss(plus) - loss(minus)) / (2 * h)
         assert abs(expected[0][i, axis] - numeric) <= 1e-6 + 1e-5 * abs(numeric)
+
+
+def test_non_finite_contributions_are_counted_alike_in_packets(device, rng, monkeypatch):
+    """A NaN cotangent makes every contribution of its ray non-finite: the backward
+    refuses it, and the packet kernel (to_fixed_lanes) counts as many as the scalar."""
+    foam = random_foam(rng, n_points=300, sh_degree=1, density_mean=1.0)
+    origins, directions = mixed_rays(rng, 37, 29)
+    grad_colour = np.zeros((len(origins), 4), np.float32)
+    grad_colour[:, :3] = rng.normal(size=(len(origins), 3))
+    grad_colour[[3, 40], 1] = np.nan  # (rf.trace's backward refuses these on the host)
+    flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+    colour_buf = cl.Buffer(device.context, flags, hostbuf=grad_colour)
+    zero_buf = cl.Buffer(device.context, flags, hostbuf=np.zeros(len(origins), np.float32))
+    messages = []
+    for lanes in (1, 16):
+        monkeypatch.setattr(device, "packet_lanes", lanes)
+        traced = rf.trace(foam, origins, directions, device=device)
+        with pytest.raises(FloatingPointError, match="non-finite") as caught:
+            traced.backward_device(colour_buf, zero_buf, 1.0)
+        messages.append(str(caught.value))
+    assert messages[0] == messages[1]
 
 
 @pytest.mark.parametrize("packet_lanes", [8, 16])
