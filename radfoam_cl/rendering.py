@@ -680,8 +680,8 @@ def trace_camera(
     entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry, scratch)
     traced.kernel_seconds["rays"] = ray_seconds
-    traced.tile_width = window_tile_width([camera.width if window is None else window[2]],
-                                          [camera.height if window is None else window[3]])  # fmt: skip
+    _, _, width, height = (0, 0, camera.width, camera.height) if window is None else window
+    traced.tile_width = window_tile_width([width], [height])
     traced.forward(objects, max_bounces, depth_quantiles)
     return traced
 

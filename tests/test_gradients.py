@@ -296,7 +296,6 @@ def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, 
         assert np.abs(sums[0].points).max() > 0
 
 
-
 @pytest.mark.parametrize("packet_lanes", [8, 16])
 @pytest.mark.parametrize("sh_degree", [0, 3])
 def test_packet_backward_is_the_scalar_backward_bit_for_bit(device, rng, monkeypatch,
