@@ -166,6 +166,10 @@ class TrainConfig:
     # With this, each point's error is its gradient norm times its median distance to
     # the training cameras.
     screen_space_error: bool = False
+    # A point's error for the split: "mean", its position-gradient norm averaged over
+    # the iterations in which it was seen; "sum", summed over them (as the official
+    # code sums it over every training view): a point seen by more views counts more.
+    densify_error: str = "mean"
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
     # ray's pixel colour: surfaces the foam paints in front of where they are (a far
@@ -266,6 +270,7 @@ CONFIG_RANGES = {
 CONFIG_CHOICES = {
     "field": FIELD_NAMES,
     "photometric": ("l1", "smooth_l1"),
+    "densify_error": ("mean", "sum"),
     "lr_decay": ("cosine", "exponential", "constant"),
     "downsample": (1, 2, 4, 8),
     "coarse_levels": (1, 2, 3),

@@ -621,7 +621,9 @@ class Trainer:
         kept = np.nonzero(keep[:n_inner])[0]
         remaining = sum(1 for it in self.densify_steps if it >= state.iteration)
         n_add = count_to_add(len(kept), config.target_points, remaining)
-        error = stats[:, 0] / np.maximum(stats[:, 2], 1.0)
+        error = stats[:, 0]
+        if config.densify_error == "mean":
+            error = error / np.maximum(stats[:, 2], 1.0)
         if config.screen_space_error:
             error = error * camera_distances(foam.points, self.dataset.cameras)
         n_rays = int(round(config.ray_insert_share * n_add))
