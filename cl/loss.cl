@@ -43,33 +43,44 @@ __kernel void ssim_moments(const int width, const int height, const int target_w
     }
 }
 
-/* One separable pass of the Gaussian: along rows (step 1) or columns (step w).  The
- * rows form independent images of block_height rows each (patches of several views
- * stacked; block_height = height for one image): zero padding at every block's edge. */
-INLINE float blur_at(__global const float *plane, __constant const float *weights, int col,
-                     int row, int width, int block_height, int along_rows) {
-    float acc = 0.0f;
-    int top = row - row % block_height;
-    for (int k = -SSIM_RADIUS; k <= SSIM_RADIUS; ++k) {
-        int c = along_rows ? col + k : col;
-        int r = along_rows ? row : row + k;
-        if (c >= 0 && c < width && r >= top && r < top + block_height)
-            acc += weights[k + SSIM_RADIUS] * plane[r * width + c];
-    }
-    return acc;
-}
-
+/* One separable pass of the Gaussian over one line of one plane: a row (along_rows)
+ * or a column; a work-item per line, so no pixel pays for index divisions (one
+ * work-item per pixel did four, and the blurs were most of the loss's time). The rows
+ * form independent images of block_height rows each (patches of several views
+ * stacked; block_height = height for one image): zero padding at every block's edge.
+ * Each output sums its in-range taps in the order k = -R .. R. */
 __kernel void gaussian_blur(const int width, const int height, const int block_height,
                             const int n_planes, const int along_rows,
                             __constant const float *weights,  // [11]
                             __global const float *src,        // [n_planes, h, w]
                             __global float *dst) {            // [n_planes, h, w]
     int gid = get_global_id(0);
-    int n = width * height;
-    if (gid >= n * n_planes) return;
-    int plane = gid / n, pixel = gid % n;
-    dst[gid] = blur_at(src + (size_t)plane * n, weights, pixel % width, pixel / width, width,
-                       block_height, along_rows);
+    int lines = along_rows ? height : width;
+    if (gid >= lines * n_planes) return;
+    int plane = gid / lines, line = gid - plane * lines;
+    size_t base = (size_t)plane * width * height;
+    if (along_rows) {
+        __global const float *in = src + base + (size_t)line * width;
+        __global float *out = dst + base + (size_t)line * width;
+        for (int col = 0; col < width; ++col) {
+            int first = max(-SSIM_RADIUS, -col), last = min(SSIM_RADIUS, width - 1 - col);
+            float acc = 0.0f;
+            for (int k = first; k <= last; ++k) acc += weights[k + SSIM_RADIUS] * in[col + k];
+            out[col] = acc;
+        }
+    } else {
+        __global const float *in = src + base + line;
+        __global float *out = dst + base + line;
+        for (int row = 0; row < height; ++row) {
+            int top = row - row % block_height;
+            int first = max(-SSIM_RADIUS, top - row);
+            int last = min(SSIM_RADIUS, top + block_height - 1 - row);
+            float acc = 0.0f;
+            for (int k = first; k <= last; ++k)
+                acc += weights[k + SSIM_RADIUS] * in[(size_t)(row + k) * width];
+            out[(size_t)row * width] = acc;
+        }
+    }
 }
 
 /* Per pixel: the SSIM map and the terms whose blurs give its gradient; the loss terms

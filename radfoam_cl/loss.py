@@ -87,10 +87,12 @@ class PhotometricLoss:
     def _blur(self, planes, n_planes: int, width: int, height: int, block_height: int):
         """Separable blur of ``planes`` in place (through the scratch buffer)."""
         kernel = self.device.kernel("loss", "gaussian_blur")
-        n = width * height * n_planes
         args = (np.int32(width), np.int32(height), np.int32(block_height), np.int32(n_planes))
-        self.device.launch(kernel, n, *args, np.int32(1), self.weights, planes, self.scratch)
-        self.device.launch(kernel, n, *args, np.int32(0), self.weights, self.scratch, planes)
+        # One work-item per row, then per column, of every plane.
+        self.device.launch(kernel, height * n_planes, *args, np.int32(1), self.weights, planes,
+                           self.scratch)  # fmt: skip
+        self.device.launch(kernel, width * n_planes, *args, np.int32(0), self.weights,
+                           self.scratch, planes)  # fmt: skip
 
     def compute(
         self,
