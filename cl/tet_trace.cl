@@ -905,12 +905,14 @@ INLINE WalkStateL load_walk(const WalkStaging *ws) {
 }
 
 /* A packet's rays: with tile_width > 0 the rays are a window's pixels in row-major
- * order, tile_width wide (a multiple of TILE_W), and packet lanes take TILE_W x TILE_H
- * tiles of it instead of LANES pixels of one row: neighbouring pixels cross the same
- * cells, so the lanes of a tile stay together longer and share more vertices in the
- * backward's gradient table (benchmarks/README.md). Rows past the last whole band of
- * TILE_H rows keep their order. A bijection of [0, n_rays): every ray is still
- * traced once, by the same scalar arithmetic, so results do not depend on it. */
+ * order, tile_width wide, and packet lanes take TILE_W x TILE_H tiles of it instead of
+ * LANES pixels of one row: neighbouring pixels cross the same cells, so the lanes of a
+ * tile stay together longer and share more vertices in the backward's gradient table
+ * (benchmarks/README.md). Each band of TILE_H rows is its whole tiles, left to right,
+ * then the columns left over at its right edge (width not a multiple of TILE_W), row by
+ * row; rows past the last whole band keep their order. A bijection of [0, n_rays):
+ * every ray is still traced once, by the same scalar arithmetic, so results do not
+ * depend on it. */
 #define TILE_W 4
 #define TILE_H (LANES / TILE_W)
 
@@ -920,8 +922,18 @@ INLINE int packet_ray(int index, int n_rays, int tile_width) {
     int band = tile_width * TILE_H;
     if (index >= (n_rays / band) * band) return index;
     int band_index = index / band, in_band = index - band_index * band;
-    int tile = in_band / LANES, lane = in_band - tile * LANES;
-    return band_index * band + (lane / TILE_W) * tile_width + tile * TILE_W + lane % TILE_W;
+    int tiles = tile_width / TILE_W, tiled = tiles * LANES;
+    int row, col;
+    if (in_band < tiled) {
+        int tile = in_band / LANES, lane = in_band - tile * LANES;
+        row = lane / TILE_W;
+        col = tile * TILE_W + lane % TILE_W;
+    } else {
+        int left_over = tile_width - tiles * TILE_W, rest = in_band - tiled;
+        row = rest / left_over;
+        col = tiles * TILE_W + rest % left_over;
+    }
+    return band_index * band + row * tile_width + col;
 }
 
 /* The rays of packet lanes first .. first + LANES - 1 (packet_ray), with init_ray's

@@ -90,7 +90,8 @@ class TrainConfig:
     # position_step_clip), refreshed at every rebuild. Adam moves a parameter by about
     # the rate per step whatever its gradient, so with one rate for all a point among
     # the far floor's cells (tens of times the median spacing) barely moves while one
-    # among the finest cells inverts them.
+    # among the finest cells inverts them. On checker360's validation views at the quick
+    # preset: 20.89 dB against 21.16 without (within noise), the same 32 rebuilds: off.
     position_step_by_spacing: bool = False
     position_step_clip: tuple[float, float] = (0.1, 10.0)
     # Raw density is sigma itself above ~20 (softplus), and an opaque cell of size h
@@ -169,6 +170,7 @@ class TrainConfig:
     # A point's error for the split: "mean", its position-gradient norm averaged over
     # the iterations in which it was seen; "sum", summed over them (as the official
     # code sums it over every training view): a point seen by more views counts more.
+    # checker360's validation views, quick preset: "sum" 20.87 dB, "mean" 21.16.
     densify_error: str = "mean"
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the

@@ -104,8 +104,9 @@ class TracedRays:
         self.quantiles_buf = None
         # > 0: the rays are the pixels of windows this wide, row-major, whole bands of
         # TILE_ROWS rows of them (any rows after the last band in order): packet kernels
-        # then walk TILE_ROWS x 4 tiles of pixels rather than runs of one row
-        # (cl/tet_trace.cl packet_ray). 0: any rays, in order.
+        # then walk TILE_ROWS x 4 tiles of pixels rather than runs of one row, and the
+        # columns past the last whole tile after them (cl/tet_trace.cl packet_ray).
+        # 0: any rays, in order.
         self.tile_width = 0
 
     def _zeros(self, floats_per_ray: int = 1):
@@ -734,11 +735,10 @@ TILE_ROWS = 4
 
 def window_tile_width(widths: list[int], heights: list[int]) -> int:
     """TracedRays.tile_width for rays that are the pixels of windows of these sizes,
-    one after another: their common width when it is a multiple of 4 and every window
-    but the last is a whole number of bands (the last may end in rows kept in order);
-    else 0."""
+    one after another: their common width when every window but the last is a whole
+    number of bands (the last may end in rows kept in order); else 0."""
     width = widths[0]
-    if width % 4 or any(w != width for w in widths):
+    if any(w != width for w in widths):
         return 0
     if any(h % TILE_ROWS for h in heights[:-1]):
         return 0

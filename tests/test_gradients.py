@@ -284,12 +284,12 @@ def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, 
     foam = random_foam(rng, n_points=300, sh_degree=1, density_mean=1.0)
     for eye in ([0.1, -0.2, 0.05], [0.0, -3.0, 0.5]):
         camera = rf.Camera.pinhole(24, 16, 20.0, 20.0, 12.0, 8.0, rf.look_at(eye, [0, 0, 0]))
-        cotangents = cotangent_with_depth_sq(rng, 20 * 13)
+        cotangents = cotangent_with_depth_sq(rng, 23 * 13)
         sums = []
         for lanes in (1, packet_lanes):
             monkeypatch.setattr(device, "packet_lanes", lanes)
-            traced = trace_camera(foam, camera, device=device, window=(2, 1, 20, 13))
-            assert traced.tile_width == 20
+            traced = trace_camera(foam, camera, device=device, window=(1, 1, 23, 13))
+            assert traced.tile_width == 23
             sums.append(traced.backward(*cotangents))
         for name in ("points", "density_raw", "sh", "contribution"):
             np.testing.assert_array_equal(getattr(sums[1], name), getattr(sums[0], name), name)

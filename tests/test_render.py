@@ -252,29 +252,31 @@ def test_packet_walk_is_the_scalar_walk_bit_for_bit(device, rng, monkeypatch, pa
 
 @pytest.mark.parametrize("packet_lanes", [8, 16])
 def test_tiled_windows_trace_as_the_scalar_walk(device, rng, monkeypatch, packet_lanes):
-    """Windows whose width is a multiple of 4 are walked in tiles of pixels
-    (cl/tet_trace.cl packet_ray): every pixel still gets its own ray's result, the
-    scalar walk's bit for bit, in whole bands and in the rows after the last one."""
+    """Windows are walked in tiles of pixels (cl/tet_trace.cl packet_ray): every pixel
+    still gets its own ray's result, the scalar walk's bit for bit, in whole tiles, in
+    the columns left over (widths 23 and 3) and in the rows after the last band."""
     from radfoam_cl.rendering import trace_camera, trace_windows, window_tile_width
 
-    assert window_tile_width([20], [13]) == 20 and window_tile_width([18], [8]) == 0
+    assert window_tile_width([20], [13]) == 20 and window_tile_width([18], [8]) == 18
     assert window_tile_width([8, 8], [6, 8]) == 0 and window_tile_width([8, 8], [8, 6]) == 8
+    assert window_tile_width([8, 12], [8, 8]) == 0
     foam = random_foam(rng, n_points=300, sh_degree=1, density_mean=1.0)
     cameras = [rf.Camera.pinhole(24, 16, 20.0, 20.0, 12.0, 8.0, rf.look_at(eye, [0, 0, 0]))
                for eye in ([0.1, -0.2, 0.05], [0.0, -3.0, 0.5])]  # fmt: skip
     outputs = {}
     for lanes in (1, packet_lanes):
         monkeypatch.setattr(device, "packet_lanes", lanes)
-        traced = [trace_camera(foam, c, BACKGROUND, device=device, window=(2, 1, 20, 13))
-                  for c in cameras]  # fmt: skip
+        windows = ((2, 1, 20, 13), (1, 0, 23, 9), (0, 0, 3, 16))
+        traced = [trace_camera(foam, c, BACKGROUND, device=device, window=window)
+                  for c in cameras for window in windows]  # fmt: skip
         traced.append(trace_windows(foam, cameras, [(0, 0, 12, 8), (4, 3, 12, 11)], BACKGROUND,
                                     device=device))  # fmt: skip
-        assert [t.tile_width for t in traced] == [20, 20, 12]
+        assert [t.tile_width for t in traced] == [20, 23, 3] * 2 + [12]
         outputs[lanes] = [t.output() for t in traced]
     for packet, scalar in zip(outputs[packet_lanes], outputs[1], strict=True):
         for name in ("rgb", "alpha", "depth", "depth_sq", "steps"):
             np.testing.assert_array_equal(getattr(packet, name), getattr(scalar, name), name)
-    assert (outputs[1][1].alpha > 0).any()
+    assert (outputs[1][3].alpha > 0).any()
 
 
 def test_device_lanes_choice(monkeypatch):
