@@ -68,11 +68,17 @@ def depth_picture(depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return colormaps["turbo"](scaled)[..., :3] * (alpha[..., None] > 0.5)
 
 
+# How often _serve_client sets a new browser's first view again while the browser
+# still reports another camera (about 0.05 s apart).
+FIRST_VIEW_TRIES = 40
+
+
 @dataclass
 class _ClientState:
     moved: threading.Event = field(default_factory=threading.Event)
     last_move: float = 0.0
     full_sent: bool = False
+    view_tries: int = 0  # times the first view was set again (see _serve_client)
 
 
 class FoamViewer:
@@ -200,6 +206,20 @@ class FoamViewer:
                 camera.update_timestamp  # noqa: B018 (raises until the browser reported)
             except AssertionError:
                 continue
+            if self.views and state.view_tries < FIRST_VIEW_TRIES:
+                # A browser reports its own default camera as it comes up, and that report
+                # can overwrite the view set on connect (seen under load): until it
+                # reports the first view's position, set that view again, a bounded
+                # number of times (a user may have moved meanwhile).
+                target = self.views[0][1].c2w[:3, 3]
+                if np.allclose(camera.position, target, atol=1e-4):
+                    state.view_tries = FIRST_VIEW_TRIES
+                else:
+                    state.view_tries += 1
+                    self._set_view(client, self.views[0][1])
+                    time.sleep(0.05)
+                    state.moved.set()
+                    continue
             resting = time.perf_counter() - state.last_move >= self.config.rest_seconds
             scale = 1.0 if resting else self.config.moving_scale
             try:
