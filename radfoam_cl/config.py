@@ -184,6 +184,8 @@ class TrainConfig:
         check_fields(self, CONFIG_RANGES, CONFIG_CHOICES)
         if self.densify_from > self.densify_until:
             raise ValueError("densify_from must not be after densify_until")
+        if self.position_step_clip[0] > self.position_step_clip[1]:
+            raise ValueError("position_step_clip: the low bound is above the high one")
         self.schedules()  # an exponential decay to or from 0 fails here
 
     def to_json(self) -> str:

@@ -139,6 +139,8 @@ def test_spacing_scale_is_the_nearest_neighbour_distance_over_the_median():
     assert scale.shape == (len(grid) + 1,) and scale.dtype == np.float32
     np.testing.assert_allclose(scale[:-1], 1.0, rtol=1e-6)  # spacing 0.1 = the median
     assert scale[-1] == 10.0  # 5.2 / 0.1 = 52, clipped
+    with pytest.raises(ValueError, match="position_step_clip"):
+        tiny_config(position_step_clip=(2.0, 1.0))
 
 
 def test_position_steps_by_spacing_move_sparse_points_farther(device, dataset):
