@@ -30,7 +30,6 @@ __kernel void adam_step(const int n,               /* number of floats */
                         const float relative_above,  /* 0: plain Adam */
                         const float decay,           /* 0: none */
                         __global const float *row_scale) {  // [n / row_length] or NULL
-
     int gid = get_global_id(0);
     if (gid >= n) return;
     float g = grad[gid];

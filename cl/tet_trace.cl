@@ -548,6 +548,10 @@ typedef int8 intL;
 #define CONVERT_INT_L convert_int8
 #define CONVERT_FLOAT_L convert_float8
 #define AS_FLOAT_L as_float8
+typedef long8 longL;
+#define VSTORE_LONG_L vstore8
+#define VLOAD_LONG_L vload8
+#define CONVERT_LONG_L convert_long8
 #elif LANES == 16
 typedef float16 floatL;
 typedef int16 intL;
@@ -556,6 +560,10 @@ typedef int16 intL;
 #define CONVERT_INT_L convert_int16
 #define CONVERT_FLOAT_L convert_float16
 #define AS_FLOAT_L as_float16
+typedef long16 longL;
+#define VSTORE_LONG_L vstore16
+#define VLOAD_LONG_L vload16
+#define CONVERT_LONG_L convert_long16
 #else
 #error "LANES must be 8 or 16"
 #endif
@@ -936,14 +944,13 @@ INLINE int packet_ray(int index, int n_rays, int tile_width) {
     return band_index * band + row * tile_width + col;
 }
 
-/* The rays of packet lanes first .. first + LANES - 1 (packet_ray), with init_ray's
- * basis and SH basis, in lanes. */
-INLINE RayL load_rays(int first, int n_rays, int tile_width, __global const float4 *origins,
+/* The rays `ids` of a packet's lanes (packet_ray), with init_ray's basis and SH basis,
+ * in lanes. */
+INLINE RayL load_rays(const int *ids, __global const float4 *origins,  // ids: [LANES]
                       __global const float4 *dirs) {
     float values[6][LANES];
     for (int l = 0; l < LANES; ++l) {
-        int gid = packet_ray(first + l, n_rays, tile_width);
-        float4 o = origins[gid], d = dirs[gid];
+        float4 o = origins[ids[l]], d = dirs[ids[l]];
         values[0][l] = o.x;
         values[1][l] = o.y;
         values[2][l] = o.z;
@@ -1049,9 +1056,9 @@ __kernel void tet_trace_forward_packet(const int n_rays,
     /* Each lane's start, by the scalar code. */
     WalkStaging ws;
     float pixel[6][LANES]; /* transmittance, r, g, b, depth, depth_sq */
-    int live_lanes[LANES], start_steps[LANES];
+    int live_lanes[LANES], start_steps[LANES], ids[LANES];
     for (int l = 0; l < LANES; ++l) {
-        int gid = packet_ray(first + l, n_rays, tile_width);
+        int gid = ids[l] = packet_ray(first + l, n_rays, tile_width);
         Pixel px;
         px.transmittance = 1.0f;
         px.colour = (float4)(0.0f);
@@ -1075,7 +1082,7 @@ __kernel void tet_trace_forward_packet(const int n_rays,
         pixel[4][l] = px.depth;
         pixel[5][l] = px.depth_sq;
     }
-    RayL ray = load_rays(first, n_rays, tile_width, ray_origins, ray_dirs);
+    RayL ray = load_rays(ids, ray_origins, ray_dirs);
     WalkStateL st = load_walk(&ws);
     PixelL px;
     px.transmittance = VLOAD_L(0, pixel[0]);
@@ -1110,8 +1117,7 @@ __kernel void tet_trace_forward_packet(const int n_rays,
     VSTORE_L(px.depth_sq, 0, out[5]);
     VSTORE_L(steps, 0, out_n);
     for (int l = 0; l < LANES && first + l < n_rays; ++l)
-        store_ray_output(packet_ray(first + l, n_rays, tile_width),
-                         (float4)(out[1][l], out[2][l], out[3][l], 0.0f), out[0][l],
+        store_ray_output(ids[l], (float4)(out[1][l], out[2][l], out[3][l], 0.0f), out[0][l],
                          out[4][l], out[5][l], out_n[l], background, out_colour, out_depth,
                          out_depth_sq, out_steps);
 }
@@ -1891,18 +1897,6 @@ INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) 
     cache->id[slot] = -1;
 }
 
-#if LANES == 8
-typedef long8 longL;
-#define VSTORE_LONG_L vstore8
-#define VLOAD_LONG_L vload8
-#define CONVERT_LONG_L convert_long8
-#else
-typedef long16 longL;
-#define VSTORE_LONG_L vstore16
-#define VLOAD_LONG_L vload16
-#define CONVERT_LONG_L convert_long16
-#endif
-
 /* to_fixed in lanes: the same float operations in each lane (the same sums bit for
  * bit), one vector conversion instead of LANES scalar ones with their branches; lanes
  * off in `mask` give 0. Rejected values are counted lane by lane, as to_fixed counts. */
@@ -1925,28 +1919,24 @@ INLINE longL to_fixed_lanes(floatL value, intL mask, __global int *status) {  //
     return CONVERT_LONG_L(rounded);
 }
 
-/* The sum of a lane vector's elements, and the count of lanes set in a mask. */
-INLINE long sum_lanes_long(longL x) {
+/* The sum of a lane vector's elements (halving it down to one), for long and int lanes. */
 #if LANES == 16
-    long8 x8 = x.lo + x.hi;
+#define HALVE_TO_8(x) ((x).lo + (x).hi)
 #else
-    long8 x8 = x;
+#define HALVE_TO_8(x) (x)
 #endif
-    long4 x4 = x8.lo + x8.hi;
-    long2 x2 = x4.lo + x4.hi;
-    return x2.x + x2.y;
-}
+#define DEFINE_SUM_LANES(name, scalar, vectorL)              \
+    INLINE scalar name(vectorL x) {                          \
+        scalar##8 x8 = HALVE_TO_8(x);                        \
+        scalar##4 x4 = x8.lo + x8.hi;                        \
+        scalar##2 x2 = x4.lo + x4.hi;                        \
+        return x2.x + x2.y;                                  \
+    }
+DEFINE_SUM_LANES(sum_lanes_long, long, longL)
+DEFINE_SUM_LANES(sum_lanes_int, int, intL)
 
-INLINE int count_lanes(intL mask) {
-#if LANES == 16
-    int8 m8 = mask.lo + mask.hi;
-#else
-    int8 m8 = mask;
-#endif
-    int4 m4 = m8.lo + m8.hi;
-    int2 m2 = m4.lo + m4.hi;
-    return -(m2.x + m2.y); /* a set lane is -1 */
-}
+/* The count of lanes set in a mask (a set lane is -1). */
+INLINE int count_lanes(intL mask) { return -sum_lanes_int(mask); }
 
 /* The table slot of `point`, written out and cleared first if another point holds it. */
 INLINE long *cache_slot(GradCache *cache, const GradTargets *out, int point) {
@@ -2039,9 +2029,9 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     WalkStaging ws;
     float pixel[18][LANES];
     float grads[3][8][LANES], pending[4][LANES];
-    int started_lanes[LANES], start_steps[LANES];
+    int started_lanes[LANES], start_steps[LANES], ids[LANES];
     for (int l = 0; l < LANES; ++l) {
-        int gid = packet_ray(first + l, n_rays, tile_width);
+        int gid = ids[l] = packet_ray(first + l, n_rays, tile_width);
         int tet = start_tet[gid];
         bool started = first + l < n_rays && tet >= 0;
         BackPixel px;
@@ -2076,7 +2066,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
         }
         pending[3][l] = pending_t;
     }
-    RayL ray = load_rays(first, n_rays, tile_width, ray_origins, ray_dirs);
+    RayL ray = load_rays(ids, ray_origins, ray_dirs);
     WalkStateL st = load_walk(&ws);
     BackPixelL px;
     px.transmittance = VLOAD_L(0, pixel[0]);
