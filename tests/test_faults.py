@@ -148,9 +148,10 @@ def test_a_signal_saves_the_current_iteration_and_exits_130(
     resume_and_compare(tiny_scene, run, uninterrupted)
 
 
-def test_sigint_during_start_up_exits_quietly(tiny_scene, config_path, tmp_path):
+@pytest.mark.parametrize("delay", [0.3, 0.8], ids=["imports", "data"])
+def test_sigint_during_start_up_exits_quietly(delay, tiny_scene, config_path, tmp_path):
     child = start_training(tiny_scene, tmp_path / "run", config_path)
-    time.sleep(0.3)  # still importing, or loading the data
+    time.sleep(delay)  # still importing (numpy, pyopencl), or loading the data
     child.send_signal(signal.SIGINT)
     _, stderr = child.communicate(timeout=120)
     assert child.returncode == 130, stderr
@@ -224,3 +225,42 @@ def test_a_second_ctrl_c_aborts_at_once_and_keeps_a_complete_checkpoint(
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr
     assert checkpoint_iteration(run) == CHECKPOINT_EVERY  # the previous, complete one
     resume_and_compare(tiny_scene, run, uninterrupted)
+
+
+SIGNALS_ITSELF = """
+import os, signal, sys, time
+sys.path.insert(0, sys.argv[1])
+from radfoam_cl.cli.entry import interrupt
+signal.signal(signal.SIGINT, interrupt)
+if sys.argv[2] == "import":
+    import raises_sigint_on_import  # noqa: F401
+else:
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)
+    except KeyboardInterrupt:
+        sys.exit(7)
+"""
+
+
+@pytest.mark.parametrize("where", ["import", "code"])
+def test_sigint_inside_an_import_ends_at_once_and_elsewhere_raises(where, tmp_path):
+    """The console script's SIGINT handler, with the signal delivered at a known point:
+    inside a module being imported it ends the process with 130 and one line (numpy
+    would turn a KeyboardInterrupt there into an ImportError); in ordinary code it is
+    Python's KeyboardInterrupt."""
+    module = tmp_path / "raises_sigint_on_import.py"
+    module.write_text(
+        "import os, signal, time\nos.kill(os.getpid(), signal.SIGINT)\ntime.sleep(5)\n"
+    )
+    child = subprocess.run(
+        [sys.executable, "-c", SIGNALS_ITSELF, str(tmp_path), where],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        preexec_fn=_interruptible,
+    )
+    if where == "import":
+        assert (child.returncode, child.stderr) == (130, "interrupted\n")
+    else:
+        assert (child.returncode, child.stderr) == (7, "")
