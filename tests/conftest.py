@@ -67,6 +67,9 @@ def tiny_config(**overrides):
         check_every=10,
         rebuild_every=20,
         sh_degree=1,
+        # TrainConfig's 12,000 would grow a 32x32 scene's foam eightfold within a few
+        # checks, and every check's rebuild with it.
+        target_points=3000,
     )
     values.update(overrides)
     return TrainConfig(**values)

@@ -296,8 +296,10 @@ def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, 
         assert np.abs(sums[0].points).max() > 0
 
 
-@pytest.mark.parametrize("packet_lanes", [8, 16])
-@pytest.mark.parametrize("sh_degree", [0, 3])
+# 16 lanes (the CPU default) at both ends of the SH degrees; 8 lanes at SH 1 only, the
+# degree the tiled tests build them for: each (lanes, degree) is a program to compile,
+# ~20 s on a cold kernel cache.
+@pytest.mark.parametrize(("packet_lanes", "sh_degree"), [(16, 0), (16, 3), (8, 1)])
 def test_packet_backward_is_the_scalar_backward_bit_for_bit(device, rng, monkeypatch,
                                                             packet_lanes, sh_degree):  # fmt: skip
     """tet_trace_backward_packet writes each vertex's gradient with the scalar flush from

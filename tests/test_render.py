@@ -220,8 +220,10 @@ def render_with_lanes(device, monkeypatch, lanes, foam, origins, directions, **o
     return rf.render_rays(foam, origins, directions, device=device, **options)
 
 
-@pytest.mark.parametrize("packet_lanes", [8, 16])
-@pytest.mark.parametrize("sh_degree", [0, 3])
+# 16 lanes (the CPU default) at both ends of the SH degrees; 8 lanes at SH 1 only, the
+# degree the tiled tests build them for: each (lanes, degree) is a program to compile,
+# ~20 s on a cold kernel cache.
+@pytest.mark.parametrize(("packet_lanes", "sh_degree"), [(16, 0), (16, 3), (8, 1)])
 def test_packet_walk_is_the_scalar_walk_bit_for_bit(device, rng, monkeypatch, packet_lanes,
                                                     sh_degree):  # fmt: skip
     """The packet kernel (tet_trace_forward_packet) shares the scalar walk's edge tests,

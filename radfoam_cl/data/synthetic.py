@@ -42,17 +42,29 @@ def value_noise(p: np.ndarray, octaves: int = 4) -> np.ndarray:
     total = np.zeros(p.shape[:-1])
     amplitude, norm = 1.0, 0.0
     size = _LATTICE.shape[0]
+    flat = _LATTICE.ravel()
     for octave in range(octaves):
         q = p * (2.0**octave) + 17.0 * octave
         base = np.floor(q).astype(np.int64)
         frac = q - base
         smooth = frac * frac * (3.0 - 2.0 * frac)
+        # Per axis, the lattice coordinate and the weight of each side: every corner
+        # below reuses them (the same products in the same order as a per-corner
+        # weight, so the images stay bit for bit what they were).
+        sides = [
+            [
+                (
+                    (base[..., axis] + side) % size,
+                    smooth[..., axis] if side else 1.0 - smooth[..., axis],
+                )
+                for side in (0, 1)
+            ]
+            for axis in range(3)
+        ]
         acc = np.zeros(p.shape[:-1])
         for corner in range(8):
-            offset = np.array([(corner >> 0) & 1, (corner >> 1) & 1, (corner >> 2) & 1])
-            idx = (base + offset) % size
-            weight = np.prod(np.where(offset == 1, smooth, 1.0 - smooth), axis=-1)
-            acc += weight * _LATTICE[idx[..., 0], idx[..., 1], idx[..., 2]]
+            (ix, wx), (iy, wy), (iz, wz) = (sides[axis][(corner >> axis) & 1] for axis in range(3))
+            acc += wx * wy * wz * flat[(ix * size + iy) * size + iz]
         total += amplitude * acc
         norm += amplitude
         amplitude *= 0.5
