@@ -3,6 +3,7 @@ modules (numpy, pyopencl, ...) are still importing ends quietly too."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -11,14 +12,18 @@ from .status import EXIT_INTERRUPTED
 
 
 def interrupt(signum, frame):
-    """SIGINT's handler for the whole process. Outside imports it raises
-    KeyboardInterrupt as Python's own does (the commands turn it into a quiet 130, and
-    training into a checkpoint). Inside an import it ends the process at once: a C
-    extension that is importing (numpy's) turns a KeyboardInterrupt raised under it
-    into an ImportError with a traceback, and an import writes nothing to clean up."""
+    """SIGINT's handler for the whole process. While a module loads (importlib's
+    _find_and_load is on the stack: the first import of a module, which in these
+    commands happens while they start) it ends the process at once with 130, since a
+    C extension that is importing (numpy's) turns a KeyboardInterrupt raised under it
+    into an ImportError with a traceback. Everywhere else it raises KeyboardInterrupt
+    as Python's own handler does: the commands clean up and exit 130 quietly (training
+    installs its own handler, which saves a checkpoint)."""
     while frame is not None:
-        if frame.f_code.co_filename.startswith("<frozen importlib"):
-            os.write(sys.stderr.fileno(), b"interrupted\n")
+        code = frame.f_code
+        if code.co_name == "_find_and_load" and code.co_filename.startswith("<frozen importlib"):
+            with contextlib.suppress(OSError):  # (no stderr to tell)
+                os.write(2, b"interrupted\n")
             os._exit(EXIT_INTERRUPTED)
         frame = frame.f_back
     raise KeyboardInterrupt
