@@ -32,13 +32,14 @@ class Preset:
 # in 2,344 iterations scored 17.6 dB where 12.6k points in 4,000 scored 18.9 dB: each
 # point needs enough steps in which it is seen. The default's epochs spend the time a
 # 200x200, 80-view scene may take on a 2-core CPU (issue 9: 30 minutes): 8 until
-# session 6, 16 until session 9, 32 since the packet kernels halved a step's time
-# (checker360's validation views: 16 -> 32 epochs +0.5 dB, SSIM +0.01, LPIPS -0.01,
-# 9.3 -> 16.6 min; 8 -> 16 had given +1 dB).
+# session 6, 16 since (32 in sessions 9-10). On a 2-core Zen 5, 16 -> 32 epochs gave
+# checker360's validation views +0.5 dB (9.3 -> 16.6 min) but the three test sets
+# +0.35 / -0.22 / -0.45 dB; on the 2-core Xeon issue 9's budget was set on, 16 epochs
+# train checker360 in 26 min and 32 take over 45 (session 11).
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=200),
     "default": Preset(
-        epochs=32.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100
+        epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100
     ),
     "high": Preset(epochs=48.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
 }
