@@ -192,3 +192,13 @@ def test_renamed_options_still_load():
     config = TrainConfig.from_dict({"split_shell_tets": True})
     assert config.split_shell_cells is True
     assert set(RENAMED_OPTIONS.values()) <= set(TrainConfig.__dataclass_fields__)
+
+
+def test_train_help_states_each_presets_epochs():
+    from click.testing import CliRunner
+    from radfoam_cl.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["train", "--help"])
+    text = " ".join(result.output.split())
+    for name, preset in PRESETS.items():
+        assert f"{name} {preset.epochs:g}" in text, name
