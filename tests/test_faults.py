@@ -148,10 +148,10 @@ def test_a_signal_saves_the_current_iteration_and_exits_130(
     resume_and_compare(tiny_scene, run, uninterrupted)
 
 
-@pytest.mark.parametrize("delay", [0.3, 0.8], ids=["imports", "data"])
+@pytest.mark.parametrize("delay", [0.3, 0.8], ids=["at-0.3s", "at-0.8s"])
 def test_sigint_during_start_up_exits_quietly(delay, tiny_scene, config_path, tmp_path):
     child = start_training(tiny_scene, tmp_path / "run", config_path)
-    time.sleep(delay)  # still importing (numpy, pyopencl), or loading the data
+    time.sleep(delay)  # importing (numpy, pyopencl), loading the data, or training
     child.send_signal(signal.SIGINT)
     _, stderr = child.communicate(timeout=120)
     assert child.returncode == 130, stderr
