@@ -9,7 +9,7 @@ import click
 
 from radfoam_cl.device import DeviceError, KernelBuildError
 
-from .status import EXIT_INTERRUPTED
+from .status import EXIT_INTERRUPTED, INTERRUPTED_MESSAGE
 
 
 @contextlib.contextmanager
@@ -30,5 +30,5 @@ class Group(click.Group):
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt:
-            click.echo("interrupted", err=True)
+            click.echo(INTERRUPTED_MESSAGE, err=True)
             raise click.exceptions.Exit(EXIT_INTERRUPTED) from None

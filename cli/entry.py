@@ -8,7 +8,7 @@ import os
 import signal
 import sys
 
-from .status import EXIT_INTERRUPTED
+from .status import EXIT_INTERRUPTED, INTERRUPTED_MESSAGE
 
 
 def interrupt(signum, frame):
@@ -23,7 +23,7 @@ def interrupt(signum, frame):
         code = frame.f_code
         if code.co_name == "_find_and_load" and code.co_filename.startswith("<frozen importlib"):
             with contextlib.suppress(OSError):  # (no stderr to tell)
-                os.write(2, b"interrupted\n")
+                os.write(2, f"{INTERRUPTED_MESSAGE}\n".encode())
             os._exit(EXIT_INTERRUPTED)
         frame = frame.f_back
     raise KeyboardInterrupt
