@@ -7,7 +7,9 @@ Layout (format version 1): attributes ``radfoam_cl_format``, ``package_version``
 from, so a resumed run locates cameras exactly as the uninterrupted one would),
 ``normalization`` (4x4, dataset -> normalized frame), ``adam/<group>/m``,
 ``adam/<group>/v`` and, optional,
-``point_stats`` (N x 4, the densification statistics since the last densification).
+``point_stats`` (N x 4, the densification statistics since the last densification)
+and ``pending_rebuild/points`` with its attribute ``started`` (a scheduled rebuild that
+was triangulating on a host thread: TrainConfig.rebuild_lag).
 Optional attributes: ``dataset_fingerprint`` (checked on resume), ``imported_from``
 (a scene imported from a PLY file: evaluated and rendered, not resumed).
 """
@@ -63,6 +65,7 @@ def save_checkpoint(
         mesh_points=state.mesh_points,
         point_stats=state.point_stats,
         attrs={} if fingerprint is None else {"dataset_fingerprint": fingerprint},
+        pending_rebuild=state.pending_rebuild,
     )
 
 
@@ -101,6 +104,7 @@ def _write_checkpoint(
     mesh_points: np.ndarray,
     point_stats: np.ndarray | None,
     attrs: dict,
+    pending_rebuild=None,
 ) -> Path:
     import h5py
 
@@ -128,6 +132,9 @@ def _write_checkpoint(
             f["normalization"] = normalization.as_matrix()
             if point_stats is not None:
                 f["point_stats"] = point_stats
+            if pending_rebuild is not None:
+                f["pending_rebuild/points"] = pending_rebuild.points
+                f["pending_rebuild"].attrs["started"] = int(pending_rebuild.started)
             group = f.create_group("adam")
             for name, (m, v) in moments.items():
                 group[f"{name}/m"] = m
@@ -191,6 +198,9 @@ def load_foam(path) -> tuple[Foam, dict]:
         stored_mesh = {name: f[name][()] for name in DelaunayMesh.CHECKPOINT_ARRAYS}
         if "point_stats" in f:
             meta["point_stats"] = f["point_stats"][()]
+        if "pending_rebuild" in f:
+            group = f["pending_rebuild"]
+            meta["pending_rebuild"] = (int(group.attrs["started"]), group["points"][()])
         meta["adam"] = {
             name: (f[f"adam/{name}/m"][()], f[f"adam/{name}/v"][()]) for name in f.get("adam", {})
         }

@@ -115,6 +115,15 @@ class TrainConfig:
     warmup: int = 50
     adam_eps: float = 1e-15
     rebuild_every: int = 100
+    # A scheduled rebuild triangulates on a host thread (scipy's qhull releases the GIL)
+    # while training goes on over the old mesh; the new mesh, of the positions at the
+    # schedule, replaces it at the first check this many iterations later (at most
+    # rebuild_every; the trainer waits there if it is not ready, so runs stay seeded and
+    # resumable bit for bit). A single-threaded triangulation otherwise leaves a core of
+    # a CPU device idle for seconds, and a GPU device idle throughout. 0: rebuild at
+    # the schedule, training stopped. Rebuilds at densification or because tets
+    # inverted are always immediate.
+    rebuild_lag: int = 20
     rebuild_on_inversion: bool = True  # also rebuild when a check finds inverted cells ...
     # ... more than this share of the mesh's cells. A few slivers invert under the smallest moves
     # at nearly every check; a rebuild each time (scipy Delaunay on the host while the
@@ -255,6 +264,7 @@ CONFIG_RANGES = {
     "warmup": AT_LEAST_0,
     "adam_eps": POSITIVE,
     "rebuild_every": AT_LEAST_1,
+    "rebuild_lag": AT_LEAST_0,
     "inverted_rebuild_share": FRACTION,
     "check_every": AT_LEAST_1,
     "checkpoint_every": AT_LEAST_0,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -22,7 +23,7 @@ from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (
 from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask
 from .device import Device, as_float4, get_device
-from .fields.delaunay import build_mesh
+from .fields.delaunay import DelaunayMesh, build_mesh
 from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss, PixelSamples, QuantileLoss
 from .optim import Adam
@@ -168,6 +169,15 @@ class Level(NamedTuple):
 
 
 @dataclass
+class PendingRebuild:
+    """A scheduled rebuild under way on a host thread (TrainConfig.rebuild_lag): the
+    mesh of every point's position at iteration ``started``."""
+
+    started: int
+    points: np.ndarray  # (N, 3) float32 positions at ``started``, inner points first
+
+
+@dataclass
 class TrainState:
     foam: Foam
     n_shell: int
@@ -177,6 +187,51 @@ class TrainState:
     mesh_points: np.ndarray  # positions the current mesh was built from
     log: list = field(default_factory=list)
     point_stats: np.ndarray | None = None  # (N, 4) densification statistics, host copy
+    pending_rebuild: PendingRebuild | None = None  # checkpointed: a resume restarts it
+
+
+class PreparedMesh(NamedTuple):
+    """A rebuild's host work: the inner points' new (Morton) order and their mesh."""
+
+    order: np.ndarray  # (n_inner,) old inner row of each new inner row
+    points: np.ndarray  # (N, 3) float64 positions the mesh is built on, new order, shell last
+    mesh: DelaunayMesh
+
+
+def prepare_mesh(inner: np.ndarray, shell: np.ndarray) -> PreparedMesh:
+    order = morton_order(np.asarray(inner, np.float64))
+    all_points = np.concatenate([np.asarray(inner)[order], shell])
+    # The mesh must be built from exactly the float32 positions the kernels see.
+    points = _separate_duplicates(all_points.astype(np.float32).astype(np.float64))
+    return PreparedMesh(order, points, build_mesh(points))
+
+
+class MeshJob:
+    """prepare_mesh on a daemon thread, so that an interrupted run exits without
+    waiting for a triangulation nobody will use."""
+
+    def __init__(self, inner: np.ndarray, shell: np.ndarray):
+        self._result: PreparedMesh | None = None
+        self._error: BaseException | None = None
+        self._done = threading.Event()
+        thread = threading.Thread(
+            target=self._run, args=(inner, shell), name="radfoam-mesh", daemon=True
+        )
+        thread.start()
+
+    def _run(self, inner, shell) -> None:
+        try:
+            self._result = prepare_mesh(inner, shell)
+        except BaseException as exc:  # re-raised in the training thread by result()
+            self._error = exc
+        finally:
+            self._done.set()
+
+    def result(self) -> PreparedMesh:
+        self._done.wait()
+        if self._error is not None:
+            raise self._error
+        return self._result
 
 
 class StageTimes:
@@ -287,6 +342,9 @@ class Trainer:
         )
         self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
         self._mesh_points = None  # (mesh_points, its device copy, marks): restore_inverted
+        self._mesh_job: MeshJob | None = None  # the thread of state.pending_rebuild
+        if state.pending_rebuild is not None:  # resumed from a checkpoint taken meanwhile
+            self._start_mesh_job(state.pending_rebuild)
         self.render_config = RenderConfig(
             (0.0, 0.0, 0.0),
             config.transmittance_threshold,
@@ -579,26 +637,75 @@ class Trainer:
             keep_stats=True,
         )
 
+    # -- rebuilds on a host thread (TrainConfig.rebuild_lag) ---------------------------
+    def _lag(self) -> int:
+        return min(self.config.rebuild_lag, self.config.rebuild_every)
+
+    def _start_mesh_job(self, pending: PendingRebuild) -> None:
+        n_inner = len(pending.points) - self.state.n_shell
+        self._mesh_job = MeshJob(pending.points[:n_inner], pending.points[n_inner:])
+
+    def start_rebuild(self) -> None:
+        """Snapshot the positions and triangulate them on a host thread; training goes
+        on over the current mesh until adopt_rebuild."""
+        foam = self.state.foam
+        foam.download(self.device)
+        pending = PendingRebuild(self.state.iteration, foam.points.copy())
+        self.state.pending_rebuild = pending
+        self._start_mesh_job(pending)
+
+    def cancel_rebuild(self) -> None:
+        self.state.pending_rebuild, self._mesh_job = None, None
+
+    def adopt_rebuild(self) -> None:
+        """Replace the mesh by the pending one (waiting for it if need be). The points
+        keep their current positions, which moved on since the snapshot; the snapshot
+        becomes mesh_points, where restore_inverted puts back a point whose tet the
+        moves inverted."""
+        prepared = self._mesh_job.result()
+        snapshot = self.state.pending_rebuild.points
+        self.cancel_rebuild()
+        foam = self.state.foam
+        foam.download(self.device)
+        n_inner = foam.n_points - self.state.n_shell
+        old_order = np.concatenate([prepared.order, np.arange(n_inner, foam.n_points)])
+        # Points that coincided at the snapshot were nudged apart: their offsets too.
+        nudge = prepared.points - snapshot[old_order].astype(np.float64)
+        self._install(
+            prepared,
+            foam.points[old_order].astype(np.float64) + nudge,
+            foam.density_raw[old_order],
+            foam.sh[old_order],
+            prepared.order,
+            keep_stats=True,
+        )
+
     def _replace_inner(self, points, density_raw, sh, source, keep_stats: bool) -> None:
         """New inner points (``source[i]``: the old row of point i, -1 for a new point
         with zero moments), Morton-ordered, the shell unchanged after them; a new mesh."""
+        foam = self.state.foam
+        n_old_inner = foam.n_points - self.state.n_shell
+        prepared = prepare_mesh(points, foam.points[n_old_inner:])
+        order = prepared.order
+        self._install(
+            prepared,
+            prepared.points,
+            np.concatenate([np.asarray(density_raw)[order], foam.density_raw[n_old_inner:]]),
+            np.concatenate([np.asarray(sh)[order], foam.sh[n_old_inner:]]),
+            np.asarray(source)[order],
+            keep_stats,
+        )
+
+    def _install(self, prepared: PreparedMesh, positions, density_raw, sh, inner_source,
+                 keep_stats: bool) -> None:  # fmt: skip
+        """The foam of ``positions`` (all points, new order) over the prepared mesh;
+        ``inner_source[i]``: the old row of inner point i (-1: new, zero moments)."""
         state = self.state
         foam = state.foam
         n_old_inner = foam.n_points - state.n_shell
-        order = morton_order(np.asarray(points, np.float64))
-        inner_source = np.asarray(source)[order]
         shell = np.arange(n_old_inner, foam.n_points)
         perm = np.concatenate([inner_source, shell])
-        all_points = np.concatenate([np.asarray(points)[order], foam.points[n_old_inner:]])
-        # The mesh must be built from exactly the float32 positions the kernels see.
-        new_points = _separate_duplicates(all_points.astype(np.float32).astype(np.float64))
-        new_foam = Foam(
-            new_points,
-            np.concatenate([np.asarray(density_raw)[order], foam.density_raw[n_old_inner:]]),
-            np.concatenate([np.asarray(sh)[order], foam.sh[n_old_inner:]]),
-            field=foam.field,
-            mesh=build_mesh(new_points),
-        )
+        new_foam = Foam(positions, density_raw, sh, field=foam.field, mesh=prepared.mesh)
         k3 = foam.sh.shape[1] * 3
         state.adam.remap({"points": (inner_source, 4), "density": (perm, 1), "sh": (perm, k3)})
         if keep_stats:
@@ -606,7 +713,7 @@ class Trainer:
         else:
             self.stats.reset(new_foam.n_points)
         state.foam = new_foam
-        state.mesh_points = new_points
+        state.mesh_points = prepared.points
         self._refresh_position_scale()
 
     def densify(self) -> dict:
@@ -687,36 +794,49 @@ class Trainer:
 
     def check(self) -> dict:
         """Read back loss, gradient status and inversions; rebuild when needed."""
+        config, it = self.config, self.state.iteration
         self.state.foam.check_gradient_status(self.device)
         values = self.loss.values()
-        inverted = self.count_inverted()
+        pending = self.state.pending_rebuild
+        densifying = it in self.densify_steps
         rebuilt = False
+        if pending is not None and it >= pending.started + self._lag() and not densifying:
+            with self._stage("rebuild"):
+                self.adopt_rebuild()
+            rebuilt = True
+        inverted = self.count_inverted()
         changes = {"pruned": 0, "added": 0}
-        scheduled = (
-            self.state.iteration in self.densify_steps
-            or self.state.iteration % self.config.rebuild_every == 0
-        )
+        on_schedule = it % config.rebuild_every == 0
+        # In the background unless its mesh would come after the run's end (the last
+        # mesh is then of the final positions, as with rebuild_lag 0).
+        background = on_schedule and self._lag() > 0 and it + self._lag() <= config.iterations
+        immediate = densifying or (on_schedule and not background)
         restored = 0
         # A restored point can leave a tet inverted against neighbours that moved on: a
         # few rounds, each restoring the points of what is still inverted.
-        for _ in range(RESTORE_ROUNDS if self.config.restore_inverted and not scheduled else 0):
+        for _ in range(RESTORE_ROUNDS if config.restore_inverted and not immediate else 0):
             if inverted == 0:
                 break
             restored += self.restore_inverted()
             inverted = self.count_inverted()
-        if self.state.iteration in self.densify_steps:
+        forced = (
+            config.rebuild_on_inversion
+            and inverted > config.inverted_rebuild_share * self.state.foam.mesh.n_tets
+        )
+        if densifying:
+            self.cancel_rebuild()
             with self._stage("densify"):
                 changes = self.densify()
             rebuilt = True
-        elif self.state.iteration % self.config.rebuild_every == 0 or (
-            self.config.rebuild_on_inversion
-            and inverted > self.config.inverted_rebuild_share * self.state.foam.mesh.n_tets
-        ):
+        elif (on_schedule and not background) or forced:
+            self.cancel_rebuild()
             with self._stage("rebuild"):
                 self.rebuild_mesh()
             rebuilt = True
+        elif on_schedule:
+            self.start_rebuild()
         record = {
-            "iteration": self.state.iteration,
+            "iteration": it,
             "loss": values.loss,
             "psnr": values.psnr,
             "points": self.state.foam.n_points,
@@ -938,4 +1058,9 @@ def load_train_state(path, device):
         meta["mesh_points"],
         point_stats=meta.get("point_stats"),
     )
+    if "pending_rebuild" in meta:
+        started, points = meta["pending_rebuild"]
+        if points.shape != foam.points.shape:
+            raise CheckpointError(f"{path}: pending_rebuild/points do not match the points")
+        state.pending_rebuild = PendingRebuild(started, points)
     return state, config, meta["normalization"]

@@ -1,6 +1,8 @@
 """Training: PSNR rises, runs are reproducible and resumable, mesh rebuilds keep every
 parameter and moment with its point, checkpoints round-trip and fail clearly."""
 
+from dataclasses import replace
+
 import h5py
 import numpy as np
 import pyopencl as cl
@@ -9,7 +11,7 @@ from conftest import tiny_config
 
 from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import StageTimes, Trainer, load_train_state, spacing_scale
+from radfoam_cl.train import MeshJob, StageTimes, Trainer, load_train_state, spacing_scale
 
 
 @pytest.fixture(scope="module")
@@ -208,6 +210,91 @@ def test_rebuild_moves_parameters_and_moments_with_points(device, dataset):
     assert (source[n_inner:] == np.arange(n_inner, before.n_points)).all(), "shell stays last"
     v = after.points[after.mesh.tets].astype(np.float64)
     assert (np.linalg.det(v[:, 1:] - v[:, :1]) > 0).all()
+
+
+def _foam_and_moments(trainer, device):
+    state = trainer.state
+    state.foam.download(device)
+    moments = state.adam.state().moments
+    return state.foam, {name: tuple(np.array(a) for a in pair) for name, pair in moments.items()}
+
+
+def test_a_background_rebuild_is_the_immediate_one_of_the_snapshot(device, dataset):
+    """Adopted without steps in between, a rebuild on the host thread leaves the very
+    foam, mesh and moments of rebuild_mesh; with steps in between, the points keep the
+    positions they moved to, over the mesh of the snapshot (now mesh_points)."""
+    runs = []
+    for background in (False, True):
+        trainer = Trainer(tiny_config(iterations=10), dataset, device)
+        trainer.train(progress=False)
+        if background:
+            trainer.start_rebuild()
+            assert trainer.state.pending_rebuild.started == 10
+            trainer.adopt_rebuild()
+            assert trainer.state.pending_rebuild is None
+        else:
+            trainer.rebuild_mesh()
+        runs.append((trainer, *_foam_and_moments(trainer, device)))
+    (immediate, foam_a, moments_a), (_, foam_b, moments_b) = runs
+    for name in ("points", "density_raw", "sh"):
+        np.testing.assert_array_equal(getattr(foam_b, name), getattr(foam_a, name), err_msg=name)
+    np.testing.assert_array_equal(foam_b.mesh.tets, foam_a.mesh.tets)
+    for name in moments_a:
+        for a, b in zip(moments_a[name], moments_b[name], strict=True):
+            np.testing.assert_array_equal(b, a, err_msg=name)
+
+    trainer = immediate
+    trainer.start_rebuild()
+    snapshot = trainer.state.pending_rebuild.points.copy()
+    for _ in range(3):
+        trainer.step()
+    trainer.state.foam.download(device)
+    moved = trainer.state.foam.points.copy()
+    assert not np.array_equal(moved, snapshot)
+    trainer.adopt_rebuild()
+    after = trainer.state
+    after.foam.download(device)
+    order = {tuple(p): i for i, p in enumerate(snapshot)}
+    source = np.array([order[tuple(p)] for p in after.mesh_points.astype(np.float32)])
+    np.testing.assert_array_equal(after.foam.points, moved[source])
+    assert np.array_equal(after.foam.mesh.delaunay.points, after.mesh_points)
+
+
+def test_scheduled_rebuilds_are_adopted_a_lag_later_and_resume_bit_for_bit(
+    device, dataset, tmp_path
+):
+    """With rebuild_lag, the mesh scheduled at 20 replaces the old one at 30; a run
+    checkpointed meanwhile (the snapshot saved with it) resumes to the parameters of
+    the uninterrupted run; the last schedule (40, the end) rebuilds at once."""
+    config = tiny_config(
+        iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.25,
+        rebuild_lag=10, rebuild_on_inversion=False,
+    )  # fmt: skip
+    straight = Trainer(config, dataset, device).train(progress=False)
+    rebuilt = [r["iteration"] for r in straight.log if r["rebuilt"]]
+    assert rebuilt == [10, 30, 40], rebuilt
+    assert straight.pending_rebuild is None
+
+    first = Trainer(config, dataset, device)
+    first.train(until=25, progress=False)
+    assert first.state.pending_rebuild.started == 20
+    save_checkpoint(tmp_path / "checkpoint.h5", first.state, config, dataset.normalization)
+    state, stored, _ = load_train_state(tmp_path / "checkpoint.h5", device)
+    np.testing.assert_array_equal(state.pending_rebuild.points, first.state.pending_rebuild.points)
+    resumed = Trainer(stored, dataset, device, state).train(progress=False)
+    for name in ("points", "density_raw", "sh"):
+        np.testing.assert_array_equal(
+            getattr(resumed.foam, name), getattr(straight.foam, name), err_msg=name
+        )
+
+    at_once = Trainer(replace(config, rebuild_lag=0), dataset, device).train(progress=False)
+    assert [r["iteration"] for r in at_once.log if r["rebuilt"]] == [10, 20, 40]
+
+
+def test_a_failed_background_triangulation_is_raised_where_it_is_adopted():
+    job = MeshJob(np.zeros((2, 3)), np.ones((1, 3)))
+    with pytest.raises(ValueError, match="at least 4 points"):
+        job.result()
 
 
 def test_checkpoint_round_trip_and_errors(device, dataset, tmp_path):
