@@ -682,7 +682,9 @@ class Trainer:
 
     def _replace_inner(self, points, density_raw, sh, source, keep_stats: bool) -> None:
         """New inner points (``source[i]``: the old row of point i, -1 for a new point
-        with zero moments), Morton-ordered, the shell unchanged after them; a new mesh."""
+        with zero moments), Morton-ordered, the shell unchanged after them; a new mesh.
+        A rebuild still pending is dropped: its order is of the rows replaced here."""
+        self.cancel_rebuild()
         foam = self.state.foam
         n_old_inner = foam.n_points - self.state.n_shell
         prepared = prepare_mesh(points, foam.points[n_old_inner:])
@@ -824,12 +826,10 @@ class Trainer:
             and inverted > config.inverted_rebuild_share * self.state.foam.mesh.n_tets
         )
         if densifying:
-            self.cancel_rebuild()
             with self._stage("densify"):
                 changes = self.densify()
             rebuilt = True
         elif (on_schedule and not background) or forced:
-            self.cancel_rebuild()
             with self._stage("rebuild"):
                 self.rebuild_mesh()
             rebuilt = True

@@ -258,6 +258,10 @@ def test_a_background_rebuild_is_the_immediate_one_of_the_snapshot(device, datas
     source = np.array([order[tuple(p)] for p in after.mesh_points.astype(np.float32)])
     np.testing.assert_array_equal(after.foam.points, moved[source])
     assert np.array_equal(after.foam.mesh.delaunay.points, after.mesh_points)
+    # A rebuild in between makes the pending one's order stale: it is dropped.
+    trainer.start_rebuild()
+    trainer.rebuild_mesh()
+    assert trainer.state.pending_rebuild is None and trainer._mesh_job is None
 
 
 def test_scheduled_rebuilds_are_adopted_a_lag_later_and_resume_bit_for_bit(
