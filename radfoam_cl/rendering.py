@@ -466,7 +466,13 @@ def _start_rays(
     located = np.ascontiguousarray(located, dtype=np.int32)
     if scratch:
         located_buf = device.scratch("trace.located", located.nbytes)
-        cl.enqueue_copy(device.queue, located_buf, located)
+        if n_rays and (located == located[0]).all():
+            # A camera's rays (a training step's): a fill is queued like a kernel,
+            # where PoCL's write from host memory waits for the last step's kernels
+            # (non-blocking or not: ~100 ms of each step at 32k points).
+            cl.enqueue_fill_buffer(device.queue, located_buf, located[0], 0, located.nbytes)
+        else:
+            cl.enqueue_copy(device.queue, located_buf, located)
     else:
         located_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=located)
     start_args = foam.field_model.start(

@@ -69,6 +69,33 @@ def test_locate_finds_the_containing_tet(rng, n_queries):
     assert mesh.locate(points[:3]).min() >= 0
 
 
+def test_the_walk_finds_what_the_box_search_finds_in_a_mesh_whose_points_moved(rng):
+    """One position at a time is located by a walk from the nearest point (the box
+    search only where the walk cannot tell): the same tet for interior positions, in a
+    fresh mesh and, for robustness, in one whose points moved (no longer Delaunay, no
+    tet inverted: a walk there may circle, but these do not)."""
+    points = rng.normal(size=(3000, 3))
+    mesh = build_mesh(points)
+    queries = rng.normal(scale=0.7, size=(60, 3))
+    for moved in (False, True):
+        if moved:  # as training moves them: back where a tet would invert
+            jitter = rng.normal(scale=0.03, size=points.shape)
+            for _ in range(50):
+                v = (points + jitter)[mesh.tets]
+                inverted = np.linalg.det(v[:, 1:] - v[:, :1]) <= 0
+                if not inverted.any():
+                    break
+                jitter[mesh.tets[inverted].ravel()] = 0.0
+            assert not inverted.any() and (jitter != 0).any(axis=1).mean() > 0.3
+            mesh.delaunay.points[:] = points + jitter
+            mesh._boxes = mesh._tree = None  # caches of the old positions
+        walked = [mesh._walk(q) for q in queries]
+        assert None not in walked
+        assert walked == [mesh._box_search(q) for q in queries]
+    assert mesh._walk(np.array([50.0, 0.0, 0.0])) is None  # beyond the hull
+    assert mesh.locate(np.array([[50.0, 0.0, 0.0]]))[0] == -1
+
+
 @pytest.mark.parametrize(
     "points, message",
     [

@@ -22,12 +22,15 @@ FACE_VERTS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int
 # |det| below this fraction of (longest edge)^3 counts as zero volume.
 FLAT_TOLERANCE = 1e-9
 
-# Up to this many distinct positions are located by a bounding-box search over our own
-# tets; more go through scipy's walk. scipy's first find_simplex after a rebuild
-# computes a barycentric transform for every simplex, seconds at 100k points (it was
-# most of a training step's time: each step locates one camera centre in a mesh that
-# is rebuilt every few steps); the box search costs ~1 ms per position.
+# Up to this many distinct positions are located one by one (a walk from the nearest
+# point, the bounding-box search over our own tets where the walk cannot tell); more
+# go through scipy's walk. scipy's first find_simplex after a rebuild computes a
+# barycentric transform for every simplex, seconds at 100k points (it was most of a
+# training step's time: each step locates one camera centre in a mesh that is rebuilt
+# every few steps); the box search is linear in the tets (40 ms at 32k points on a
+# 2-core Xeon, a fifth of a training step), the walk a few steps from the nearest point.
 BOX_SEARCH_MAX = 64
+WALK_MAX_STEPS = 200
 
 
 @dataclass
@@ -39,6 +42,7 @@ class DelaunayMesh:
     scipy_to_tet: np.ndarray  # [S] int32, scipy simplex -> tet index, -1 if dropped
     _boxes: tuple | None = field(default=None, repr=False, compare=False)
     _tree: object = field(default=None, repr=False, compare=False)
+    _incident: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     # What a checkpoint stores of the mesh (checkpoint.py), under these names.
     CHECKPOINT_ARRAYS = ("tets", "neighbors")
@@ -88,6 +92,37 @@ class DelaunayMesh:
         return found[inverse.reshape(-1)].astype(np.int32)
 
     def _locate_one(self, position: np.ndarray) -> int:
+        found = self._walk(position)
+        return self._box_search(position) if found is None else found
+
+    def _walk(self, position: np.ndarray) -> int | None:
+        """The tet holding ``position`` (barycentric coordinates >= 0 within rounding),
+        found by walking from a tet of the nearest point across, at each step, the face
+        behind which ``position`` lies farthest; None where the walk cannot tell (a flat
+        tet, the hull, or no end within WALK_MAX_STEPS). In a Delaunay mesh of its
+        points, which this is, such a walk always ends; the bound guards rounding."""
+        points = self.delaunay.points
+        if self._incident is None:
+            self._incident = np.full(len(points), -1, dtype=np.int64)
+            self._incident[self.tets.ravel()] = np.repeat(np.arange(len(self.tets)), 4)
+        tet = int(self._incident[self.nearest(position)[0]])
+        corners = np.empty((5, 4, 3))
+        for _ in range(WALK_MAX_STEPS if tet >= 0 else 0):
+            corners[:] = points[self.tets[tet]]
+            for k in range(4):
+                corners[k + 1, k] = position
+            volumes = _corner_volumes(corners)
+            if volumes[0] <= 0:
+                return None
+            k = int(np.argmin(volumes[1:]))
+            if volumes[1 + k] >= -1e-9 * volumes[0]:
+                return tet
+            tet = int(self.neighbors[tet, k])
+            if tet < 0:
+                return None
+        return None
+
+    def _box_search(self, position: np.ndarray) -> int:
         """The tet whose bounding box holds ``position`` and whose smallest barycentric
         coordinate there is largest (>= 0 within rounding), else -1. Flat tets never
         contain a point in their interior and are skipped."""
