@@ -14,6 +14,11 @@ ones): training rays per second over the whole wall time, and the share of it sp
 in mesh rebuilds and densification on the host.
 
     python benchmarks/bench_train.py --scene benchmarks/scenes/cache/checker360 --preset default
+
+With ``--resume RUN.h5`` (and ``--scene`` the dataset it was trained on): ``--steps``
+more iterations from that checkpoint, its config with ``--set`` on top, ``--repeats``
+times (each from the checkpoint again): the late, full-resolution phase of a run on
+its own foam, e.g. ``--set rebuild_lag=0`` against the default in one sitting.
 """
 
 from __future__ import annotations
@@ -71,6 +76,38 @@ def end_to_end(args, device) -> None:
             print(f"  {name:9s} {seconds:7.1f} s  {calls:5d} calls  {each:8.2f} ms each")
 
 
+def resumed(args, device) -> None:
+    """Wall time of --steps iterations resumed from a checkpoint, --repeats times."""
+    import dataclasses
+    import json
+
+    from radfoam_cl.train import load_train_state
+
+    dataset = load_dataset(args.scene, "train")
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    for _ in range(args.repeats):
+        state, config, _ = load_train_state(args.resume, device)
+        start = state.iteration
+        # One iteration beyond the last timed one: the schedules do not end the run.
+        config = dataclasses.replace(config, iterations=start + args.steps + 1, **overrides)
+        profile = StageTimes(device)
+        trainer = Trainer(config, dataset, device, state, profiler=profile)
+        for _ in range(3):
+            trainer.step()  # buffers, the first launches
+        device.queue.finish()
+        t0 = time.perf_counter()
+        trainer.train(until=start + args.steps, progress=False)
+        wall = time.perf_counter() - t0
+        host = profile.host_seconds()
+        print(
+            f"{args.steps} iterations from {start} ({trainer.state.foam.n_points} points"
+            f"{', ' + ' '.join(args.set) if args.set else ''}): {wall:.1f} s, "
+            f"{wall / args.steps * 1e3:.1f} ms each, {profile.rays / wall / 1e3:.1f} k rays/s; "
+            f"rebuilds {profile.calls.get('rebuild', 0)}, on the host {host:.1f} s",
+            flush=True,
+        )
+
+
 def per_stage(args, device) -> None:
     """Mean time of each stage of a step, the queue drained around each."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -110,6 +147,9 @@ def per_stage(args, device) -> None:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", type=Path, help="dataset folder: end-to-end run")
+    parser.add_argument("--resume", type=Path, help="with --scene: resume this checkpoint")
+    parser.add_argument("--steps", type=int, default=300, help="with --resume")
+    parser.add_argument("--repeats", type=int, default=1, help="with --resume")
     parser.add_argument("--preset", default="default")
     parser.add_argument("--until", type=float, default=1.0, help="fraction of the iterations")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
@@ -125,7 +165,9 @@ def main():
     args = parser.parse_args()
     device = get_device()
     print(f"device: {device.name}")
-    if args.scene is not None:
+    if args.resume is not None:
+        resumed(args, device)
+    elif args.scene is not None:
         end_to_end(args, device)
     else:
         per_stage(args, device)
