@@ -468,8 +468,8 @@ def _start_rays(
         located_buf = device.scratch("trace.located", located.nbytes)
         if n_rays and (located == located[0]).all():
             # A camera's rays (a training step's): a fill is queued like a kernel,
-            # where PoCL's write from host memory waits for the last step's kernels
-            # (non-blocking or not: ~100 ms of each step at 32k points).
+            # where PoCL's write from host memory holds the host until the queue has
+            # run (non-blocking or not), so it could not prepare the next step.
             cl.enqueue_fill_buffer(device.queue, located_buf, located[0], 0, located.nbytes)
         else:
             cl.enqueue_copy(device.queue, located_buf, located)

@@ -27,8 +27,9 @@ FLAT_TOLERANCE = 1e-9
 # go through scipy's walk. scipy's first find_simplex after a rebuild computes a
 # barycentric transform for every simplex, seconds at 100k points (it was most of a
 # training step's time: each step locates one camera centre in a mesh that is rebuilt
-# every few steps); the box search is linear in the tets (40 ms at 32k points on a
-# 2-core Xeon, a fifth of a training step), the walk a few steps from the nearest point.
+# every few steps); the box search is linear in the tets (~40 ms of host time per
+# training step at 32k points on a 2-core Xeon), the walk a few steps from the nearest
+# point (~1 ms).
 BOX_SEARCH_MAX = 64
 WALK_MAX_STEPS = 200
 
