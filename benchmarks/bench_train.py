@@ -42,15 +42,21 @@ def timed(device, fn):
     return result, time.perf_counter() - t0
 
 
+def set_overrides(items: list[str]) -> dict:
+    """TrainConfig fields from --set KEY=JSON items."""
+    import json
+
+    return {key: json.loads(value) for key, value in (item.split("=", 1) for item in items)}
+
+
 def end_to_end(args, device) -> None:
     """Trainer.train with its own schedules, timed through the trainer's profiling
     hook (StageTimes without draining: only the host's mesh work waits, as always)."""
-    import json
 
     from radfoam_cl.presets import config_for_dataset
 
     dataset = load_dataset(args.scene, "train")
-    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    overrides = set_overrides(args.set)
     config = config_for_dataset(dataset, args.preset, overrides)
     until = max(1, round(args.until * config.iterations))
     profile = StageTimes(device, drain=args.stages)
@@ -79,12 +85,11 @@ def end_to_end(args, device) -> None:
 def resumed(args, device) -> None:
     """Wall time of --steps iterations resumed from a checkpoint, --repeats times."""
     import dataclasses
-    import json
 
     from radfoam_cl.train import load_train_state
 
     dataset = load_dataset(args.scene, "train")
-    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    overrides = set_overrides(args.set)
     for _ in range(args.repeats):
         state, config, _ = load_train_state(args.resume, device)
         start = state.iteration
