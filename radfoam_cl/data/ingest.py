@@ -227,6 +227,9 @@ def _ingest(
         reader.camera_model = camera_model
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.peak_threshold = peak_threshold
+        # One thread: with several, images get their database ids in the order their
+        # threads finish, and the mapper (which breaks ties by id) then differs run to run.
+        extraction.num_threads = 1
         pycolmap.extract_features(
             database,
             images,
@@ -240,7 +243,11 @@ def _ingest(
         t0 = time.perf_counter()
         tell(f"matching features ({matcher})")
         match = pycolmap.match_exhaustive if matcher == "exhaustive" else pycolmap.match_sequential
-        match(database, device=pycolmap.Device.cpu)
+        # A fixed RANSAC seed: COLMAP's default (-1) seeds geometric verification from the
+        # clock, so the same photos gave different inlier sets, and SfM different results.
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = 0
+        match(database, verification_options=verification, device=pycolmap.Device.cpu)
         seconds["matching"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
