@@ -29,18 +29,25 @@ __kernel void adam_step(const int n,               /* number of floats */
                         const float bias_correction2,  /* 1 - beta2^t */
                         const float relative_above,  /* 0: plain Adam */
                         const float decay,           /* 0: none */
+                        /* ceil(2^32 / row_length) (unused for rows of 1): the row by a
+                         * multiply-high, as an integer division per float was half the
+                         * kernel's time on a CPU (no vector divide). */
+                        const uint row_magic,
                         __global const float *row_scale) {  // [n / row_length] or NULL
     int gid = get_global_id(0);
     if (gid >= n) return;
+    /* mul_hi overshoots floor(gid / row_length) by at most one for any 32-bit gid. */
+    int row = row_length == 1 ? gid : (int)mul_hi((uint)gid, row_magic);
+    row -= row * row_length > gid;
     float g = grad[gid];
     float m = beta1 * moment1[gid] + one_minus_beta1 * g;
     float v = beta2 * moment2[gid] + one_minus_beta2 * g * g;
     moment1[gid] = m;
     moment2[gid] = v;
-    float lr = (gid % row_length) < head_length ? lr_head : lr_tail;
+    float lr = gid - row * row_length < head_length ? lr_head : lr_tail;
     float p = param[gid];
     if (relative_above > 0.0f && p > relative_above) lr *= p / relative_above;
-    if (row_scale) lr *= row_scale[gid / row_length];
+    if (row_scale) lr *= row_scale[row];
     float denom = sqrt(v / bias_correction2) + eps;
     param[gid] = p - lr * ((m / bias_correction1) / denom + decay);
 }

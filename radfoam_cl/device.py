@@ -368,7 +368,12 @@ def kernel_source(stage: str) -> str:
 
 def _build(context, stage: str, defines: dict[str, int]):
     cl = _cl()
-    options = [f"-D{name}={int(value)}" for name, value in sorted(defines.items())]
+    # Denormals flushed to zero: Adam's first moments of points unseen for many steps
+    # decay into them (2-7% of the floats in a trained foam), and on a CPU every vector
+    # instruction that meets one takes a microcode assist (the Adam kernel ran 13x
+    # slower on such values; benchmarks/README.md). Nothing here needs values < 1e-38.
+    options = ["-cl-denorms-are-zero"]
+    options += [f"-D{name}={int(value)}" for name, value in sorted(defines.items())]
     source = kernel_source(stage)
     try:
         return cl.Program(context, source).build(options=options)

@@ -96,6 +96,8 @@ class Adam:
             relative_above = group[7] if len(group) > 7 else 0.0
             decay = group[8] if len(group) > 8 else 0.0
             row_scale = group[9] if len(group) > 9 else None
+            if n >= 2**31:
+                raise ValueError(f"{name}: {n} floats, more than a 32-bit index reaches")
             m, v = self._moment_buffers(name, n)
             self.device.launch(
                 kernel,
@@ -118,6 +120,7 @@ class Adam:
                 np.float32(bias2),
                 np.float32(relative_above),
                 np.float32(decay),
+                np.uint32(0 if row == 1 else -(-(2**32) // row)),
                 row_scale,
             )
 

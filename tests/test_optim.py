@@ -148,3 +148,21 @@ def test_schedules():
     assert warm(0) == pytest.approx(0.1) and warm(9) == pytest.approx(1.0)
     with pytest.raises(ValueError):
         Schedule(1.0, 0.0, "exponential")
+
+
+@pytest.mark.parametrize("row, head", [(12, 3), (48, 3), (7, 2)])
+def test_head_and_row_scale_follow_the_row_for_millions_of_floats(device, rng, row, head):
+    """The kernel finds each float's row by a multiply-high, not a division: Adam's
+    first step is lr * sign(g), so every float's move shows its rate and its row's
+    scale, through a few million floats."""
+    rows = 3_000_000 // row
+    param = np.zeros((rows, row), np.float32)
+    scale = rng.uniform(0.5, 2.0, rows).astype(np.float32)
+    param_buf, scale_buf = buffer(device, param), buffer(device, scale)
+    grad_buf = buffer(device, np.ones((rows, row)))
+    group = (param_buf, grad_buf, rows * row, row, head, "head", "tail", 0.0, 0.0, scale_buf)
+    Adam(device).step({"p": group}, {"head": 1e-2, "tail": 1e-3})
+    rate = np.where(np.arange(row) < head, 1e-2, 1e-3)
+    np.testing.assert_allclose(
+        -download(device, param_buf, (rows, row)), rate * scale[:, None], rtol=1e-5
+    )
