@@ -181,6 +181,15 @@ class TrainConfig:
     # code sums it over every training view): a point seen by more views counts more.
     # checker360's validation views, quick preset: "sum" 20.87 dB, "mean" 21.16.
     densify_error: str = "mean"
+    # Every density_reset_every-th densification also caps every inner cell's opacity
+    # across its own size at density_reset_alpha (sigma <= -ln(1 - alpha) / spacing,
+    # spacing the point's nearest-neighbour distance) and zeroes the density moments,
+    # as 3DGS resets opacities: a surface painted at the wrong depth (a far floor on a
+    # wall of cells at a third of its distance) is opaque, so no gradient reaches the
+    # cells behind it; after the cap the density regrows where the views agree.
+    # 0: never.
+    density_reset_every: int = 0
+    density_reset_alpha: float = 0.05
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
     # ray's pixel colour: surfaces the foam paints in front of where they are (a far
@@ -278,6 +287,8 @@ CONFIG_RANGES = {
     "densify_every": Range(0, 1, low_open=True),
     "target_points": AT_LEAST_1,
     "prune_threshold": AT_LEAST_0,
+    "density_reset_every": AT_LEAST_0,
+    "density_reset_alpha": Range(0, 1, low_open=True, high_open=True),
     "ray_insert_share": FRACTION,
     "ray_insert_reach": AT_LEAST_1,
 }

@@ -55,6 +55,26 @@ def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def reset_density_cap(points: np.ndarray, alpha: float) -> np.ndarray:
+    """Raw density at which a cell of each point's nearest-neighbour spacing has opacity
+    ``alpha`` across it: softplus^-1(-ln(1 - alpha) / spacing)."""
+    spacing = point_spacing(points, len(points))
+    sigma = -np.log1p(-alpha) / spacing
+    return sigma + np.log(-np.expm1(-sigma))  # softplus^-1, stable for large sigma
+
+
+def point_spacing(points: np.ndarray, n_inner: int) -> np.ndarray:
+    """Each inner point's nearest-neighbour distance among the inner points (inf for
+    the shell's)."""
+    from scipy.spatial import cKDTree
+
+    spacing = np.full(len(points), np.inf)
+    if n_inner >= 2:
+        inner = np.asarray(points[:n_inner], dtype=np.float64)
+        spacing[:n_inner] = np.maximum(cKDTree(inner).query(inner, k=2)[0][:, 1], 1e-12)
+    return spacing
+
+
 def camera_distances(points: np.ndarray, cameras) -> np.ndarray:
     """(N,) median distance from each point to the cameras' centres."""
     centres = np.array([c.centre for c in cameras])
@@ -744,14 +764,31 @@ class Trainer:
             new_points = np.concatenate([new_points, ray_points])
             new_density = np.concatenate([new_density, ray_density])
             new_sh = np.concatenate([new_sh, ray_sh])
+        points = np.concatenate([foam.points[kept], new_points])
+        density = np.concatenate([foam.density_raw[kept], new_density])
+        reset = self._density_reset_due()
+        if reset:
+            density = np.minimum(density, reset_density_cap(points, config.density_reset_alpha))
         self._replace_inner(
-            np.concatenate([foam.points[kept], new_points]),
-            np.concatenate([foam.density_raw[kept], new_density]),
+            points,
+            density,
             np.concatenate([foam.sh[kept], new_sh]),
             np.concatenate([kept, np.full(len(new_points), -1)]),
             keep_stats=False,
         )
+        if reset:
+            import pyopencl as cl
+
+            for moment in state.adam.moment_buffers("density", state.foam.n_points):
+                cl.enqueue_fill_buffer(self.device.queue, moment, np.float32(0), 0, moment.size)
         return {"pruned": int(n_inner - len(kept)), "added": len(new_points)}
+
+    def _density_reset_due(self) -> bool:
+        """Whether this densification caps the density (TrainConfig.density_reset_every)."""
+        every = self.config.density_reset_every
+        if every <= 0 or self.state.iteration not in self.densify_steps:
+            return False
+        return (self.densify_steps.index(self.state.iteration) + 1) % every == 0
 
     def _points_on_rays(self, count: int):
         """``count`` points on the rays of random training pixels, each at a random

@@ -12,7 +12,7 @@ from radfoam_cl.densify import contribution_share, count_to_add, prune_mask
 from radfoam_cl.fields.delaunay import build_mesh
 from radfoam_cl.fields.tet import split_points
 from radfoam_cl.fields.voronoi import cell_radii, split_cells
-from radfoam_cl.train import Trainer
+from radfoam_cl.train import Trainer, point_spacing, reset_density_cap
 
 
 @pytest.fixture(scope="module")
@@ -158,6 +158,43 @@ def test_densify_keeps_parameters_and_moments_with_points(device, dataset):
     v = after.points[after.mesh.tets].astype(np.float64)
     assert (np.linalg.det(v[:, 1:] - v[:, :1]) > 0).all()
     assert not trainer.stats.read().any() and len(trainer.stats.read()) == after.n_points
+
+
+def test_density_reset_caps_each_cells_opacity_and_zeroes_its_moments(device, dataset):
+    """Every second densification caps the inner points' density so that a cell of the
+    point's spacing is no more opaque than density_reset_alpha across, and zeroes the
+    density moments; the first keeps densities and moments; the shell is untouched."""
+    config = tiny_config(
+        iterations=30, densify=False, target_points=2000, init_density=4.0,
+        density_reset_every=2, density_reset_alpha=0.1,
+    )  # fmt: skip
+    trainer = Trainer(config, dataset, device)
+    trainer.train(progress=False)
+    state = trainer.state
+    first_step = state.iteration
+    trainer.densify_steps = [first_step, first_step + 5]
+    trainer.densify()  # the first of two: no reset
+    for _ in range(5):  # statistics again, for the second one's pruning
+        trainer.step()
+    first = state.foam
+    first.download(device)
+    assert state.adam.state().moments["density"][1].any()
+    assert state.iteration == first_step + 5
+    shell_density = first.density_raw[first.n_points - state.n_shell :].copy()
+    trainer.densify()
+    after = state.foam
+    after.download(device)
+    n_inner = after.n_points - state.n_shell
+    cap = reset_density_cap(after.points[:n_inner], 0.1)
+    inner = after.density_raw[:n_inner].astype(np.float64)
+    assert (inner <= cap + 1e-5).all() and np.isclose(inner, cap, atol=1e-5).any()
+    sigma = np.log1p(np.exp(cap))
+    alpha = 1 - np.exp(-sigma * point_spacing(after.points[:n_inner], n_inner))
+    np.testing.assert_allclose(alpha, 0.1, rtol=1e-6)
+    np.testing.assert_array_equal(after.density_raw[n_inner:], shell_density)
+    m, v = state.adam.state().moments["density"]
+    assert not m.any() and not v.any()
+    assert state.adam.state().moments["sh"][1].any()
 
 
 def test_point_count_follows_the_schedule(device, dataset):
