@@ -189,11 +189,6 @@ class TrainConfig:
     # cells behind it; after the cap the density regrows where the views agree.
     # 0: never.
     density_reset_every: int = 0
-    # Also (or instead) at the first check of each finer coarse-to-fine level: at low
-    # resolution a far floor's checks average to grey, which is the same from every
-    # view at any depth, so nothing stops the foam painting it on the nearest cells;
-    # at the finer level its texture can tell depths apart once it may re-form.
-    density_reset_on_levels: bool = False
     density_reset_alpha: float = 0.05
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the

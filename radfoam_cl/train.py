@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -353,7 +352,6 @@ class Trainer:
                 level = [half_resolution(c, im) for c, im in level]
                 cameras, images = zip(*level, strict=True)
                 self.coarse.insert(0, Level(list(cameras), upload(images), list(images)))
-        self._level_resets = self.level_reset_iterations()
         self.patch_target = None  # device buffer of the stacked patch targets
         # Rays per step: a crop, an image, or patches (up to ~crop_size^2 + a patch).
         largest = max(max(c.n_pixels for c in dataset.cameras), 2 * config.crop_size**2)
@@ -785,34 +783,6 @@ class Trainer:
                 cl.enqueue_fill_buffer(self.device.queue, moment, np.float32(0), 0, moment.size)
         return {"pruned": int(n_inner - len(kept)), "added": len(new_points)}
 
-    def level_reset_iterations(self) -> set[int]:
-        """The checks at which density_reset_on_levels caps the density: the first
-        check at or after each change of the training resolution."""
-        config = self.config
-        if not (config.density_reset_on_levels and self.coarse):
-            return set()
-        span = config.coarse_until * config.iterations
-        changes = [math.ceil(k * span / len(self.coarse)) for k in range(1, len(self.coarse) + 1)]
-        every = config.check_every
-        return {-(-change // every) * every for change in changes}
-
-    def reset_density(self) -> None:
-        """Cap every inner point's density at reset_density_cap and zero the density
-        moments, in place (TrainConfig.density_reset_on_levels)."""
-        import pyopencl as cl
-
-        state, device = self.state, self.device
-        foam = state.foam
-        foam.download(device)
-        n_inner = foam.n_points - state.n_shell
-        cap = reset_density_cap(foam.points[:n_inner], self.config.density_reset_alpha)
-        density = np.array(foam.density_raw, dtype=np.float32)
-        density[:n_inner] = np.minimum(density[:n_inner], cap)
-        foam.density_raw = density
-        cl.enqueue_copy(device.queue, foam.device_buffers(device)["density_raw"], density)
-        for moment in state.adam.moment_buffers("density", foam.n_points):
-            cl.enqueue_fill_buffer(device.queue, moment, np.float32(0), 0, moment.size)
-
     def _density_reset_due(self) -> bool:
         """Whether this densification caps the density (TrainConfig.density_reset_every)."""
         every = self.config.density_reset_every
@@ -892,8 +862,6 @@ class Trainer:
             config.rebuild_on_inversion
             and inverted > config.inverted_rebuild_share * self.state.foam.mesh.n_tets
         )
-        if it in self._level_resets:
-            self.reset_density()
         if densifying:
             with self._stage("densify"):
                 changes = self.densify()

@@ -197,30 +197,6 @@ def test_density_reset_caps_each_cells_opacity_and_zeroes_its_moments(device, da
     assert state.adam.state().moments["sh"][1].any()
 
 
-def test_density_reset_on_levels_caps_at_the_first_check_of_each_finer_level(device, dataset):
-    """With two coarse levels over the first half of 40 iterations the resolution
-    changes at 10 and 20: the checks there cap the density (and only they)."""
-    config = tiny_config(
-        iterations=40, densify=False, init_density=4.0, coarse_until=0.5, coarse_levels=2,
-        density_reset_on_levels=True, density_reset_alpha=0.1,
-    )  # fmt: skip
-    trainer = Trainer(config, dataset, device)
-    assert trainer.level_reset_iterations() == {10, 20}
-    capped = {}
-
-    def is_capped() -> bool:
-        foam, n_shell = trainer.state.foam, trainer.state.n_shell
-        foam.download(device)
-        n_inner = foam.n_points - n_shell
-        cap = reset_density_cap(foam.points[:n_inner], 0.1)
-        return bool((foam.density_raw[:n_inner] <= cap + 1e-5).all())
-
-    assert not is_capped()  # the initial density is above the cap
-    trainer.train(progress=False, on_check=lambda record: capped.update(
-        {record["iteration"]: is_capped()}))  # fmt: skip
-    assert capped[10] and capped[20]
-
-
 def test_point_count_follows_the_schedule(device, dataset):
     config = tiny_config(
         iterations=60,
