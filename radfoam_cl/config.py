@@ -184,10 +184,12 @@ class TrainConfig:
     # Every density_reset_every-th densification also caps every inner cell's opacity
     # across its own size at density_reset_alpha (sigma <= -ln(1 - alpha) / spacing,
     # spacing the point's nearest-neighbour distance) and zeroes the density moments,
-    # as 3DGS resets opacities: a surface painted at the wrong depth (a far floor on a
-    # wall of cells at a third of its distance) is opaque, so no gradient reaches the
-    # cells behind it; after the cap the density regrows where the views agree.
-    # 0: never.
+    # as 3DGS resets opacities. The hope: a surface painted at the wrong depth (a far
+    # floor on a wall of floaters at a fifth to half of its distance) is opaque, so no
+    # gradient reaches the cells behind it, and after the cap the density might regrow
+    # where the views agree. On checker360's validation views every 3rd: quick preset
+    # 20.40 dB against 20.93, default 23.92 against 24.29 (the wall moved out by about
+    # a unit; benchmarks/README.md). 0: never (the default).
     density_reset_every: int = 0
     density_reset_alpha: float = 0.05
     # This share of each densification's new points goes onto random training rays, at
