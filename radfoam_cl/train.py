@@ -58,21 +58,19 @@ def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
 def reset_density_cap(points: np.ndarray, alpha: float) -> np.ndarray:
     """Raw density at which a cell of each point's nearest-neighbour spacing has opacity
     ``alpha`` across it: softplus^-1(-ln(1 - alpha) / spacing)."""
-    spacing = point_spacing(points, len(points))
+    points = np.asarray(points, dtype=np.float64)
+    spacing = np.maximum(nearest_neighbour_distance(points, len(points)), 1e-12)
     sigma = -np.log1p(-alpha) / spacing
     return sigma + np.log(-np.expm1(-sigma))  # softplus^-1, stable for large sigma
 
 
-def point_spacing(points: np.ndarray, n_inner: int) -> np.ndarray:
-    """Each inner point's nearest-neighbour distance among the inner points (inf for
-    the shell's)."""
+def nearest_neighbour_distance(points: np.ndarray, n_query: int) -> np.ndarray:
+    """(n_query,) distance from each of the first n_query points to the nearest other
+    point of ``points``."""
     from scipy.spatial import cKDTree
 
-    spacing = np.full(len(points), np.inf)
-    if n_inner >= 2:
-        inner = np.asarray(points[:n_inner], dtype=np.float64)
-        spacing[:n_inner] = np.maximum(cKDTree(inner).query(inner, k=2)[0][:, 1], 1e-12)
-    return spacing
+    distance, _ = cKDTree(points).query(points[:n_query], k=2)
+    return distance[:, 1]
 
 
 def camera_distances(points: np.ndarray, cameras) -> np.ndarray:
@@ -964,10 +962,7 @@ class Trainer:
 def spacing_scale(points: np.ndarray, n_inner: int, low: float, high: float) -> np.ndarray:
     """(n_inner,) float32: each inner point's distance to its nearest neighbour (shell
     included) over the inner points' median distance, clipped to [low, high]."""
-    from scipy.spatial import cKDTree
-
-    distance, _ = cKDTree(points).query(points[:n_inner], k=2)
-    nearest = distance[:, 1]
+    nearest = nearest_neighbour_distance(points, n_inner)
     return np.clip(nearest / max(np.median(nearest), 1e-12), low, high).astype(np.float32)
 
 

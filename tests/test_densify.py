@@ -12,7 +12,7 @@ from radfoam_cl.densify import contribution_share, count_to_add, prune_mask
 from radfoam_cl.fields.delaunay import build_mesh
 from radfoam_cl.fields.tet import split_points
 from radfoam_cl.fields.voronoi import cell_radii, split_cells
-from radfoam_cl.train import Trainer, point_spacing, reset_density_cap
+from radfoam_cl.train import Trainer, nearest_neighbour_distance, reset_density_cap
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +189,8 @@ def test_density_reset_caps_each_cells_opacity_and_zeroes_its_moments(device, da
     inner = after.density_raw[:n_inner].astype(np.float64)
     assert (inner <= cap + 1e-5).all() and np.isclose(inner, cap, atol=1e-5).any()
     sigma = np.log1p(np.exp(cap))
-    alpha = 1 - np.exp(-sigma * point_spacing(after.points[:n_inner], n_inner))
+    spacing = nearest_neighbour_distance(after.points[:n_inner].astype(np.float64), n_inner)
+    alpha = 1 - np.exp(-sigma * spacing)
     np.testing.assert_allclose(alpha, 0.1, rtol=1e-6)
     np.testing.assert_array_equal(after.density_raw[n_inner:], shell_density)
     m, v = state.adam.state().moments["density"]

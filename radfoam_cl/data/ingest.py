@@ -228,7 +228,8 @@ def _ingest(
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.peak_threshold = peak_threshold
         # One thread: with several, images get their database ids in the order their
-        # threads finish, and the mapper (which breaks ties by id) then differs run to run.
+        # threads finish, and the mapper's result follows that order: it differed run
+        # to run until this was set.
         extraction.num_threads = 1
         pycolmap.extract_features(
             database,
