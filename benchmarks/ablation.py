@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import tempfile
 import time
 from pathlib import Path
+
+from options import set_overrides
 
 from radfoam_cl import get_device
 from radfoam_cl.data.dataset import load_dataset
@@ -48,7 +49,7 @@ def main():
     args = parser.parse_args()
     device = get_device()
     print(f"device: {device.name}")
-    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    overrides = set_overrides(args.set)
     base = TrainConfig(**{"iterations": args.iterations, "seed": 0, **overrides})
     runs = variants(base)
     if args.only:

@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from options import set_overrides
+
 from radfoam_cl import get_device
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.data.synthetic import SceneSpec, write_scene
@@ -40,13 +42,6 @@ def timed(device, fn):
     result = fn()
     device.queue.finish()
     return result, time.perf_counter() - t0
-
-
-def set_overrides(items: list[str]) -> dict:
-    """TrainConfig fields from --set KEY=JSON items."""
-    import json
-
-    return {key: json.loads(value) for key, value in (item.split("=", 1) for item in items)}
 
 
 def end_to_end(args, device) -> None:

@@ -31,6 +31,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE / "scenes"))
 
+from options import set_overrides  # noqa: E402
 from render_scenes import ensure_scenes  # noqa: E402
 
 from radfoam_cl import get_device  # noqa: E402
@@ -170,7 +171,7 @@ def main() -> None:
         help="rays per pixel side when evaluating (render(..., samples=K))",
     )
     args = parser.parse_args()
-    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    overrides = set_overrides(args.set)
     folders = ensure_scenes([s for s in args.scenes.split(",") if s])
     layouts = ["blender", "colmap"] if args.layout == "both" else [args.layout]
     device = get_device()

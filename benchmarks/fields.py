@@ -21,6 +21,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from fidelity import ensure_scenes, run_scene  # noqa: E402
+from options import set_overrides  # noqa: E402
 
 from radfoam_cl import get_device  # noqa: E402
 from radfoam_cl.fields import FIELD_NAMES as FIELDS  # noqa: E402
@@ -69,7 +70,7 @@ def main() -> None:
     fields = [f for f in args.fields.split(",") if f]
     if unknown := set(fields) - set(FIELDS):
         parser.error(f"unknown field(s): {', '.join(sorted(unknown))}")
-    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    overrides = set_overrides(args.set)
     folders = ensure_scenes([s for s in args.scenes.split(",") if s])
     device = get_device()
     out_dir = HERE / "out" / "fidelity"
