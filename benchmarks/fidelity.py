@@ -96,7 +96,7 @@ def run_scene(
     test = load_dataset(data, eval_split, normalization=train.normalization)
     config = config_for_dataset(train, preset, overrides)
     t0 = time.perf_counter()
-    trainer = Trainer(config, train, device)
+    trainer = Trainer(config, train, device, tell=print)
     state = trainer.train(progress=True)
     seconds = time.perf_counter() - t0
     result = evaluate(state.foam, test, device, samples=eval_samples)

@@ -64,6 +64,13 @@ from .options import given_on_command_line, quiet_option
 )
 @click.option("--no-densify", is_flag=True, help="Keep the point count fixed.")
 @click.option(
+    "--triangulate",
+    is_flag=True,
+    help="A dataset with poses but no SfM points (NeRF-synthetic): start from points "
+    "triangulated from SIFT matches between the training views with their poses, as "
+    "from SfM points (about a minute for 80 views of 200x200; pinhole cameras).",
+)
+@click.option(
     "--resume",
     is_flag=True,
     help="Continue from RUN/checkpoint.h5 with its stored config (only --iterations, to "
@@ -95,6 +102,7 @@ def train(
     preset,
     downsample,
     no_densify,
+    triangulate,
     resume,
     force,
     stop_after,
@@ -127,6 +135,7 @@ def train(
             "field": field,
             "downsample": int(downsample) if downsample else None,
             "densify": False if no_densify else None,
+            "init_triangulate": True if triangulate else None,
         }
         values = {} if resume else load_config_values(config_file, overrides)
         outcome = train_run(
@@ -172,4 +181,5 @@ RESUME_IGNORES = (
     "preset",
     "downsample",
     "no_densify",
+    "triangulate",
 )

@@ -30,6 +30,10 @@ class TrainConfig:
     # Added to SfM points (at least this many; more when there are fewer SfM points than
     # init_points, to make up the count), placed as random init is.
     init_random_points: int = 1000
+    # A dataset with poses but no SfM points (NeRF-synthetic): triangulate SIFT matches
+    # between its training views with those poses (data/triangulate.py) and use the
+    # points as SfM points. Pinhole cameras only; no points found: random init.
+    init_triangulate: bool = False
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it ...
     # ... except this share of them, which lie on the rays of random training pixels

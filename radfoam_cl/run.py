@@ -238,7 +238,7 @@ def train_run(
     for note in dataset.notes:
         report(f"note: {note}")
     check_device_memory(device, config, dataset)
-    trainer = Trainer(config, dataset, device, state)
+    trainer = Trainer(config, dataset, device, state, tell=report)
     fingerprint = dataset_fingerprint(dataset)
 
     def on_checkpoint(train_state):

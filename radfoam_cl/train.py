@@ -118,12 +118,24 @@ def on_training_rays(
     return out
 
 
-def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator) -> Foam:
+# Fewer triangulated points than this are not worth their noise: random init instead.
+MIN_TRIANGULATED = 10
+
+
+def initial_foam(
+    config: TrainConfig,
+    dataset: Dataset,
+    rng: np.random.Generator,
+    seed_points: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Foam:
     """SfM points (their colours as the SH DC) plus ``init_random_points`` random ones
     when the dataset has SfM points, else ``init_points`` random points (a share in a
     ball around the cameras' focus, the rest on training rays); then the bounding shell
-    (last ``shell_points`` rows)."""
+    (last ``shell_points`` rows). ``seed_points``: (P, 3) points and (P, 3) colours
+    that stand in for the dataset's SfM points (triangulated ones: initial_points); the
+    shell's radius still follows the dataset alone, as it does when a run resumes."""
     k = (config.sh_degree + 1) ** 2
+    sfm_points, sfm_colours = seed_points or (dataset.points, dataset.point_colours)
     focus, distance = focus_point(dataset.cameras)
     shell_radius = config.shell_radius * scene_extent(dataset)
 
@@ -145,12 +157,12 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
         )
         return np.concatenate([ball, rays])
 
-    if dataset.points is not None and len(dataset.points):
+    if sfm_points is not None and len(sfm_points):
         # SfM points beyond the shell would be outside the background.
-        usable = np.nonzero(np.linalg.norm(dataset.points, axis=1) < 0.9 * shell_radius)[0]
+        usable = np.nonzero(np.linalg.norm(sfm_points, axis=1) < 0.9 * shell_radius)[0]
         take = usable[rng.choice(len(usable), min(config.init_points, len(usable)), replace=False)]
-        inner = dataset.points[take] + rng.normal(0, 1e-3, (len(take), 3))
-        colours = dataset.point_colours[take]
+        inner = sfm_points[take] + rng.normal(0, 1e-3, (len(take), 3))
+        colours = sfm_colours[take]
         n = max(config.init_random_points, config.init_points - len(take))
         if n:
             inner = np.concatenate([inner, random_points(n)])
@@ -176,6 +188,33 @@ def initial_foam(config: TrainConfig, dataset: Dataset, rng: np.random.Generator
     mean_colour = np.mean([im.mean(axis=(0, 1)) for im in dataset.images], axis=0)
     sh[len(inner) :, 0] = (mean_colour - 0.5) / 0.28209479
     return Foam(points, density, sh, field=config.field)
+
+
+def initial_points(
+    config: TrainConfig, dataset: Dataset, tell=None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Triangulated (points, colours) for a dataset without SfM points when
+    ``config.init_triangulate`` asks for them (data/triangulate.py), else None (the
+    dataset's own points, or random init). None also where its cameras cannot be
+    triangulated or no point was found: the message says so."""
+    from .data.triangulate import triangulate, triangulation_problem
+
+    tell = tell or (lambda message: None)
+    if not config.init_triangulate or dataset.points is not None:
+        return None
+    problem = triangulation_problem(dataset)
+    if problem:
+        tell(f"note: random initial points: {problem}")
+        return None
+    found = triangulate(dataset, tell=tell)
+    if len(found.points) < MIN_TRIANGULATED:
+        tell(
+            f"note: random initial points: triangulation found {len(found.points)} "
+            f"(too few feature matches between the views)"
+        )
+        return None
+    tell(f"triangulated {len(found.points)} initial points in {found.seconds:.0f} s")
+    return found.points, found.colours
 
 
 class Level(NamedTuple):
@@ -297,9 +336,12 @@ class Trainer:
         device: Device | None = None,
         state: TrainState | None = None,
         profiler: StageTimes | None = None,
+        tell=None,
     ):
         """``profiler``: a StageTimes (or anything with its two methods) that times each
-        stage of every step and the host's mesh work, and counts the traced rays."""
+        stage of every step and the host's mesh work, and counts the traced rays.
+        ``tell``: called with a one-line message for each stage of a new run's set-up
+        that takes a while (triangulating initial points)."""
         import pyopencl as cl
 
         self.config, self.dataset = config, dataset
@@ -309,7 +351,7 @@ class Trainer:
             raise ValueError("the training split has no images")
         if state is None:
             rng = np.random.default_rng(config.seed)
-            foam = initial_foam(config, dataset, rng)
+            foam = initial_foam(config, dataset, rng, initial_points(config, dataset, tell))
             state = TrainState(
                 foam,
                 config.shell_points,

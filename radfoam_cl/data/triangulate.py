@@ -1,0 +1,206 @@
+"""Points for datasets that have poses but no SfM points (the NeRF-synthetic layout):
+SIFT features of the training views, matched between views that look the same way, and
+triangulated with the dataset's own poses by pycolmap (no pose is estimated, so the
+points are in the dataset's frame, and a scene SfM cannot register still gets them).
+
+Why: on checker360 the quick preset scored 22.22 dB initialized from 2,763 surface
+points against 20.93 from random points (benchmarks/README.md, session 13): points on
+the surfaces let the foam start where the images say something is.
+
+Deterministic for a given dataset: extraction on one thread (image ids follow the file
+names), a fixed RANSAC seed, a fixed triangulation seed (data/ingest.py says why each).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# Each view is matched with this many others, those whose optical axes are closest in
+# direction (centre distance breaking near-ties): exhaustive matching of 80 views is
+# 3,160 pairs, of 300 views 44,850; views that look elsewhere share few features anyway.
+DEFAULT_NEIGHBOURS = 20
+# COLMAP's SIFT contrast threshold (its own default).
+DEFAULT_PEAK_THRESHOLD = 0.0067
+# Fewer views or matches than this give no useful points: random init is used instead.
+MIN_VIEWS = 3
+
+
+@dataclass
+class Triangulation:
+    points: np.ndarray  # (P, 3) in the dataset's (normalized) frame
+    colours: np.ndarray  # (P, 3) in [0, 1], the mean colour of each track
+    n_pairs: int  # image pairs matched
+    seconds: float
+
+
+def triangulation_problem(dataset) -> str | None:
+    """Why points cannot be triangulated for ``dataset``, or None."""
+    if len(dataset) < MIN_VIEWS:
+        return f"{len(dataset)} training views (triangulation needs at least {MIN_VIEWS})"
+    odd = [c.model for c in dataset.cameras if c.model != "pinhole" or c.ray_table is not None]
+    if odd:
+        return f"{len(odd)} camera(s) are not pinhole (e.g. {odd[0]!r})"
+    return None
+
+
+def neighbour_pairs(cameras, neighbours: int = DEFAULT_NEIGHBOURS) -> list[tuple[int, int]]:
+    """Index pairs (i < j): every view with its ``neighbours`` nearest views, nearness
+    being the angle between optical axes plus the distance between centres (in the
+    normalized frame the cameras' bounding radius is 1, so both are of order 1); the
+    union of every view's list."""
+    axes = np.array([c.c2w[:3, 2] for c in cameras], dtype=np.float64)
+    centres = np.array([c.c2w[:3, 3] for c in cameras], dtype=np.float64)
+    angle = np.arccos(np.clip(axes @ axes.T, -1.0, 1.0))
+    distance = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    score = angle + distance
+    np.fill_diagonal(score, np.inf)
+    k = min(neighbours, len(cameras) - 1)
+    nearest = np.argsort(score, axis=1, kind="stable")[:, :k]
+    pairs = {(min(i, int(j)), max(i, int(j))) for i, row in enumerate(nearest) for j in row}
+    return sorted(pairs)
+
+
+def triangulate(
+    dataset,
+    neighbours: int = DEFAULT_NEIGHBOURS,
+    peak_threshold: float = DEFAULT_PEAK_THRESHOLD,
+    tell=None,
+) -> Triangulation:
+    """Triangulate SIFT matches between ``dataset``'s views with its poses (each view
+    matched with its ``neighbours`` nearest; ``peak_threshold``: SIFT's contrast
+    threshold, lower finds more features in soft images). Raises ValueError where
+    triangulation_problem says it cannot."""
+    problem = triangulation_problem(dataset)
+    if problem:
+        raise ValueError(f"cannot triangulate points: {problem}")
+    tell = tell or (lambda message: None)
+    start = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix="radfoam-triangulate-"))
+    try:
+        names = _write_images(dataset, work / "images")
+        database = work / "database.db"
+        pairs = neighbour_pairs(dataset.cameras, neighbours)
+        tell(f"triangulating points: SIFT features of {len(names)} views")
+        _extract(database, work / "images", dataset.cameras, names, peak_threshold)
+        tell(f"triangulating points: matching {len(pairs)} view pairs")
+        _match(database, work / "pairs.txt", names, pairs)
+        points, colours = _triangulate(database, work, dataset.cameras, names)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return Triangulation(points, colours, len(pairs), time.perf_counter() - start)
+
+
+def _write_images(dataset, folder: Path) -> list[str]:
+    """8-bit PNGs of the training images, named by index (their database ids then
+    follow the dataset's order)."""
+    from PIL import Image
+
+    folder.mkdir(parents=True)
+    names = []
+    for index, image in enumerate(dataset.images):
+        name = f"{index:06d}.png"
+        pixels = np.clip(np.asarray(image) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        Image.fromarray(pixels).save(folder / name)
+        names.append(name)
+    return names
+
+
+def _extract(
+    database: Path, images: Path, cameras, names: list[str], peak_threshold: float
+) -> None:
+    import pycolmap
+
+    from .ingest import native_stderr_silenced
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.peak_threshold = peak_threshold
+    extraction.num_threads = 1  # ids in name order: see data/ingest.py
+    with native_stderr_silenced():
+        pycolmap.extract_features(
+            database,
+            images,
+            camera_mode=pycolmap.CameraMode.PER_IMAGE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+    # Geometric verification uses the cameras' intrinsics: give it the dataset's, not
+    # the reader's guess from the image size.
+    by_name = dict(zip(names, cameras, strict=True))
+    db = pycolmap.Database.open(database)
+    try:
+        for image in db.read_all_images():
+            camera = db.read_camera(image.camera_id)
+            ours = by_name[image.name]
+            camera.params = [ours.fx, ours.fy, ours.cx, ours.cy]
+            camera.has_prior_focal_length = True
+            db.update_camera(camera)
+    finally:
+        db.close()
+
+
+def _match(database: Path, pair_file: Path, names: list[str], pairs) -> None:
+    import pycolmap
+
+    from .ingest import native_stderr_silenced
+
+    pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pair_file)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0  # see data/ingest.py
+    with native_stderr_silenced():
+        pycolmap.match_image_pairs(
+            database,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
+
+
+def _triangulate(database: Path, work: Path, cameras, names: list[str]):
+    """(P, 3) points and (P, 3) colours in [0, 1] from the matches in ``database`` and
+    the dataset's poses."""
+    import pycolmap
+
+    from .ingest import native_stderr_silenced
+
+    by_name = dict(zip(names, cameras, strict=True))
+    model = pycolmap.Reconstruction()
+    db = pycolmap.Database.open(database)
+    try:
+        for camera in db.read_all_cameras():
+            model.add_camera_with_trivial_rig(camera)
+        for image in db.read_all_images():
+            world_to_camera = np.linalg.inv(by_name[image.name].c2w)
+            pose = pycolmap.Rigid3d(
+                pycolmap.Rotation3d(world_to_camera[:3, :3]), world_to_camera[:3, 3]
+            )
+            posed = pycolmap.Image(
+                name=image.name, camera_id=image.camera_id, image_id=image.image_id
+            )
+            model.add_image_with_trivial_frame(posed, pose)
+    finally:
+        db.close()
+    options = pycolmap.IncrementalPipelineOptions()
+    options.triangulation.random_seed = 0
+    output = work / "model"
+    output.mkdir()
+    with native_stderr_silenced():
+        model = pycolmap.triangulate_points(
+            model, database, work / "images", output, options=options
+        )
+    if model.num_points3D() == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    points = np.array([p.xyz for p in model.points3D.values()], dtype=np.float64)
+    colours = np.array([p.color for p in model.points3D.values()], dtype=np.float64) / 255.0
+    finite = np.isfinite(points).all(axis=1)
+    return points[finite], colours[finite]
