@@ -45,7 +45,7 @@ def main():
     parser.add_argument("--views", type=int, default=150)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--only", nargs="+", help="run only these variants")
-    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=JSON")
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=JSON")
     args = parser.parse_args()
     device = get_device()
     print(f"device: {device.name}")

@@ -152,7 +152,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=1, help="with --resume")
     parser.add_argument("--preset", default="default")
     parser.add_argument("--until", type=float, default=1.0, help="fraction of the iterations")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=JSON")
     parser.add_argument(
         "--stages",
         action="store_true",

@@ -156,7 +156,7 @@ def main() -> None:
     parser.add_argument("--scenes", default="", help="comma-separated (default: all)")
     parser.add_argument("--layout", choices=["blender", "colmap", "sfm", "both"], default="blender")
     parser.add_argument("--preset", default="default")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=JSON")
     parser.add_argument("--tag", default="latest", help="results file name")
     parser.add_argument(
         "--eval-split",

@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--scenes", default="", help="comma-separated (default: all)")
     parser.add_argument("--preset", default="quick")
     parser.add_argument("--eval-split", choices=["test", "val"], default="test")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON")
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=JSON")
     parser.add_argument("--tag", default="fields")
     parser.add_argument(
         "--fields", default=",".join(FIELDS), help="comma-separated (default: both)"
