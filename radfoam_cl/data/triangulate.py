@@ -24,7 +24,10 @@ import numpy as np
 # Each view is matched with this many others, those whose optical axes are closest in
 # direction (centre distance breaking near-ties): exhaustive matching of 80 views is
 # 3,160 pairs, of 300 views 44,850; views that look elsewhere share few features anyway.
-DEFAULT_NEIGHBOURS = 20
+# But not too few: the nearest views have short baselines, and a point needs a wide one
+# to pass the triangulation angle. checker360's 80 views (benchmarks/README.md): 20
+# neighbours, 852 pairs, 934 points; 50, 2,175 pairs, 1,710 points; all 3,160, 2,033.
+DEFAULT_NEIGHBOURS = 50
 # COLMAP's SIFT contrast threshold (its own default).
 DEFAULT_PEAK_THRESHOLD = 0.0067
 # Fewer views or matches than this give no useful points: random init is used instead.
