@@ -194,7 +194,7 @@ def test_renamed_options_still_load():
     assert set(RENAMED_OPTIONS.values()) <= set(TrainConfig.__dataclass_fields__)
 
 
-def test_train_help_states_each_presets_epochs():
+def test_train_help_states_each_presets_epochs_and_pixels_per_point():
     from click.testing import CliRunner
     from radfoam_cl.cli.main import cli
 
@@ -202,3 +202,5 @@ def test_train_help_states_each_presets_epochs():
     text = " ".join(result.output.split())
     for name, preset in PRESETS.items():
         assert f"{name} {preset.epochs:g}" in text, name
+    quick, default, high = (f"{preset.pixels_per_point:g}" for preset in PRESETS.values())
+    assert f"training pixels / {quick}, {default} or {high}" in text
