@@ -210,7 +210,7 @@ def initial_points(
     if len(found.points) < MIN_TRIANGULATED:
         tell(
             f"note: random initial points: triangulation found {len(found.points)} "
-            f"(too few feature matches between the views)"
+            "(too few feature matches between the views)"
         )
         return None
     tell(f"triangulated {len(found.points)} initial points in {found.seconds:.0f} s")
