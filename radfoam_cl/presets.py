@@ -37,9 +37,10 @@ class Preset:
 # +0.35 / -0.22 / -0.45 dB; on the 2-core Xeon issue 9's budget was set on, 16 epochs
 # train checker360 in 26 min and 32 take over 45 (session 11).
 # The quick preset grew 200 -> 100 pixels per point in session 14: twice the points gave
-# checker360, text and glossy +1.0, +0.9 and +0.9 dB on their validation views for
-# 1.6, 1.2 and 1.4x the time, and 1.6x the iterations instead gave checker360 only
-# +0.6 dB; at the default preset's budget the same trade lost 0.6-0.8 dB.
+# checker360, text, glossy and forward +1.0, +0.9, +0.9 and +1.2 dB on their validation
+# views for 1.2-1.6x the time (glassmirror -0.3, noise), and 1.6x the iterations
+# instead gave checker360 only +0.6 dB; at the default preset's budget the same trade
+# lost 0.6-0.8 dB.
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=100),
     "default": Preset(
