@@ -82,18 +82,22 @@ def triangulate(
     problem = triangulation_problem(dataset)
     if problem:
         raise ValueError(f"cannot triangulate points: {problem}")
+    from .ingest import native_stderr_silenced
+
     tell = tell or (lambda message: None)
     start = time.perf_counter()
     work = Path(tempfile.mkdtemp(prefix="radfoam-triangulate-"))
     try:
         names = _write_images(dataset, work / "images")
+        camera_of = dict(zip(names, dataset.cameras, strict=True))
         database = work / "database.db"
         pairs = neighbour_pairs(dataset.cameras, neighbours)
-        tell(f"triangulating points: SIFT features of {len(names)} views")
-        _extract(database, work / "images", dataset.cameras, names, peak_threshold)
-        tell(f"triangulating points: matching {len(pairs)} view pairs")
-        _match(database, work / "pairs.txt", names, pairs)
-        points, colours = _triangulate(database, work, dataset.cameras, names)
+        with native_stderr_silenced():
+            tell(f"triangulating points: SIFT features of {len(names)} views")
+            _extract(database, work / "images", camera_of, peak_threshold)
+            tell(f"triangulating points: matching {len(pairs)} view pairs")
+            _match(database, work / "pairs.txt", names, pairs)
+            points, colours = _triangulate(database, work, camera_of)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return Triangulation(points, colours, len(pairs), time.perf_counter() - start)
@@ -114,35 +118,30 @@ def _write_images(dataset, folder: Path) -> list[str]:
     return names
 
 
-def _extract(
-    database: Path, images: Path, cameras, names: list[str], peak_threshold: float
-) -> None:
+def _extract(database: Path, images: Path, camera_of: dict, peak_threshold: float) -> None:
+    """``camera_of``: our Camera for each image file name."""
     import pycolmap
-
-    from .ingest import native_stderr_silenced
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.sift.peak_threshold = peak_threshold
     extraction.num_threads = 1  # ids in name order: see data/ingest.py
-    with native_stderr_silenced():
-        pycolmap.extract_features(
-            database,
-            images,
-            camera_mode=pycolmap.CameraMode.PER_IMAGE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=pycolmap.Device.cpu,
-        )
+    pycolmap.extract_features(
+        database,
+        images,
+        camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
     # Geometric verification uses the cameras' intrinsics: give it the dataset's, not
     # the reader's guess from the image size.
-    by_name = dict(zip(names, cameras, strict=True))
     db = pycolmap.Database.open(database)
     try:
         for image in db.read_all_images():
             camera = db.read_camera(image.camera_id)
-            ours = by_name[image.name]
+            ours = camera_of[image.name]
             camera.params = [ours.fx, ours.fy, ours.cx, ours.cy]
             camera.has_prior_focal_length = True
             db.update_camera(camera)
@@ -153,37 +152,31 @@ def _extract(
 def _match(database: Path, pair_file: Path, names: list[str], pairs) -> None:
     import pycolmap
 
-    from .ingest import native_stderr_silenced
-
     pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = str(pair_file)
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0  # see data/ingest.py
-    with native_stderr_silenced():
-        pycolmap.match_image_pairs(
-            database,
-            pairing_options=pairing,
-            verification_options=verification,
-            device=pycolmap.Device.cpu,
-        )
+    pycolmap.match_image_pairs(
+        database,
+        pairing_options=pairing,
+        verification_options=verification,
+        device=pycolmap.Device.cpu,
+    )
 
 
-def _triangulate(database: Path, work: Path, cameras, names: list[str]):
+def _triangulate(database: Path, work: Path, camera_of: dict):
     """(P, 3) points and (P, 3) colours in [0, 1] from the matches in ``database`` and
-    the dataset's poses."""
+    the poses of ``camera_of`` (our Camera for each image file name)."""
     import pycolmap
 
-    from .ingest import native_stderr_silenced
-
-    by_name = dict(zip(names, cameras, strict=True))
     model = pycolmap.Reconstruction()
     db = pycolmap.Database.open(database)
     try:
         for camera in db.read_all_cameras():
             model.add_camera_with_trivial_rig(camera)
         for image in db.read_all_images():
-            world_to_camera = np.linalg.inv(by_name[image.name].c2w)
+            world_to_camera = np.linalg.inv(camera_of[image.name].c2w)
             pose = pycolmap.Rigid3d(
                 pycolmap.Rotation3d(world_to_camera[:3, :3]), world_to_camera[:3, 3]
             )
@@ -197,10 +190,7 @@ def _triangulate(database: Path, work: Path, cameras, names: list[str]):
     options.triangulation.random_seed = 0
     output = work / "model"
     output.mkdir()
-    with native_stderr_silenced():
-        model = pycolmap.triangulate_points(
-            model, database, work / "images", output, options=options
-        )
+    model = pycolmap.triangulate_points(model, database, work / "images", output, options=options)
     if model.num_points3D() == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     points = np.array([p.xyz for p in model.points3D.values()], dtype=np.float64)
