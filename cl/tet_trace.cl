@@ -568,6 +568,21 @@ typedef long16 longL;
 #error "LANES must be 8 or 16"
 #endif
 
+/* any() of a lane mask as an OR reduction of its elements (their sign bits): PoCL's
+ * any() on 16 lanes is a chain of extracts with an early-exit branch per pair of lanes
+ * (about 40 instructions), and the packet kernels ask it at every step, the backward's
+ * fixed-point conversion once per value block. */
+INLINE bool any_lanes(intL mask) {
+#if LANES == 16
+    int8 folded8 = mask.lo | mask.hi;
+#else
+    int8 folded8 = mask;
+#endif
+    int4 folded4 = folded8.lo | folded8.hi;
+    int2 folded2 = folded4.lo | folded4.hi;
+    return (folded2.x | folded2.y) < 0;
+}
+
 DEFINE_EDGE_CROSS(edge_cross_lanes, floatL, intL)
 DEFINE_FACE_WEIGHTS(face_weights_lanes, floatL, intL)
 DEFINE_EXIT_CHOICE(exit_choice_lanes, floatL, intL)
@@ -744,13 +759,13 @@ INLINE void segment_integral_lanes(floatL a, floatL b, intL live, floatL *one_mi
     intL moderate = thickness <= 4.0f;
     intL middle = moderate & ~thin;
     floatL r = (floatL)(0.0f), r1 = r, r2 = r, t, t1, t2;
-    if (any(live & thin)) {
+    if (any_lanes(live & thin)) {
         gauss_lanes(GL4_X, GL4_W, 4, a, half_delta, &t, &t1, &t2);
         r = thin ? t : r;
         r1 = thin ? t1 : r1;
         r2 = thin ? t2 : r2;
     }
-    if (any(live & middle)) {
+    if (any_lanes(live & middle)) {
         gauss_lanes(GL8_X, GL8_W, 8, a, half_delta, &t, &t1, &t2);
         r = middle ? t : r;
         r1 = middle ? t1 : r1;
@@ -761,7 +776,7 @@ INLINE void segment_integral_lanes(floatL a, floatL b, intL live, floatL *one_mi
     *m1 = r1;
     *m2 = r2;
     intL thick = ~moderate;
-    if (any(live & thick)) {
+    if (any_lanes(live & thick)) {
         floatL x_max = support_end_lanes(a, half_delta, thickness);
         floatL acc[4], mom1[4], mom2[4];
         for (int j = 0; j < 4; ++j) acc[j] = mom1[j] = mom2[j] = (floatL)(0.0f);
@@ -1097,7 +1112,7 @@ __kernel void tet_trace_forward_packet(const int n_rays,
 
     /* The scalar walk's loop, per lane. */
     live &= (st.tet >= 0) & (steps < max_steps) & (px.transmittance >= transmittance_threshold);
-    while (any(live)) {
+    while (any_lanes(live)) {
         StepL s = step_lanes(&st, live, &ray, points, sigma, sh, tets, neighbors);
         live &= ~s.broken;
         composite_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
@@ -1649,7 +1664,7 @@ __kernel void tet_trace_backward(const int n_rays,
  * tet_trace_backward for LANES rays per work-item: the re-trace walks with step_lanes
  * (the packet forward's step), the segment's gradients and their pull-back to the
  * vertices are the scalar functions' expressions in lanes, and each vertex's gradient
- * is written by the scalar flush_point_gradients, lane by lane, so every fixed-point
+ * goes through a per-work-item table (flush_lanes) in which every fixed-point
  * contribution is the scalar kernel's bit for bit (and the sums, being integer, too).
  * A lane whose ray stopped keeps its state, for the final flush after the loop. */
 
@@ -1868,19 +1883,25 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
  * backward's time.  A small direct-mapped table (slot = id mod GRAD_CACHE; point ids
  * are Morton-ordered, so a packet's vertices spread over the slots) holds each
  * vertex's sums in fixed point: every contribution is converted exactly as
- * atomic_add_fixed converts it (to_fixed_lanes: to_fixed's float operations in lanes,
- * same rounding, same status counts), and
- * integer sums do not depend on their order, so the gradients are the scalar
- * kernel's bit for bit.  A slot is written out (one atomic per nonzero sum) when
+ * atomic_add_fixed converts it (to_fixed_lanes: to_fixed's float operations on a
+ * vector of values, same rounding, same status counts), and integer sums do not depend
+ * on their order, so the gradients are the scalar kernel's bit for bit.  A slot is written out (one atomic per nonzero sum) when
  * another vertex needs it, and all of them at the end. */
 #ifndef GRAD_CACHE
 #define GRAD_CACHE 128
 #endif
 #define GRAD_VALUES (5 + 3 * SH_K) /* position xyz, weight, sigma, SH coefficients */
+/* A flush converts and adds its values LANES at a time in blocks (transpose_lanes turns
+ * the lanes' value vectors into one vector of values per lane); values past the last
+ * block go one by one. A partial block is padded with zeros when it is more than a
+ * quarter full (at 16 lanes: SH 0's 8 values are one block, SH 1's 17 one block and 1). */
+#define GRAD_BLOCKS (GRAD_VALUES / LANES + (GRAD_VALUES % LANES > LANES / 4 ? 1 : 0))
+#define GRAD_BLOCKED (GRAD_BLOCKS * LANES < GRAD_VALUES ? GRAD_BLOCKS * LANES : GRAD_VALUES)
+#define GRAD_ROW (GRAD_BLOCKS * LANES > GRAD_VALUES ? GRAD_BLOCKS * LANES : GRAD_VALUES)
 
 typedef struct {
     int id[GRAD_CACHE]; /* -1: empty */
-    long sum[GRAD_CACHE][GRAD_VALUES];
+    long sum[GRAD_CACHE][GRAD_ROW]; /* past GRAD_VALUES: padding, always 0 */
 } GradCache;
 
 INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) {
@@ -1897,14 +1918,14 @@ INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) 
     cache->id[slot] = -1;
 }
 
-/* to_fixed in lanes: the same float operations in each lane (the same sums bit for
- * bit), one vector conversion instead of LANES scalar ones with their branches; lanes
- * off in `mask` give 0. Rejected values are counted lane by lane, as to_fixed counts. */
-INLINE longL to_fixed_lanes(floatL value, intL mask, __global int *status) {  // [2]
+/* to_fixed of each element of `value` (one lane's values): the same float operations
+ * (the same sums bit for bit), one vector conversion; rejected values are counted one
+ * by one, as to_fixed counts them, and give 0. */
+INLINE longL to_fixed_lanes(floatL value, __global int *status) {  // [2]
     floatL scaled = value * FIXED_POINT_SCALE;
     intL in_range = (scaled > -FIXED_POINT_LIMIT) & (scaled < FIXED_POINT_LIMIT);
-    intL rejected = mask & (value != 0.0f) & ~in_range;
-    if (any(rejected)) {
+    intL rejected = (value != 0.0f) & ~in_range;
+    if (any_lanes(rejected)) {
         int flags[LANES];
         float values[LANES];
         VSTORE_L(rejected, 0, flags);
@@ -1913,30 +1934,43 @@ INLINE longL to_fixed_lanes(floatL value, intL mask, __global int *status) {  //
             if (flags[l]) atomic_inc(&status[values[l] - values[l] == 0.0f ? 1 : 0]);
     }
     floatL rounded = scaled + select((floatL)(-0.5f), (floatL)(0.5f), scaled >= 0.0f);
-    /* Out-of-range lanes are zeroed before the conversion, whose result they would
+    /* Out-of-range elements are zeroed before the conversion, whose result they would
      * leave undefined. */
-    rounded = select((floatL)(0.0f), rounded, mask & in_range);
+    rounded = select((floatL)(0.0f), rounded, in_range);
     return CONVERT_LONG_L(rounded);
 }
 
-/* The sum of a lane vector's elements (halving it down to one), for long and int lanes. */
-#if LANES == 16
-#define HALVE_TO_8(x) ((x).lo + (x).hi)
-#else
-#define HALVE_TO_8(x) (x)
-#endif
-#define DEFINE_SUM_LANES(name, scalar, vectorL)              \
-    INLINE scalar name(vectorL x) {                          \
-        scalar##8 x8 = HALVE_TO_8(x);                        \
-        scalar##4 x4 = x8.lo + x8.hi;                        \
-        scalar##2 x2 = x4.lo + x4.hi;                        \
-        return x2.x + x2.y;                                  \
+/* rows[i] element l -> rows[l] element i, in log2(LANES) stages: stage S swaps bit S of
+ * the row index with bit S of the element index (rows i and i + S trade the halves of
+ * each pair of S-element groups). Vector literals of swizzles: shuffles, in portable
+ * OpenCL C. */
+#define TRANSPOSE_STAGE(S, LOW, HIGH)                    \
+    _Pragma("unroll") for (int i = 0; i < LANES; ++i) {  \
+        if (i & (S)) continue;                           \
+        floatL a = rows[i], b = rows[i + (S)];           \
+        rows[i] = LOW;                                   \
+        rows[i + (S)] = HIGH;                            \
     }
-DEFINE_SUM_LANES(sum_lanes_long, long, longL)
-DEFINE_SUM_LANES(sum_lanes_int, int, intL)
-
-/* The count of lanes set in a mask (a set lane is -1). */
-INLINE int count_lanes(intL mask) { return -sum_lanes_int(mask); }
+INLINE void transpose_lanes(floatL *rows) {  // [LANES]
+#if LANES == 16
+    TRANSPOSE_STAGE(8, (floatL)(a.lo, b.lo), (floatL)(a.hi, b.hi))
+    TRANSPOSE_STAGE(4, (floatL)(a.s0123, b.s0123, a.s89ab, b.s89ab),
+                    (floatL)(a.s4567, b.s4567, a.scdef, b.scdef))
+    TRANSPOSE_STAGE(2, (floatL)(a.s01, b.s01, a.s45, b.s45, a.s89, b.s89, a.scd, b.scd),
+                    (floatL)(a.s23, b.s23, a.s67, b.s67, a.sab, b.sab, a.sef, b.sef))
+    TRANSPOSE_STAGE(1,
+                    (floatL)(a.s0, b.s0, a.s2, b.s2, a.s4, b.s4, a.s6, b.s6, a.s8, b.s8, a.sa,
+                             b.sa, a.sc, b.sc, a.se, b.se),
+                    (floatL)(a.s1, b.s1, a.s3, b.s3, a.s5, b.s5, a.s7, b.s7, a.s9, b.s9, a.sb,
+                             b.sb, a.sd, b.sd, a.sf, b.sf))
+#else
+    TRANSPOSE_STAGE(4, (floatL)(a.lo, b.lo), (floatL)(a.hi, b.hi))
+    TRANSPOSE_STAGE(2, (floatL)(a.s01, b.s01, a.s45, b.s45), (floatL)(a.s23, b.s23, a.s67, b.s67))
+    TRANSPOSE_STAGE(1, (floatL)(a.s0, b.s0, a.s2, b.s2, a.s4, b.s4, a.s6, b.s6),
+                    (floatL)(a.s1, b.s1, a.s3, b.s3, a.s5, b.s5, a.s7, b.s7))
+#endif
+}
+#undef TRANSPOSE_STAGE
 
 /* The table slot of `point`, written out and cleared first if another point holds it. */
 INLINE long *cache_slot(GradCache *cache, const GradTargets *out, int point) {
@@ -1944,53 +1978,52 @@ INLINE long *cache_slot(GradCache *cache, const GradTargets *out, int point) {
     if (cache->id[slot] != point) {
         cache_write_out(cache, slot, out);
         cache->id[slot] = point;
-        for (int i = 0; i < GRAD_VALUES; ++i) cache->sum[slot][i] = 0;
+        for (int i = 0; i < GRAD_ROW; ++i) cache->sum[slot][i] = 0;
     }
     return cache->sum[slot];
 }
 
-/* flush_vertex for the lanes in `mask` into the table: the contributions converted in
- * lanes, then, for each distinct vertex among the lanes (a 4x4 tile's lanes drop ~3
- * lanes' worth of the same vertex at a step), the sum over its lanes added to its slot
- * once: integer sums, so the same as adding lane by lane. */
+/* flush_vertex for the lanes in `mask` into the table. The values are computed in lanes
+ * (one vector per value), transposed into one vector per lane, and each live lane's
+ * values converted and added to its vertex's slot a block at a time: every contribution
+ * converted as to_fixed converts it, integer sums, so the same as adding value by value
+ * (the scalar kernel's sums bit for bit). Dead lanes' values are never read. */
 INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, const VertexL *v,
                         const VertexGradL *g, const RayL *ray) {
-    if (!any(mask)) return;
+    if (!any_lanes(mask)) return;
     __global int *status = out->status;
-    long fixed[GRAD_VALUES][LANES];
-    VSTORE_LONG_L(to_fixed_lanes(g->px, mask, status), 0, fixed[0]);
-    VSTORE_LONG_L(to_fixed_lanes(g->py, mask, status), 0, fixed[1]);
-    VSTORE_LONG_L(to_fixed_lanes(g->pz, mask, status), 0, fixed[2]);
-    VSTORE_LONG_L(to_fixed_lanes(g->weight, mask, status), 0, fixed[3]);
-    VSTORE_LONG_L(to_fixed_lanes(g->sigma, mask, status), 0, fixed[4]);
     floatL zero = (floatL)(0.0f);
     floatL gr = select(zero, g->r, (v->unclamped & 1) != 0);
     floatL gg = select(zero, g->g, (v->unclamped & 2) != 0);
     floatL gb = select(zero, g->b, (v->unclamped & 4) != 0);
+    floatL values[GRAD_ROW];
+    values[0] = g->px;
+    values[1] = g->py;
+    values[2] = g->pz;
+    values[3] = g->weight;
+    values[4] = g->sigma;
     for (int k = 0; k < SH_K; ++k) {
-        VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gr, mask, status), 0, fixed[5 + 3 * k]);
-        VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gg, mask, status), 0, fixed[6 + 3 * k]);
-        VSTORE_LONG_L(to_fixed_lanes(ray->basis[k] * gb, mask, status), 0, fixed[7 + 3 * k]);
+        values[5 + 3 * k] = ray->basis[k] * gr;
+        values[6 + 3 * k] = ray->basis[k] * gg;
+        values[7 + 3 * k] = ray->basis[k] * gb;
     }
-    int id[LANES];
+    for (int i = GRAD_VALUES; i < GRAD_ROW; ++i) values[i] = zero;
+    for (int b = 0; b < GRAD_BLOCKS; ++b) transpose_lanes(values + b * LANES);
+    /* The values past the blocks, one lane at a time. */
+    float rest[GRAD_VALUES - GRAD_BLOCKED + 1][LANES];
+    for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i) VSTORE_L(values[i], 0, rest[i - GRAD_BLOCKED]);
+    int id[LANES], live[LANES];
     VSTORE_L(v->id, 0, id);
-    intL todo = mask;
+    VSTORE_L(mask, 0, live);
     for (int l = 0; l < LANES; ++l) {
-        int left[LANES];
-        VSTORE_L(todo, 0, left);
-        if (!left[l]) continue;
-        int point = id[l];
-        intL same = todo & (v->id == point);
-        todo &= ~same;
-        long *sum = cache_slot(cache, out, point);
-        if (count_lanes(same) == 1) {
-            for (int i = 0; i < GRAD_VALUES; ++i) sum[i] += fixed[i][l];
-        } else {
-            longL keep = CONVERT_LONG_L(same); /* sign-extended: -1 where set */
-            for (int i = 0; i < GRAD_VALUES; ++i)
-                sum[i] += sum_lanes_long(VLOAD_LONG_L(0, fixed[i]) & keep);
+        if (!live[l]) continue;
+        long *sum = cache_slot(cache, out, id[l]);
+        for (int b = 0; b < GRAD_BLOCKS; ++b) {
+            longL fixed = to_fixed_lanes(values[b * LANES + l], status);
+            VSTORE_LONG_L(VLOAD_LONG_L(0, sum + b * LANES) + fixed, 0, sum + b * LANES);
         }
-        if (!any(todo)) break;
+        for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i)
+            sum[i] += to_fixed(rest[i - GRAD_BLOCKED][l], status);
     }
 }
 
@@ -2106,7 +2139,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
 
     intL live = started & (st.tet >= 0) & (steps < max_steps) &
                 (px.transmittance >= transmittance_threshold);
-    while (any(live)) {
+    while (any_lanes(live)) {
         StepL s = step_lanes(&st, live, &ray, points, sigma, sh, tets, neighbors);
         live &= ~s.broken;
         SegmentGradL g = segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
