@@ -115,3 +115,6 @@ def ingest(
         f"{result.n_points} SfM points; dataset in {result.root} "
         f"({time.perf_counter() - t0:.0f} s)"
     )
+    warning = result.registration_warning()
+    if warning:
+        click.echo(warning, err=True)

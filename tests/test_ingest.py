@@ -132,3 +132,48 @@ def test_bad_photo_folders(tmp_path):
     existing = tmp_path / "noise"
     with pytest.raises(IngestError, match=r"noise: already exists"):
         ingest(corrupt, existing)
+
+
+def test_too_few_registered_photos_fail_and_leave_nothing(tmp_path, monkeypatch):
+    """A model of fewer than MIN_REGISTERED photos is no dataset: one line, no folder."""
+    import radfoam_cl.data.ingest as ingest_module
+
+    class TwoPhotoModel:
+        def num_reg_images(self):
+            return 2
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(4):
+        write_image(photos / f"{i}.png", rng.uniform(0, 1, (64, 64, 3)))
+    monkeypatch.setattr(ingest_module, "_map", lambda *args: {0: TwoPhotoModel()})
+    result = CliRunner().invoke(cli, ["ingest", str(photos), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert "SfM registered only 2 of 4 photos" in result.output
+    assert "Traceback" not in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]
+
+
+def test_ingest_warns_when_many_photos_are_left_unposed(tmp_path, monkeypatch):
+    from radfoam_cl.data.ingest import WARN_REGISTERED_SHARE, IngestResult
+
+    def result(registered, photos=100):
+        return IngestResult(tmp_path / "out", photos, registered, 500, {})
+
+    assert result(100).registration_warning() is None
+    assert result(int(WARN_REGISTERED_SHARE * 100)).registration_warning() is None
+    warning = result(57).registration_warning()
+    assert "posed only 57 of 100 photos" in warning and "43 are left out" in warning
+    assert "--sift-threshold" in warning
+
+    import radfoam_cl.cli.ingest as ingest_command
+
+    monkeypatch.setattr(ingest_command, "run_ingest", lambda *args, **kwargs: result(57))
+    (tmp_path / "photos").mkdir()
+    output = CliRunner().invoke(
+        cli, ["ingest", str(tmp_path / "photos"), "--out", str(tmp_path / "out"), "--quiet"]
+    )
+    assert output.exit_code == 0, output.output
+    assert "registered 57 of 100 images" in output.output
+    assert "warning: SfM posed only 57 of 100 photos" in output.output

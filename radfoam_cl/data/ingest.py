@@ -39,6 +39,13 @@ CAMERA_MODELS = (
     "RADIAL_FISHEYE",
 )
 
+# Fewer registered photos than this is no dataset: SfM found almost no matches.
+MIN_REGISTERED = 3
+# `radfoam ingest` warns when SfM posed less than this share of the photos (good
+# captures register nearly all; the 200-pixel renders of benchmarks/scenes with
+# checkerboards and text register 2-75%, and train poorly on what is left).
+WARN_REGISTERED_SHARE = 0.8
+
 log = logging.getLogger(__name__)
 
 
@@ -61,6 +68,18 @@ class IngestResult:
     n_registered: int
     n_points: int
     seconds: dict
+
+    def registration_warning(self) -> str | None:
+        """A one-line warning when SfM left many photos without a pose, else None."""
+        missing = self.n_photos - self.n_registered
+        if self.n_registered >= WARN_REGISTERED_SHARE * self.n_photos:
+            return None
+        return (
+            f"warning: SfM posed only {self.n_registered} of {self.n_photos} photos; the other "
+            f"{missing} are left out of the dataset. Repeated patterns (checkerboards, text), "
+            "weak texture, small images or little overlap between neighbours give few "
+            "matches: try a lower --sift-threshold (e.g. 0.002), or more, overlapping photos"
+        )
 
 
 def list_photos(photos: Path) -> list[str]:
@@ -261,6 +280,12 @@ def _ingest(
                 "the photos: they need overlap and texture)"
             )
         model = max(models.values(), key=lambda m: m.num_reg_images())
+        if model.num_reg_images() < MIN_REGISTERED:
+            raise IngestError(
+                f"{photos}: SfM registered only {model.num_reg_images()} of {len(names)} "
+                "photos (too few feature matches between them: repeated patterns, weak "
+                "texture or little overlap); try a lower --sift-threshold"
+            )
         sparse = work / "sparse" / "0"
         sparse.mkdir(parents=True)
         model.write_binary(str(sparse))
