@@ -1885,8 +1885,9 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
  * vertex's sums in fixed point: every contribution is converted exactly as
  * atomic_add_fixed converts it (to_fixed_lanes: to_fixed's float operations on a
  * vector of values, same rounding, same status counts), and integer sums do not depend
- * on their order, so the gradients are the scalar kernel's bit for bit.  A slot is written out (one atomic per nonzero sum) when
- * another vertex needs it, and all of them at the end. */
+ * on their order, so the gradients are the scalar kernel's bit for bit.  A slot is
+ * written out (one atomic per nonzero sum) when another vertex needs it, and all of
+ * them at the end. */
 #ifndef GRAD_CACHE
 #define GRAD_CACHE 128
 #endif
