@@ -56,8 +56,10 @@ def main():
         for camera, window, cotangent in crops:
             traced = trace_camera(foam, camera, (0.5, 0.5, 0.5), device=device, window=window)
             traced.backward(cotangent)
-            forward += traced.kernel_seconds["trace"]
-            backward += traced.kernel_seconds["backward"]
+            # (with the packet kernels' vertex rows, packed before each: rendering.py)
+            seconds = traced.kernel_seconds
+            forward += seconds["trace"] + seconds.get("forward_vertex_rows", 0.0)
+            backward += seconds["backward"] + seconds.get("backward_vertex_rows", 0.0)
             steps += int(traced.output().steps.sum())
         if best is None or forward + backward < sum(best[:2]):
             best = (forward, backward, steps)

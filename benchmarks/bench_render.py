@@ -80,13 +80,14 @@ def compare_native(args, device) -> None:
                 result = driver.run_trace(exe, scene, rays, out_path, threads=2, reps=3)
                 native_best = min(native_best, min(result["times"]))
                 traced = rf.trace(foam, origins, dirs, device=device)
-                ours_best = min(ours_best, traced.kernel_seconds["trace"])
+                seconds = traced.kernel_seconds
+                ours_best = min(ours_best, seconds["trace"] + seconds.get("forward_vertex_rows", 0))
             ours = traced.output()
             rgb, alpha, _, steps = driver.read_out(out_path)
             native_rate = steps.sum() / native_best / 1e6
             ours_rate = ours.steps.sum() / ours_best / 1e6
             print(
-                f"[{name:7s}] native {native_rate:6.1f} M tet-steps/s, ours (trace kernel) "
+                f"[{name:7s}] native {native_rate:6.1f} M tet-steps/s, ours (trace + vertex rows) "
                 f"{ours_rate:6.1f} M: ratio {ours_rate / native_rate:.2f}; steps/ray "
                 f"{steps.mean():.1f} vs {ours.steps.mean():.1f}; max |rgb diff| "
                 f"{np.abs(rgb - ours.rgb).max():.1e}, |alpha diff| "
@@ -126,12 +127,13 @@ def main():
                 best = out
         steps = int(best.steps.sum())
         kernel = sum(best.kernel_seconds.values())
-        trace = best.kernel_seconds["trace"]
+        # The trace kernel with the packet kernels' vertex rows packed before it.
+        trace = best.kernel_seconds["trace"] + best.kernel_seconds.get("forward_vertex_rows", 0.0)
         rays = camera.n_pixels
         print(
             f"[{name:7s}] {rays / best.total_seconds / 1e6:6.3f} M rays/s  "
             f"{steps / best.total_seconds / 1e6:6.2f} M {args.field}-steps/s (whole call)  "
-            f"{steps / trace / 1e6:6.2f} M {args.field}-steps/s (trace kernel)  "
+            f"{steps / trace / 1e6:6.2f} M {args.field}-steps/s (trace kernel, rows)  "
             f"{steps / rays:6.1f} steps/ray  alpha {best.alpha.mean():.3f}"
         )
         parts = "  ".join(f"{k} {v * 1e3:.1f}" for k, v in best.kernel_seconds.items())
@@ -157,7 +159,9 @@ def time_backward(foam, camera, device, repeats: int, rng) -> None:
         t0 = time.perf_counter()
         traced.backward(grad_rgb)
         backward_call = time.perf_counter() - t0
-        times = (traced.kernel_seconds["trace"], traced.kernel_seconds["backward"],
+        seconds = traced.kernel_seconds
+        times = (seconds["trace"] + seconds.get("forward_vertex_rows", 0.0),
+                 seconds["backward"] + seconds.get("backward_vertex_rows", 0.0),
                  forward_call, backward_call)  # fmt: skip
         if best is None or sum(times) < sum(best):
             best = times

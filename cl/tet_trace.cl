@@ -532,8 +532,9 @@ __kernel void tet_trace_forward(const int n_rays,
  * lanes when their walks take different numbers of steps.  Here one work-item walks
  * LANES rays in lock step, each value of the walk a vector with one lane per ray; a
  * lane whose ray has finished (left the mesh, faded, hit the step cap) is masked off
- * and the packet goes on while any lane is live.  Vertex data are gathered lane by
- * lane.  The edge tests, exit choice, face weights, ray and SH bases, exponentials and
+ * and the packet goes on while any lane is live.  Each lane loads its vertex's row
+ * (pack_vertex_rows), and its tet's row (tet_rows), and transposes put the values in
+ * lanes.  The edge tests, exit choice, face weights, ray and SH bases, exponentials and
  * thick-segment support are the scalar walk's own macros instantiated for the lane
  * type, and every other expression is written in the scalar walk's order, so the
  * images are the scalar kernel's bit for bit (tests/test_render.py).  The start of
@@ -583,6 +584,76 @@ INLINE bool any_lanes(intL mask) {
     return (folded2.x | folded2.y) < 0;
 }
 
+/* rows[i] element l -> rows[l] element i, in log2(LANES) stages: stage S swaps bit S of
+ * the row index with bit S of the element index (rows i and i + S trade the halves of
+ * each pair of S-element groups). Vector literals of swizzles: shuffles, in portable
+ * OpenCL C. The stages below 8 keep to groups of 8 elements, so they alone transpose
+ * 8 rows within each group of 8 elements (transpose_groups_of_8). */
+#define TRANSPOSE_STAGE(T, ROWS, S, LOW, HIGH)            \
+    _Pragma("unroll") for (int i = 0; i < (ROWS); ++i) {  \
+        if (i & (S)) continue;                            \
+        T a = rows[i], b = rows[i + (S)];                 \
+        rows[i] = LOW;                                    \
+        rows[i + (S)] = HIGH;                             \
+    }
+#if LANES == 16
+#define TRANSPOSE_WITHIN_8(T, ROWS)                                                           \
+    TRANSPOSE_STAGE(T, ROWS, 4, (T)(a.s0123, b.s0123, a.s89ab, b.s89ab),                      \
+                    (T)(a.s4567, b.s4567, a.scdef, b.scdef))                                  \
+    TRANSPOSE_STAGE(T, ROWS, 2, (T)(a.s01, b.s01, a.s45, b.s45, a.s89, b.s89, a.scd, b.scd), \
+                    (T)(a.s23, b.s23, a.s67, b.s67, a.sab, b.sab, a.sef, b.sef))              \
+    TRANSPOSE_STAGE(T, ROWS, 1,                                                               \
+                    (T)(a.s0, b.s0, a.s2, b.s2, a.s4, b.s4, a.s6, b.s6, a.s8, b.s8, a.sa,     \
+                        b.sa, a.sc, b.sc, a.se, b.se),                                        \
+                    (T)(a.s1, b.s1, a.s3, b.s3, a.s5, b.s5, a.s7, b.s7, a.s9, b.s9, a.sb,     \
+                        b.sb, a.sd, b.sd, a.sf, b.sf))
+#else
+#define TRANSPOSE_WITHIN_8(T, ROWS)                                                            \
+    TRANSPOSE_STAGE(T, ROWS, 4, (T)(a.lo, b.lo), (T)(a.hi, b.hi))                              \
+    TRANSPOSE_STAGE(T, ROWS, 2, (T)(a.s01, b.s01, a.s45, b.s45), (T)(a.s23, b.s23, a.s67, b.s67)) \
+    TRANSPOSE_STAGE(T, ROWS, 1, (T)(a.s0, b.s0, a.s2, b.s2, a.s4, b.s4, a.s6, b.s6),           \
+                    (T)(a.s1, b.s1, a.s3, b.s3, a.s5, b.s5, a.s7, b.s7))
+#endif
+INLINE void transpose_lanes(floatL *rows) {  // [LANES]
+#if LANES == 16
+    TRANSPOSE_STAGE(floatL, LANES, 8, (floatL)(a.lo, b.lo), (floatL)(a.hi, b.hi))
+#endif
+    TRANSPOSE_WITHIN_8(floatL, LANES)
+}
+
+/* rows[i] element 8g + l -> rows[l] element 8g + i, for rows i, l < 8 and each group g. */
+INLINE void transpose_groups_of_8(intL *rows) {  // [8]
+    TRANSPOSE_WITHIN_8(intL, 8)
+}
+#undef TRANSPOSE_WITHIN_8
+#undef TRANSPOSE_STAGE
+
+/* Each point's row of the packet walks' vertex loads (pack_vertex_rows): position,
+ * density and SH coefficients side by side, padded to whole blocks of LANES floats.
+ * A lane then loads its vertex in VERTEX_ROW / LANES vector loads, and a transpose
+ * per block turns them into one vector per value, where separate arrays cost one
+ * scalar load and insert per value and lane (at SH 1: 16 loads instead of 256). */
+#define VERTEX_VALUES (4 + 3 * SH_K)
+#define VERTEX_ROW (((VERTEX_VALUES + LANES - 1) / LANES) * LANES)
+
+__kernel void pack_vertex_rows(const int n_points,
+                               __global const float4 *points,  // [N] xyz
+                               __global const float *sigma,    // [N]
+                               __global const float *sh,       // [N, SH_K, 3]
+                               __global float *rows) {         // [N, VERTEX_ROW]
+    int i = get_global_id(0);
+    if (i >= n_points) return;
+    float4 p = points[i];
+    __global float *row = rows + (size_t)i * VERTEX_ROW;
+    row[0] = p.x;
+    row[1] = p.y;
+    row[2] = p.z;
+    row[3] = sigma[i];
+    __global const float *coefficients = sh + (size_t)i * (3 * SH_K);
+    for (int j = 0; j < 3 * SH_K; ++j) row[4 + j] = coefficients[j];
+    for (int j = VERTEX_VALUES; j < VERTEX_ROW; ++j) row[j] = 0.0f;
+}
+
 DEFINE_EDGE_CROSS(edge_cross_lanes, floatL, intL)
 DEFINE_FACE_WEIGHTS(face_weights_lanes, floatL, intL)
 DEFINE_EXIT_CHOICE(exit_choice_lanes, floatL, intL)
@@ -595,32 +666,22 @@ DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg_lanes, floatL, intL, CONVERT_INT_L,
 
 INLINE floatL clamp0_lanes(floatL a) { return a > 0.0f ? a : (floatL)(0.0f); }
 
-/* Lane-by-lane loads: index[l] of base, for every lane l. */
-INLINE floatL gather_float(__global const float *base, intL index) {
-    int id[LANES];
-    float value[LANES];
-    VSTORE_L(index, 0, id);
+/* Each lane's tet row (tet_rows: the tet's four vertices, then its four neighbours)
+ * in lanes: value[j] holds element j of every lane's row. Loaded 8 ints a lane (at 16
+ * lanes two lanes' rows to a vector: lane l and lane l + 8), then transposed. */
+INLINE void load_tet_lanes(__global const int *tet_rows, intL tet, intL *value) {  // [T, 8]; [8]
+    int ids[LANES];
+    VSTORE_L(tet, 0, ids);
 #pragma unroll
-    for (int l = 0; l < LANES; ++l) value[l] = base[id[l]];
-    return VLOAD_L(0, value);
-}
-
-INLINE void gather_int4(__global const int4 *base, intL index, intL *x, intL *y, intL *z,
-                        intL *w) {
-    int id[LANES], vx[LANES], vy[LANES], vz[LANES], vw[LANES];
-    VSTORE_L(index, 0, id);
-#pragma unroll
-    for (int l = 0; l < LANES; ++l) {
-        int4 v = base[id[l]];
-        vx[l] = v.x;
-        vy[l] = v.y;
-        vz[l] = v.z;
-        vw[l] = v.w;
+    for (int l = 0; l < 8; ++l) {
+        __global const int *row = tet_rows + 8 * (size_t)ids[l];
+#if LANES == 16
+        value[l] = (intL)(vload8(0, row), vload8(0, tet_rows + 8 * (size_t)ids[l + 8]));
+#else
+        value[l] = vload8(0, row);
+#endif
     }
-    *x = VLOAD_L(0, vx);
-    *y = VLOAD_L(0, vy);
-    *z = VLOAD_L(0, vz);
-    *w = VLOAD_L(0, vw);
+    transpose_groups_of_8(value);
 }
 
 /* A ray vertex (RayVertex) in lanes. */
@@ -635,41 +696,36 @@ typedef struct {
     floatL basis[SH_K];
 } RayL;
 
-/* make_vertex, in lanes: projection, density, clamped SH colour (sh_colour's order). */
+/* make_vertex, in lanes: projection, density, clamped SH colour (sh_colour's order),
+ * from the vertices' rows (pack_vertex_rows). */
 INLINE VertexL make_vertex_lanes(intL id, const RayL *ray,
-                                 __global const float4 *points,  // [N]
-                                 __global const float *sigma,    // [N]
-                                 __global const float *sh) {     // [N, SH_K, 3]
+                                 __global const float *vertex_rows) {  // [N, VERTEX_ROW]
     VertexL v;
     v.id = id;
     int ids[LANES];
-    float xs[LANES], ys[LANES], zs[LANES], sigmas[LANES];
     VSTORE_L(id, 0, ids);
+    floatL value[VERTEX_ROW]; /* value i of every lane's vertex */
 #pragma unroll
-    for (int l = 0; l < LANES; ++l) {
-        float4 p = points[ids[l]];
-        xs[l] = p.x;
-        ys[l] = p.y;
-        zs[l] = p.z;
-        sigmas[l] = sigma[ids[l]];
+    for (int b = 0; b < VERTEX_ROW / LANES; ++b) {
+#pragma unroll
+        for (int l = 0; l < LANES; ++l)
+            value[b * LANES + l] = VLOAD_L(0, vertex_rows + (size_t)ids[l] * VERTEX_ROW + b * LANES);
+        transpose_lanes(value + b * LANES);
     }
-    floatL px = VLOAD_L(0, xs) - ray->ox, py = VLOAD_L(0, ys) - ray->oy,
-           pz = VLOAD_L(0, zs) - ray->oz;
+    floatL px = value[0] - ray->ox, py = value[1] - ray->oy, pz = value[2] - ray->oz;
     v.qx = ray->e1x * px + ray->e1y * py + ray->e1z * pz;
     v.qy = ray->e2x * px + ray->e2y * py + ray->e2z * pz;
     v.z = ray->dx * px + ray->dy * py + ray->dz * pz;
-    v.sigma = VLOAD_L(0, sigmas);
+    v.sigma = value[3];
     floatL partial[3][4];
 #pragma unroll
     for (int c = 0; c < 3; ++c)
 #pragma unroll
         for (int j = 0; j < 4; ++j) partial[c][j] = (floatL)(0.0f);
-    intL base = id * (SH_K * 3);
 #pragma unroll
     for (int k = 0; k < SH_K; ++k)
 #pragma unroll
-        for (int c = 0; c < 3; ++c)
-            partial[c][k % 4] += ray->basis[k] * gather_float(sh, base + (3 * k + c));
+        for (int c = 0; c < 3; ++c) partial[c][k % 4] += ray->basis[k] * value[4 + 3 * k + c];
     floatL raw[3];
 #pragma unroll
     for (int c = 0; c < 3; ++c)
@@ -1003,15 +1059,13 @@ typedef struct {
 } StepL;
 
 INLINE StepL step_lanes(const WalkStateL *st, intL live, const RayL *ray,
-                        __global const float4 *points,   // [N]
-                        __global const float *sigma,     // [N]
-                        __global const float *sh,        // [N, SH_K, 3]
-                        __global const int4 *tets,       // [T]
-                        __global const int4 *neighbors) {  // [T]
+                        __global const float *vertex_rows,  // [N, VERTEX_ROW]
+                        __global const int *tet_rows) {     // [T, 8]
     StepL s;
     intL tet = live ? st->tet : (intL)(0);
-    intL t0, t1, t2, t3;
-    gather_int4(tets, tet, &t0, &t1, &t2, &t3);
+    intL row[8];
+    load_tet_lanes(tet_rows, tet, row);
+    intL t0 = row[0], t1 = row[1], t2 = row[2], t3 = row[3];
     intL id_a = st->face[0].id, id_b = st->face[1].id, id_c = st->face[2].id;
 #define IS_NEW(T) (((T) != id_a) & ((T) != id_b) & ((T) != id_c))
     intL new0 = IS_NEW(t0), new1 = IS_NEW(t1), new2 = IS_NEW(t2), new3 = IS_NEW(t3);
@@ -1019,7 +1073,7 @@ INLINE StepL step_lanes(const WalkStateL *st, intL live, const RayL *ray,
     /* The last new slot's vertex, as the scalar loop finds it. */
     intL id_n = new3 ? t3 : (new2 ? t2 : (new1 ? t1 : t0));
     s.broken = ~(new0 | new1 | new2 | new3);
-    s.n = make_vertex_lanes(id_n, ray, points, sigma, sh);
+    s.n = make_vertex_lanes(id_n, ray, vertex_rows);
     exit_choice_lanes(vertex_cross_lanes(&s.n, &st->face[0]),
                       vertex_cross_lanes(&s.n, &st->face[1]),
                       vertex_cross_lanes(&s.n, &st->face[2]), &s.drop, &s.xk, &s.yk);
@@ -1029,9 +1083,7 @@ INLINE StepL step_lanes(const WalkStateL *st, intL live, const RayL *ray,
                               vertex_cross_lanes(&s.y, &s.n), vertex_cross_lanes(&s.n, &s.x));
     s.t_out = s.exit.t > st->entry.t ? s.exit.t : st->entry.t;
     intL id_drop = s.drop == 0 ? id_a : (s.drop == 1 ? id_b : id_c);
-    intL m0, m1, m2, m3;
-    gather_int4(neighbors, tet, &m0, &m1, &m2, &m3);
-    s.next = id_drop == t0 ? m0 : (id_drop == t1 ? m1 : (id_drop == t2 ? m2 : m3));
+    s.next = id_drop == t0 ? row[4] : (id_drop == t1 ? row[5] : (id_drop == t2 ? row[6] : row[7]));
     return s;
 }
 
@@ -1064,6 +1116,8 @@ __kernel void tet_trace_forward_packet(const int n_rays,
                                        __global float *out_depth,     // [R]
                                        __global float *out_depth_sq,  // [R]
                                        __global int *out_steps,       // [R]
+                                       __global const float *vertex_rows,  // [N, VERTEX_ROW]
+                                       __global const int *tet_rows,       // [T, 8]
                                        const int tile_width) {  /* packet_ray; 0: in order */
     int first = get_global_id(0) * LANES;
     if (first >= n_rays) return;
@@ -1113,7 +1167,7 @@ __kernel void tet_trace_forward_packet(const int n_rays,
     /* The scalar walk's loop, per lane. */
     live &= (st.tet >= 0) & (steps < max_steps) & (px.transmittance >= transmittance_threshold);
     while (any_lanes(live)) {
-        StepL s = step_lanes(&st, live, &ray, points, sigma, sh, tets, neighbors);
+        StepL s = step_lanes(&st, live, &ray, vertex_rows, tet_rows);
         live &= ~s.broken;
         composite_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
         advance_lanes(&st, &s, live);
@@ -1941,37 +1995,6 @@ INLINE longL to_fixed_lanes(floatL value, __global int *status) {  // [2]
     return CONVERT_LONG_L(rounded);
 }
 
-/* rows[i] element l -> rows[l] element i, in log2(LANES) stages: stage S swaps bit S of
- * the row index with bit S of the element index (rows i and i + S trade the halves of
- * each pair of S-element groups). Vector literals of swizzles: shuffles, in portable
- * OpenCL C. */
-#define TRANSPOSE_STAGE(S, LOW, HIGH)                    \
-    _Pragma("unroll") for (int i = 0; i < LANES; ++i) {  \
-        if (i & (S)) continue;                           \
-        floatL a = rows[i], b = rows[i + (S)];           \
-        rows[i] = LOW;                                   \
-        rows[i + (S)] = HIGH;                            \
-    }
-INLINE void transpose_lanes(floatL *rows) {  // [LANES]
-#if LANES == 16
-    TRANSPOSE_STAGE(8, (floatL)(a.lo, b.lo), (floatL)(a.hi, b.hi))
-    TRANSPOSE_STAGE(4, (floatL)(a.s0123, b.s0123, a.s89ab, b.s89ab),
-                    (floatL)(a.s4567, b.s4567, a.scdef, b.scdef))
-    TRANSPOSE_STAGE(2, (floatL)(a.s01, b.s01, a.s45, b.s45, a.s89, b.s89, a.scd, b.scd),
-                    (floatL)(a.s23, b.s23, a.s67, b.s67, a.sab, b.sab, a.sef, b.sef))
-    TRANSPOSE_STAGE(1,
-                    (floatL)(a.s0, b.s0, a.s2, b.s2, a.s4, b.s4, a.s6, b.s6, a.s8, b.s8, a.sa,
-                             b.sa, a.sc, b.sc, a.se, b.se),
-                    (floatL)(a.s1, b.s1, a.s3, b.s3, a.s5, b.s5, a.s7, b.s7, a.s9, b.s9, a.sb,
-                             b.sb, a.sd, b.sd, a.sf, b.sf))
-#else
-    TRANSPOSE_STAGE(4, (floatL)(a.lo, b.lo), (floatL)(a.hi, b.hi))
-    TRANSPOSE_STAGE(2, (floatL)(a.s01, b.s01, a.s45, b.s45), (floatL)(a.s23, b.s23, a.s67, b.s67))
-    TRANSPOSE_STAGE(1, (floatL)(a.s0, b.s0, a.s2, b.s2, a.s4, b.s4, a.s6, b.s6),
-                    (floatL)(a.s1, b.s1, a.s3, b.s3, a.s5, b.s5, a.s7, b.s7))
-#endif
-}
-#undef TRANSPOSE_STAGE
 
 /* The table slot of `point`, written out and cleared first if another point holds it. */
 INLINE long *cache_slot(GradCache *cache, const GradTargets *out, int point) {
@@ -2051,6 +2074,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                                         __global long *grad_sigma,   // [N] fixed point
                                         __global long *grad_sh,      // [N, SH_K, 3] fixed pt
                                         __global int *status,        // [2]
+                                        __global const float *vertex_rows,  // [N, VERTEX_ROW]
+                                        __global const int *tet_rows,       // [T, 8]
                                         const int tile_width) {  /* packet_ray; 0: in order */
     int first = get_global_id(0) * LANES;
     if (first >= n_rays) return;
@@ -2141,7 +2166,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     intL live = started & (st.tet >= 0) & (steps < max_steps) &
                 (px.transmittance >= transmittance_threshold);
     while (any_lanes(live)) {
-        StepL s = step_lanes(&st, live, &ray, points, sigma, sh, tets, neighbors);
+        StepL s = step_lanes(&st, live, &ray, vertex_rows, tet_rows);
         live &= ~s.broken;
         SegmentGradL g = segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
         /* Entry point: finish its gradient and pull it back to the entry face. */

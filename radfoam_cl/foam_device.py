@@ -31,7 +31,18 @@ class FoamOnDevice:
             **foam.field_model.upload_mesh(foam.mesh, upload),
             **foam.field_model.upload_topology(foam.mesh, upload),
         }
+        self._upload = upload
+        self._packet_buffers: dict | None = None
         self._grads: dict | None = None
+
+    def packet_buffers(self) -> dict:
+        """The topology only the packet kernels read (Field.packet_topology), uploaded
+        on first use: devices that never walk packets never hold it."""
+        if self._packet_buffers is None:
+            self._packet_buffers = self.foam.field_model.packet_topology(
+                self.foam.mesh, self._upload
+            )
+        return self._packet_buffers
 
     def gradient_buffers(self) -> dict:
         """Where the backward pass accumulates (fixed point) and the float gradients it

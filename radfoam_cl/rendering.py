@@ -249,15 +249,45 @@ class TracedRays:
         training step's few thousand rays make only a few hundred packets: groups of 64
         would leave one of two cores idle for a third of the time); the depth quantiles
         are traced by the scalar kernels only. The last item: the packet kernels' extra
-        arguments (the tile width, see ``tile_width``)."""
+        arguments (the vertex rows, _vertex_rows, the field's packet_arguments and the
+        tile width, ``tile_width``)."""
         lanes = self.device.packet_lanes
         field = self.foam.field_model
         if lanes > 1 and field.supports_packets and self.quantile_levels_buf is None:
             kernel = self.device.kernel(field.stage, f"{field.stage}_{direction}_packet",
                                         LANES=lanes, **self._defines())  # fmt: skip
             local_size = self.device.local_size(kernel, PACKET_LOCAL_SIZE)
-            return kernel, -(-self.n_rays // lanes), local_size, [np.int32(self.tile_width)]
+            extra = [
+                self._vertex_rows(lanes, f"{direction}_vertex_rows"),
+                *field.packet_arguments(self.foam.on(self.device).packet_buffers()),
+                np.int32(self.tile_width),
+            ]
+            return kernel, -(-self.n_rays // lanes), local_size, extra
         return self._kernel(direction), self.n_rays, None, []
+
+    def _vertex_rows(self, lanes: int, timing: str):
+        """The foam's points, densities and SH coefficients packed into one row per point
+        (cl/tet_trace.cl pack_vertex_rows) for the packet kernels' vertex loads, its
+        kernel time under ``timing`` in kernel_seconds. Packed again before every
+        packet launch (a few MB at most), so a row buffer is never stale and may be
+        shared."""
+        foam, device = self.foam, self.device
+        values = 4 + 3 * (foam.sh_degree + 1) ** 2
+        row = -(-values // lanes) * lanes
+        rows = device.scratch("trace.vertex_rows", max(4 * row * foam.n_points, 4))
+        b = foam.device_buffers(device)
+        stage = foam.field_model.stage
+        ev = device.launch(
+            device.kernel(stage, "pack_vertex_rows", LANES=lanes, **self._defines()),
+            foam.n_points,
+            np.int32(foam.n_points),
+            b["points"],
+            b["sigma"],
+            b["sh"],
+            rows,
+        )
+        self.kernel_seconds[timing] = device.event_seconds(ev)
+        return rows
 
     def output(self) -> RenderOutput:
         import pyopencl as cl

@@ -1053,11 +1053,14 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
 RESTORE_ROUNDS = 3
 
 # Device bytes per point beyond its SH values: position (float4), density, sigma,
-# contribution and statistics, their fixed-point gradients and Adam moments, and the
-# mesh: ~6.5 Delaunay cells per point (vertices and neighbours, int4 each) or adjacency.
-BYTES_PER_POINT = 16 + 4 + 4 + 4 + 16 + 8 * 5 + 2 * 4 * 4 + 7 * 32
-# Per SH value (float32 parameter, int64 gradient, float32 gradient, two Adam moments).
-BYTES_PER_SH_VALUE = 4 + 8 + 4 + 2 * 4
+# contribution and statistics, their fixed-point gradients and Adam moments, the mesh:
+# ~6.5 Delaunay cells per point (vertices and neighbours, int4 each) or adjacency, and
+# on CPU devices the packet kernels' vertex row (position, sigma, padding to 16 floats)
+# and tet rows (the cells' vertices and neighbours again, int8 each).
+BYTES_PER_POINT = 16 + 4 + 4 + 4 + 16 + 8 * 5 + 2 * 4 * 4 + 7 * 32 + 16 + 60 + 7 * 32
+# Per SH value (float32 parameter, int64 gradient, float32 gradient, two Adam moments,
+# its copy in the vertex row).
+BYTES_PER_SH_VALUE = 4 + 8 + 4 + 2 * 4 + 4
 # Per ray of a training step: rays, outputs, loss planes and gradients (loss.py).
 BYTES_PER_RAY = 48 + 32 + 4 * (15 + 15 + 9) + 64
 

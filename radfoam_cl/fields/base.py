@@ -70,6 +70,16 @@ class Field(ABC):
         """The device buffers of the topology the kernels walk: ``upload(array)``
         makes one; returns {name: buffer}, kept with the foam's buffers."""
 
+    def packet_topology(self, mesh, upload) -> dict:
+        """Topology buffers only the packet kernels read (FoamOnDevice.packet_buffers
+        uploads them when a packet kernel first needs them); none by default."""
+        return {}
+
+    def packet_arguments(self, buffers: dict) -> list:
+        """The packet_topology buffers, as the packet kernels take them after the
+        vertex rows (rendering.TracedRays._packet_or_scalar)."""
+        return []
+
     @abstractmethod
     def walk_arguments(self, buffers: dict) -> list:
         """The topology buffers the forward and backward kernels take after points,

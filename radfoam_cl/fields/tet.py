@@ -20,6 +20,15 @@ class TetField(Field):
         # (the tets themselves are uploaded for every field: Foam.device_buffers)
         return {"neighbors": upload(mesh.neighbors), "hull_faces": upload(hull)}
 
+    def packet_topology(self, mesh, upload) -> dict:
+        # One row per tet, its vertices then its neighbours: a packet step loads a lane's
+        # row in one load where the two int4 arrays cost two and a lane-by-lane gather.
+        rows = np.concatenate([mesh.tets, mesh.neighbors], axis=1).astype(np.int32)
+        return {"tet_rows": upload(rows)}
+
+    def packet_arguments(self, buffers: dict) -> list:
+        return [buffers["tet_rows"]]
+
     def walk_arguments(self, buffers: dict) -> list:
         return [buffers["tets"], buffers["neighbors"]]
 
