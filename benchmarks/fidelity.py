@@ -41,7 +41,7 @@ from radfoam_cl.data.images import write_image  # noqa: E402
 from radfoam_cl.evaluate import evaluate  # noqa: E402
 from radfoam_cl.presets import config_for_dataset  # noqa: E402
 from radfoam_cl.rendering import render  # noqa: E402
-from radfoam_cl.train import Trainer  # noqa: E402
+from radfoam_cl.train import StageTimes, Trainer  # noqa: E402
 
 
 def save_previews(foam, dataset, device, folder: Path, count: int = 3) -> None:
@@ -96,7 +96,10 @@ def run_scene(
     test = load_dataset(data, eval_split, normalization=train.normalization)
     config = config_for_dataset(train, preset, overrides)
     t0 = time.perf_counter()
-    trainer = Trainer(config, train, device, tell=print)
+    # Not draining: it counts the rays and times the host's mesh work (which waits on
+    # the device anyway), so the run is the same as without it.
+    profile = StageTimes(device)
+    trainer = Trainer(config, train, device, tell=print, profiler=profile)
     state = trainer.train(progress=True)
     seconds = time.perf_counter() - t0
     result = evaluate(state.foam, test, device, samples=eval_samples)
@@ -127,6 +130,8 @@ def run_scene(
         "size": meta["size"],
         "train_views": len(train),
         "rebuilds": int(sum(r["rebuilt"] for r in state.log)),
+        "training_rays_per_second": profile.rays / seconds,
+        "host_mesh_seconds": profile.host_seconds(),
         "checks": len(state.log),
         "alpha_mean": result["alpha_mean"],
         "alpha_below_099": result["alpha_below_099"],
@@ -137,8 +142,8 @@ def run_scene(
 def table(rows) -> str:
     lines = [
         "| scene | layout | test PSNR | ceiling | SSIM | LPIPS | alpha mean | alpha<0.99 "
-        "| train time | points | FPS |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| train time | points | FPS | k rays/s | host mesh work |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lpips = "–" if r.get("lpips") is None else f"{r['lpips']:.3f}"
@@ -146,7 +151,9 @@ def table(rows) -> str:
             f"| {r['scene']} | {r['layout']} | {r['psnr']:.2f} | {r['noise_ceiling']:.1f} "
             f"| {r['ssim']:.3f} | {lpips} | {r['alpha_mean']:.3f} "
             f"| {100 * r['alpha_below_099']:.0f}% "
-            f"| {r['train_seconds'] / 60:.1f} min | {r['points']} | {r['fps']:.1f} |"
+            f"| {r['train_seconds'] / 60:.1f} min | {r['points']} | {r['fps']:.1f} "
+            f"| {r['training_rays_per_second'] / 1e3:.1f} "
+            f"| {100 * r['host_mesh_seconds'] / r['train_seconds']:.1f}% |"
         )
     return "\n".join(lines)
 
