@@ -252,6 +252,35 @@ def test_packet_walk_is_the_scalar_walk_bit_for_bit(device, rng, monkeypatch, pa
                 np.testing.assert_array_equal(getattr(packet, name), getattr(scalar, name), name)
 
 
+def test_packet_rows_hold_the_foam_side_by_side(device, rng, monkeypatch):
+    """What the packet kernels load: each point's position, density and SH coefficients
+    in one row padded with zeros to whole blocks of lanes (pack_vertex_rows), and each
+    tet's vertices then neighbours (TetField.packet_topology), the latter uploaded only
+    once a packet kernel runs."""
+    import pyopencl as cl
+
+    foam = random_foam(rng, n_points=60, sh_degree=0, density_mean=0.0)
+    origins, directions = inside_rays(rng, 5)
+    render_with_lanes(device, monkeypatch, 1, foam, origins, directions)
+    assert foam.on(device)._packet_buffers is None  # a scalar walk never uploads them
+    render_with_lanes(device, monkeypatch, 16, foam, origins, directions)
+    buffers = foam.device_buffers(device)
+    n = foam.n_points
+    rows = np.empty((n, 16), np.float32)  # SH 0: 7 values, one block of 16 lanes
+    sigma = np.empty(n, np.float32)
+    cl.enqueue_copy(device.queue, rows, device.scratch("trace.vertex_rows", rows.nbytes))
+    cl.enqueue_copy(device.queue, sigma, buffers["sigma"])
+    expected = np.zeros((n, 16), np.float32)
+    expected[:, :3] = foam.points
+    expected[:, 3] = sigma
+    expected[:, 4:7] = foam.sh.reshape(n, 3)
+    np.testing.assert_array_equal(rows, expected)
+    tet_rows = np.empty((foam.mesh.n_tets, 8), np.int32)
+    cl.enqueue_copy(device.queue, tet_rows, foam.on(device).packet_buffers()["tet_rows"])
+    np.testing.assert_array_equal(tet_rows[:, :4], foam.mesh.tets)
+    np.testing.assert_array_equal(tet_rows[:, 4:], foam.mesh.neighbors)
+
+
 @pytest.mark.parametrize("packet_lanes", [8, 16])
 def test_tiled_windows_trace_as_the_scalar_walk(device, rng, monkeypatch, packet_lanes):
     """Windows are walked in tiles of pixels (cl/tet_trace.cl packet_ray): every pixel
