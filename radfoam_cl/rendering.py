@@ -269,7 +269,8 @@ class TracedRays:
         """The foam's points, densities and SH coefficients packed into one row per point
         (cl/tet_trace.cl pack_vertex_rows) for the packet kernels' vertex loads, its
         kernel time under ``timing`` in kernel_seconds. Packed again before every
-        packet launch (a few MB at most), so a row buffer is never stale and may be
+        packet launch (64 B per point at SH 1, 256 B at SH 3: ~1% of a launch in
+        benchmarks/README.md's runs), so the row buffer is never stale and may be
         shared."""
         foam, device = self.foam, self.device
         values = 4 + 3 * (foam.sh_degree + 1) ** 2
