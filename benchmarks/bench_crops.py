@@ -21,7 +21,7 @@ import numpy as np
 import radfoam_cl as rf
 from radfoam_cl.checkpoint import load_foam
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.rendering import trace_camera
+from radfoam_cl.rendering import pass_seconds, trace_camera
 
 
 def parse_args():
@@ -56,10 +56,8 @@ def main():
         for camera, window, cotangent in crops:
             traced = trace_camera(foam, camera, (0.5, 0.5, 0.5), device=device, window=window)
             traced.backward(cotangent)
-            # (with the packet kernels' vertex rows, packed before each: rendering.py)
-            seconds = traced.kernel_seconds
-            forward += seconds["trace"] + seconds.get("forward_vertex_rows", 0.0)
-            backward += seconds["backward"] + seconds.get("backward_vertex_rows", 0.0)
+            forward += pass_seconds(traced.kernel_seconds, "forward")
+            backward += pass_seconds(traced.kernel_seconds, "backward")
             steps += int(traced.output().steps.sum())
         if best is None or forward + backward < sum(best[:2]):
             best = (forward, backward, steps)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 import radfoam_cl as rf
+from radfoam_cl.rendering import pass_seconds
 
 
 def parse_args():
@@ -80,8 +81,7 @@ def compare_native(args, device) -> None:
                 result = driver.run_trace(exe, scene, rays, out_path, threads=2, reps=3)
                 native_best = min(native_best, min(result["times"]))
                 traced = rf.trace(foam, origins, dirs, device=device)
-                seconds = traced.kernel_seconds
-                ours_best = min(ours_best, seconds["trace"] + seconds.get("forward_vertex_rows", 0))
+                ours_best = min(ours_best, pass_seconds(traced.kernel_seconds, "forward"))
             ours = traced.output()
             rgb, alpha, _, steps = driver.read_out(out_path)
             native_rate = steps.sum() / native_best / 1e6
@@ -127,8 +127,7 @@ def main():
                 best = out
         steps = int(best.steps.sum())
         kernel = sum(best.kernel_seconds.values())
-        # The trace kernel with the packet kernels' vertex rows packed before it.
-        trace = best.kernel_seconds["trace"] + best.kernel_seconds.get("forward_vertex_rows", 0.0)
+        trace = pass_seconds(best.kernel_seconds, "forward")
         rays = camera.n_pixels
         print(
             f"[{name:7s}] {rays / best.total_seconds / 1e6:6.3f} M rays/s  "
@@ -159,9 +158,8 @@ def time_backward(foam, camera, device, repeats: int, rng) -> None:
         t0 = time.perf_counter()
         traced.backward(grad_rgb)
         backward_call = time.perf_counter() - t0
-        seconds = traced.kernel_seconds
-        times = (seconds["trace"] + seconds.get("forward_vertex_rows", 0.0),
-                 seconds["backward"] + seconds.get("backward_vertex_rows", 0.0),
+        times = (pass_seconds(traced.kernel_seconds, "forward"),
+                 pass_seconds(traced.kernel_seconds, "backward"),
                  forward_call, backward_call)  # fmt: skip
         if best is None or sum(times) < sum(best):
             best = times

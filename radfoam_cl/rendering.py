@@ -18,6 +18,14 @@ DEFAULT_MAX_STEPS = 100_000
 PACKET_LOCAL_SIZE = 8
 
 
+def pass_seconds(kernel_seconds: dict, direction: str) -> float:
+    """A pass's kernel time from kernel_seconds: the trace ("forward") or backward
+    kernel, with the vertex rows packed before it on devices that walk packets
+    (TracedRays._vertex_rows)."""
+    kernel = "trace" if direction == "forward" else direction
+    return kernel_seconds[kernel] + kernel_seconds.get(f"{direction}_vertex_rows", 0.0)
+
+
 @dataclass(frozen=True)
 class RenderConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
