@@ -36,8 +36,9 @@ __kernel void adam_step(const int n,               /* number of floats */
                         __global const float *row_scale) {  // [n / row_length] or NULL
     int gid = get_global_id(0);
     if (gid >= n) return;
-    /* mul_hi overshoots floor(gid / row_length) by at most one for any 32-bit gid. */
-    int row = row_length == 1 ? gid : (int)mul_hi((uint)gid, row_magic);
+    /* The high word of gid * row_magic overshoots floor(gid / row_length) by at most one
+     * for any 32-bit gid. (mul_hi is a library call on PoCL, as sqrt is: see SQRT.) */
+    int row = row_length == 1 ? gid : (int)(((ulong)(uint)gid * (ulong)row_magic) >> 32);
     row -= row * row_length > gid;
     float g = grad[gid];
     float m = beta1 * moment1[gid] + one_minus_beta1 * g;
@@ -48,6 +49,6 @@ __kernel void adam_step(const int n,               /* number of floats */
     float p = param[gid];
     if (relative_above > 0.0f && p > relative_above) lr *= p / relative_above;
     if (row_scale) lr *= row_scale[row];
-    float denom = sqrt(v / bias_correction2) + eps;
+    float denom = SQRT(v / bias_correction2) + eps;
     param[gid] = p - lr * ((m / bias_correction1) / denom + decay);
 }

@@ -159,6 +159,20 @@ INLINE float4 clamp_colour(float4 c) {
     return (float4)(clamp0(c.x), clamp0(c.y), clamp0(c.z), 0.0f);
 }
 
+/* ---- Square roots -----------------------------------------------------------------
+ * PoCL's sqrt is a library call, and a call keeps a work-group's loop over work-items
+ * from vectorizing: an elementwise kernel (Adam) then runs one element per call. Where
+ * the device is built with clang (CLANG_BUILTINS, set by the host for PoCL), the
+ * builtin is LLVM's sqrt intrinsic: the same correctly rounded root, inline. */
+#ifndef CLANG_BUILTINS
+#define CLANG_BUILTINS 0
+#endif
+#if CLANG_BUILTINS
+#define SQRT(x) __builtin_sqrtf(x)
+#else
+#define SQRT(x) sqrt(x)
+#endif
+
 /* ---- Fast exponentials ----------------------------------------------------------
  * PoCL's exp/expm1 are SLEEF library calls; the segment integral needs several per
  * step, which dominated the trace.  These inline versions are accurate to ~2e-7

@@ -8,7 +8,7 @@ INLINE bool is_inverted(int4 t, __global const float4 *points, float tolerance) 
     float det = u.x * (v.y * w.z - v.z * w.y) - u.y * (v.x * w.z - v.z * w.x) +
                 u.z * (v.x * w.y - v.y * w.x);
     float scale = u.x * u.x + u.y * u.y + u.z * u.z;
-    scale = scale * sqrt(scale);
+    scale = scale * SQRT(scale);
     return det < -tolerance * scale;
 }
 

@@ -39,7 +39,7 @@ __kernel void accumulate_point_stats(const int n_points,
     float4 g = grad_points[gid];
     float weight = contribution[gid];
     float4 s = stats[gid];
-    s.x += sqrt(g.x * g.x + g.y * g.y + g.z * g.z);
+    s.x += SQRT(g.x * g.x + g.y * g.y + g.z * g.z);
     s.y += weight;
     s.z += weight > 0.0f ? 1.0f : 0.0f;
     stats[gid] = s;

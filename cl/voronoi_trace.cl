@@ -350,7 +350,7 @@ INLINE void flush_cell(const GradTargets *out, int id, const CellGrad *g, const 
 
 INLINE float4 clamp_norm(float4 v, float limit) {
     float norm_sq = v.x * v.x + v.y * v.y + v.z * v.z;
-    return norm_sq > limit * limit ? v * (limit / sqrt(norm_sq)) : v;
+    return norm_sq > limit * limit ? v * (limit / SQRT(norm_sq)) : v;
 }
 
 /* dL/dt of the crossing at t from cell `from` (site p_from) into `to` (p_to). */
@@ -358,7 +358,7 @@ INLINE void crossing_backward(float grad_t, float t, float denom, float4 p_from,
                               const CellRay *ray, CellGrad *g_from, CellGrad *g_to) {
     float4 x = ray->origin + t * ray->dir;
     float4 n = p_to - p_from;
-    float floor = GRAZING_COSINE * sqrt(n.x * n.x + n.y * n.y + n.z * n.z);
+    float floor = GRAZING_COSINE * SQRT(n.x * n.x + n.y * n.y + n.z * n.z);
     float scale = grad_t / (denom > floor ? denom : floor);
     float4 from = clamp_norm(scale * (x - p_from), CROSSING_GRADIENT_LIMIT);
     float4 to = clamp_norm(scale * (p_to - x), CROSSING_GRADIENT_LIMIT);

@@ -233,8 +233,10 @@ class Device:
         self.profiling = os.environ.get("RADFOAM_CL_PROFILE", "") not in ("", "0")
         # Defines every program on this device is built with (beside each call's own).
         # PoCL compiles with clang, whose __atomic builtins become one inline `lock add`;
-        # its atom_add is a library call (13% of a backward pass's samples).
-        self.build_defines = {"CLANG_ATOMICS": 1} if _is_pocl(platform) else {}
+        # its atom_add is a library call (13% of a backward pass's samples). Its sqrt is
+        # a call too, which keeps elementwise kernels from vectorizing (cl/common.h SQRT).
+        pocl = _is_pocl(platform)
+        self.build_defines = {"CLANG_ATOMICS": 1, "CLANG_BUILTINS": 1} if pocl else {}
         self.packet_lanes = _packet_lanes(choice.info.device_type)
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}

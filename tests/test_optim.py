@@ -166,3 +166,37 @@ def test_head_and_row_scale_follow_the_row_for_millions_of_floats(device, rng, r
     np.testing.assert_allclose(
         -download(device, param_buf, (rows, row)), rate * scale[:, None], rtol=1e-5
     )
+
+
+class _WithDefines:
+    """The device, its kernels built with extra defines."""
+
+    def __init__(self, device, **defines):
+        self._device, self._defines = device, defines
+
+    def kernel(self, stage, name, **defines):
+        return self._device.kernel(stage, name, **self._defines, **defines)
+
+    def __getattr__(self, name):
+        return getattr(self._device, name)
+
+
+def test_inline_and_library_square_roots_step_alike(device, rng):
+    """On PoCL the kernels take sqrt from clang's builtin (CLANG_BUILTINS: inline, so an
+    elementwise kernel vectorizes) instead of the library's call; both are the correctly
+    rounded root, so Adam steps alike bit for bit."""
+    if not device.build_defines.get("CLANG_BUILTINS"):
+        pytest.skip("this device's kernels use the library sqrt only")
+    n, row = 3000, 12
+    start = rng.normal(size=n).astype(np.float32)
+    grads = [rng.normal(size=n).astype(np.float32) * 10.0 ** rng.uniform(-6, 2) for _ in range(4)]
+    results = []
+    for flag in (0, 1):
+        param = buffer(device, start)
+        adam = Adam(_WithDefines(device, CLANG_BUILTINS=flag), eps=1e-15)
+        for grad in grads:
+            group = (param, buffer(device, grad), n, row, 3, "dc", "rest", 0.5)
+            adam.step({"sh": group}, {"dc": 0.01, "rest": 0.001})
+        results.append(download(device, param, n))
+    np.testing.assert_array_equal(results[0], results[1])
+    assert not np.array_equal(results[0], start)
