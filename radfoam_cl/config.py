@@ -118,6 +118,12 @@ class TrainConfig:
     lr_decay: str = "cosine"
     warmup: int = 50
     adam_eps: float = 1e-15
+    # From this fraction of the run on the points stay where they are, and the mesh with
+    # them: one last rebuild there, then no position steps, inversion checks or rebuilds
+    # (the official code freezes its points at 90% of the run). At 0.9, on the quick
+    # preset's validation views: checker360 21.56 dB against 21.57, text 19.53 against
+    # 19.57, two rebuilds fewer of 31 (benchmarks/README.md). 1: never (the default).
+    freeze_positions: float = 1.0
     rebuild_every: int = 100
     # A scheduled rebuild triangulates on a host thread (scipy's qhull releases the GIL)
     # while training goes on over the old mesh; the new mesh, of the positions at the
@@ -233,6 +239,14 @@ class TrainConfig:
         last = min(round(self.densify_until * self.iterations), self.iterations - 1)
         return list(range(first, last + 1, every))
 
+    def freeze_iteration(self) -> int:
+        """The first iteration whose step leaves the points where they are: the first
+        check at or after freeze_positions of the run (beyond the run: never)."""
+        if self.freeze_positions >= 1.0:
+            return self.iterations + 1
+        first = -(-round(self.freeze_positions * self.iterations) // self.check_every)
+        return max(self.check_every, first * self.check_every)
+
     def schedules(self) -> dict[str, Schedule]:
         def make(pair):
             return Schedule(pair[0], pair[1], self.lr_decay, self.warmup, self.iterations)
@@ -288,6 +302,7 @@ CONFIG_RANGES = {
     "background": FRACTION,
     "inverted_tolerance": AT_LEAST_0,
     "coarse_until": FRACTION,
+    "freeze_positions": FRACTION,
     "densify_from": Range(0, 1, low_open=True),
     "densify_until": Range(0, 1, low_open=True),
     "densify_every": Range(0, 1, low_open=True),

@@ -363,6 +363,7 @@ class Trainer:
         self.state = state
         self.stats = PointStats(self.device, state.foam.n_points, state.point_stats)
         self.densify_steps = config.densify_steps()
+        self.freeze_at = config.freeze_iteration()
         self.schedules = config.schedules()
         self.loss = PhotometricLoss(self.device, config.ssim_weight, config.photometric)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
@@ -448,7 +449,7 @@ class Trainer:
         foam, n_inner = self.state.foam, self.state.foam.n_points - self.state.n_shell
         b, g = foam.device_buffers(self.device), foam.gradient_buffers(self.device)
         k3 = foam.sh.shape[1] * 3
-        return {
+        groups = {
             # The shell stays put: only the inner points' rows are stepped.
             "points": (
                 b["points"],
@@ -475,6 +476,9 @@ class Trainer:
             ),
             "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
         }
+        if self.state.iteration >= self.freeze_at:
+            del groups["points"]  # TrainConfig.freeze_positions
+        return groups
 
     def trace_window(self, camera, window, background=None):
         cfg = self.render_config
@@ -878,6 +882,8 @@ class Trainer:
         values = self.loss.values()
         pending = self.state.pending_rebuild
         densifying = it in self.densify_steps
+        if it >= self.freeze_at and not densifying:
+            return self._frozen_check(it, values)
         rebuilt = False
         if pending is not None and it >= pending.started + self._lag() and not densifying:
             with self._stage("rebuild"):
@@ -912,6 +918,9 @@ class Trainer:
             rebuilt = True
         elif on_schedule:
             self.start_rebuild()
+        return self._log_check(it, values, inverted, restored, rebuilt, changes)
+
+    def _log_check(self, it, values, inverted, restored, rebuilt, changes) -> dict:
         record = {
             "iteration": it,
             "loss": values.loss,
@@ -930,6 +939,17 @@ class Trainer:
         }
         self.state.log.append(record)
         return record
+
+    def _frozen_check(self, it: int, values) -> dict:
+        """check() once the points are frozen (TrainConfig.freeze_positions): the mesh
+        is rebuilt on the final positions at the freeze and stays; nothing moves, so
+        nothing inverts."""
+        rebuilt = it == self.freeze_at
+        if rebuilt:
+            self.cancel_rebuild()
+            with self._stage("rebuild"):
+                self.rebuild_mesh()
+        return self._log_check(it, values, 0, 0, rebuilt, {"pruned": 0, "added": 0})
 
     def train(
         self,

@@ -134,6 +134,43 @@ def test_resume_equals_uninterrupted(device, dataset, tmp_path, by_spacing):
         )
 
 
+def test_freeze_iteration_is_the_first_check_at_or_after_the_fraction():
+    assert tiny_config(iterations=100, freeze_positions=0.9).freeze_iteration() == 90
+    assert tiny_config(iterations=100, freeze_positions=0.85).freeze_iteration() == 90
+    assert tiny_config(iterations=100, freeze_positions=0.0).freeze_iteration() == 10
+    assert tiny_config(iterations=100, freeze_positions=1.0).freeze_iteration() == 101
+    with pytest.raises(ValueError, match="freeze_positions"):
+        tiny_config(freeze_positions=1.5)
+
+
+def test_frozen_points_stay_on_the_mesh_built_at_the_freeze(device, dataset, tmp_path):
+    """freeze_positions: one rebuild at the freeze, then no position steps and no mesh
+    work, while density and colour still train; a resume after the freeze continues the
+    run bit for bit."""
+    config = tiny_config(iterations=60, freeze_positions=0.5, densify=False, rebuild_every=20)
+    trainer = Trainer(config, dataset, device)
+    trainer.train(until=30, progress=False)
+    trainer.sync_host()
+    frozen = trainer.state.foam.points.copy()
+    np.testing.assert_array_equal(trainer.state.mesh_points, frozen)  # rebuilt at 30
+    sh_at_freeze = trainer.state.foam.sh.copy()
+    save_checkpoint(tmp_path / "checkpoint.h5", trainer.state, config, dataset.normalization)
+    state = trainer.train(progress=False)
+    np.testing.assert_array_equal(state.foam.points, frozen)
+    assert not np.array_equal(state.foam.sh, sh_at_freeze)
+    after = [r for r in state.log if r["iteration"] >= 30]
+    assert [r["rebuilt"] for r in after] == [True, False, False, False]
+    assert [r["iteration"] for r in state.log if r["rebuilt"]][-1] == 30
+    assert all(r["inverted"] == 0 for r in after)
+
+    loaded, stored, _ = load_train_state(tmp_path / "checkpoint.h5", device)
+    resumed = Trainer(stored, dataset, device, loaded).train(progress=False)
+    for name in ("points", "density_raw", "sh"):
+        np.testing.assert_array_equal(
+            getattr(resumed.foam, name), getattr(state.foam, name), err_msg=name
+        )
+
+
 def test_spacing_scale_is_the_nearest_neighbour_distance_over_the_median():
     grid = np.stack(np.meshgrid(*[np.arange(4.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
     points = np.concatenate([grid * 0.1, [[5.0, 5.0, 5.0]], [[20.0, 0.0, 0.0]]])
