@@ -18,7 +18,11 @@ import numpy as np
 ENV_VAR = "RADFOAM_CL_DEVICE"
 # Rays per work-item of the packet kernels on CPU devices (1: the scalar kernels).
 LANES_ENV_VAR = "RADFOAM_CL_LANES"
-CPU_LANES = 16
+# One float vector register's width where it holds 16 floats (AVX-512), else 8: on a
+# 2-core Zen 5 with AVX-512, 16 lanes traced 1.3x faster than 8; on a 2-core Zen 3 with
+# AVX2, where a 16-lane vector is two registers, 8 lanes trained 12% faster per crop
+# than 16 (benchmarks/README.md).
+CPU_LANES = (8, 16)
 LOCAL_SIZE = 64
 
 NO_PLATFORM_HELP = (
@@ -237,7 +241,9 @@ class Device:
         # a call too, which keeps elementwise kernels from vectorizing (cl/common.h SQRT).
         pocl = _is_pocl(platform)
         self.build_defines = {"CLANG_ATOMICS": 1, "CLANG_BUILTINS": 1} if pocl else {}
-        self.packet_lanes = _packet_lanes(choice.info.device_type)
+        self.packet_lanes = _packet_lanes(
+            choice.info.device_type, int(self.cl_device.native_vector_width_float)
+        )
         self._programs: dict[tuple, object] = {}
         self._kernels: dict[tuple, object] = {}
         self._local_sizes: dict[tuple, int] = {}
@@ -329,13 +335,18 @@ class Device:
         return kernel(self.queue, (global_size,), (local_size,), *args)
 
 
-def _packet_lanes(device_type: str) -> int:
-    """Rays one work-item walks in vector lanes (forward and backward): CPU_LANES on a CPU
-    (whose cores run a work-item's walk as scalar code), 1 elsewhere (a GPU's SIMT
-    hardware packs work-items itself); RADFOAM_CL_LANES (1, 8 or 16) overrides."""
+def _packet_lanes(device_type: str, native_float_width: int) -> int:
+    """Rays one work-item walks in vector lanes (forward and backward): on a CPU (whose
+    cores run a work-item's walk as scalar code) one of CPU_LANES, the widest that its
+    float vector registers (CL_DEVICE_NATIVE_VECTOR_WIDTH_FLOAT: PoCL reports 16 with
+    AVX-512, 8 with AVX) hold, at least the narrowest; 1 elsewhere (a GPU's SIMT hardware
+    packs work-items itself); RADFOAM_CL_LANES (1, 8 or 16) overrides."""
     spec = os.environ.get(LANES_ENV_VAR, "").strip()
     if not spec:
-        return CPU_LANES if device_type == "cpu" else 1
+        if device_type != "cpu":
+            return 1
+        fitting = [lanes for lanes in CPU_LANES if lanes <= native_float_width]
+        return max(fitting, default=min(CPU_LANES))
     if spec not in ("1", "8", "16"):
         raise DeviceError(f"{LANES_ENV_VAR}={spec}: must be 1, 8 or 16")
     return int(spec)

@@ -311,13 +311,16 @@ def test_tiled_windows_trace_as_the_scalar_walk(device, rng, monkeypatch, packet
 
 
 def test_device_lanes_choice(monkeypatch):
+    """A CPU's packets are as wide as its float registers (PoCL: 16 with AVX-512, 8 with
+    AVX), 8 where they are narrower; GPUs walk one ray per work-item."""
     from radfoam_cl import device as device_module
 
     monkeypatch.delenv(device_module.LANES_ENV_VAR, raising=False)
-    assert device_module._packet_lanes("cpu") == device_module.CPU_LANES
-    assert device_module._packet_lanes("gpu") == 1
+    lanes = device_module._packet_lanes
+    assert (lanes("cpu", 16), lanes("cpu", 8), lanes("cpu", 4), lanes("cpu", 32)) == (16, 8, 8, 16)
+    assert lanes("gpu", 16) == lanes("gpu", 1) == 1
     monkeypatch.setenv(device_module.LANES_ENV_VAR, "16")
-    assert device_module._packet_lanes("gpu") == 16
+    assert lanes("gpu", 1) == lanes("cpu", 8) == 16
     monkeypatch.setenv(device_module.LANES_ENV_VAR, "5")
     with pytest.raises(rf.DeviceError, match="1, 8 or 16"):
-        device_module._packet_lanes("cpu")
+        lanes("cpu", 16)
