@@ -944,9 +944,10 @@ class Trainer:
         """check() once the points are frozen (TrainConfig.freeze_positions): the mesh
         is rebuilt on the final positions at the freeze and stays; nothing moves, so
         nothing inverts."""
+        # A triangulation still pending was of positions from before the freeze.
+        self.cancel_rebuild()
         rebuilt = it == self.freeze_at
         if rebuilt:
-            self.cancel_rebuild()
             with self._stage("rebuild"):
                 self.rebuild_mesh()
         return self._log_check(it, values, 0, 0, rebuilt, {"pruned": 0, "added": 0})
