@@ -34,6 +34,30 @@ __kernel void pinhole_rays(const int width, const int height,  /* of the window 
     write_world_ray(c2w, (float4)(x, y, 1.0f, 0.0f), first + gid, ray_origins, ray_dirs);
 }
 
+/* pinhole_rays of n_windows windows of one size, window k from ray k * width * height
+ * on, in one launch (the trainer's patches of many views: a launch per patch cost more
+ * than its rays). Each pixel's ray is pinhole_rays' to the bit. */
+__kernel void pinhole_window_rays(const int width, const int height, /* of each window */
+                                  const int n_windows,
+                                  __global const int2 *offsets,       // [n_windows] origins
+                                  __global const float4 *intrinsics,  // [n_windows] fx fy cx cy
+                                  __global const float *c2w,          // [n_windows, 4, 4]
+                                  __global float4 *ray_origins,  // [n_windows * h * w]
+                                  __global float4 *ray_dirs) {   // [n_windows * h * w]
+    int gid = get_global_id(0);
+    int pixels = width * height;
+    if (gid >= n_windows * pixels) return;
+    int window = gid / pixels;
+    int local_id = gid - window * pixels;
+    int2 offset = offsets[window];
+    float4 k = intrinsics[window];
+    int col = local_id % width + offset.x;
+    int row = local_id / width + offset.y;
+    float x = ((float)col + 0.5f - k.z) / k.x;
+    float y = ((float)row + 0.5f - k.w) / k.y;
+    write_world_ray(c2w + 16 * window, (float4)(x, y, 1.0f, 0.0f), gid, ray_origins, ray_dirs);
+}
+
 /* Cameras with distortion: camera-frame rays per pixel, precomputed on the host from
  * the model's exact unprojection, rotated into the world here. */
 __kernel void table_rays(const int width, const int height,  /* of the window */

@@ -690,6 +690,38 @@ def write_camera_rays(camera: Camera, device: Device, window, origins_buf, dirs_
     )
 
 
+def write_window_rays(cameras: list[Camera], windows: list, device: Device, origins_buf, dirs_buf):
+    """The rays of window i of camera i after those of window i - 1 (trace_windows):
+    one launch where all are pinhole windows of one size, else a launch per window."""
+    import pyopencl as cl
+
+    sizes = {(w, h) for _, _, w, h in windows}
+    if len(sizes) > 1 or any(c.ray_table is not None or c.model != "pinhole" for c in cameras):
+        start = 0
+        for camera, window in zip(cameras, windows, strict=True):
+            write_camera_rays(camera, device, window, origins_buf, dirs_buf, start)
+            start += window[2] * window[3]
+        return
+    ((width, height),) = sizes
+    mf = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+
+    def upload(values, dtype):
+        return cl.Buffer(device.context, mf, hostbuf=np.ascontiguousarray(values, dtype=dtype))
+
+    device.launch(
+        device.kernel("camera", "pinhole_window_rays"),
+        len(windows) * width * height,
+        np.int32(width),
+        np.int32(height),
+        np.int32(len(windows)),
+        upload([(x0, y0) for x0, y0, _, _ in windows], np.int32),
+        upload([(c.fx, c.fy, c.cx, c.cy) for c in cameras], np.float32),
+        upload([c.c2w for c in cameras], np.float32),
+        origins_buf,
+        dirs_buf,
+    )
+
+
 def trace_camera(
     foam: Foam,
     camera: Camera,
@@ -761,9 +793,7 @@ def trace_windows(
     n_rays = int(sum(counts))
     origins_buf = _buffer(device, "trace.origins", 16 * n_rays, scratch)
     dirs_buf = _buffer(device, "trace.dirs", 16 * n_rays, scratch)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
-    for camera, window, start in zip(cameras, windows, first, strict=True):
-        write_camera_rays(camera, device, window, origins_buf, dirs_buf, int(start))
+    write_window_rays(cameras, windows, device, origins_buf, dirs_buf)
     # One point location per camera: its window's rays share its centre.
     starts = locate_starts(foam, np.array([c.centre for c in cameras]))
     located = np.repeat(np.asarray(starts, dtype=np.int32), counts)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from radfoam_cl.fields.delaunay import FACE_VERTS, build_mesh
+from radfoam_cl.fields.delaunay import FACE_VERTS, WALK_UNDECIDED, build_mesh
 
 
 def check_tables(points, mesh):
@@ -89,11 +89,29 @@ def test_the_walk_finds_what_the_box_search_finds_in_a_mesh_whose_points_moved(r
             assert not inverted.any() and (jitter != 0).any(axis=1).mean() > 0.3
             mesh.delaunay.points[:] = points + jitter
             mesh._boxes = mesh._tree = None  # caches of the old positions
-        walked = [mesh._walk(q) for q in queries]
-        assert None not in walked
-        assert walked == [mesh._box_search(q) for q in queries]
-    assert mesh._walk(np.array([50.0, 0.0, 0.0])) is None  # beyond the hull
+            mesh._located.clear()
+        walked = mesh._walk(queries)
+        assert (walked != WALK_UNDECIDED).all()
+        assert walked.tolist() == [mesh._box_search(q) for q in queries]
+        # Walking together takes each position the way it goes alone.
+        assert walked.tolist() == [int(mesh._walk(q[None])[0]) for q in queries]
+        assert mesh.locate(queries).tolist() == walked.tolist()
+    assert mesh._walk(np.array([[50.0, 0.0, 0.0]]))[0] == WALK_UNDECIDED  # beyond the hull
     assert mesh.locate(np.array([[50.0, 0.0, 0.0]]))[0] == -1
+
+
+def test_locations_are_remembered_per_mesh(rng):
+    """A trainer locates the same camera centres step after step: the second time
+    the answers come from the memo, the same as the first, and a new mesh of other
+    points starts without it."""
+    points = rng.normal(size=(2000, 3))
+    mesh = build_mesh(points)
+    queries = rng.normal(scale=0.5, size=(16, 3))
+    first = mesh.locate(queries)
+    assert len(mesh._located) == 16
+    mesh.delaunay.points[:] += 10.0  # were the memo not used, nothing would be found
+    assert mesh.locate(queries[::-1]).tolist() == first[::-1].tolist()
+    assert build_mesh(points + 0.01)._located == {}
 
 
 @pytest.mark.parametrize(

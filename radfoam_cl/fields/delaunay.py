@@ -32,6 +32,9 @@ FLAT_TOLERANCE = 1e-9
 # point (~1 ms).
 BOX_SEARCH_MAX = 64
 WALK_MAX_STEPS = 200
+WALK_UNDECIDED = -2  # _walk: the box search decides
+# Remembered locations per mesh (DelaunayMesh._located) before the memo starts over.
+LOCATED_MAX = 4096
 
 
 @dataclass
@@ -44,6 +47,7 @@ class DelaunayMesh:
     _boxes: tuple | None = field(default=None, repr=False, compare=False)
     _tree: object = field(default=None, repr=False, compare=False)
     _incident: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _located: dict = field(default_factory=dict, repr=False, compare=False)
 
     # What a checkpoint stores of the mesh (checkpoint.py), under these names.
     CHECKPOINT_ARRAYS = ("tets", "neighbors")
@@ -86,42 +90,62 @@ class DelaunayMesh:
             return np.zeros(0, dtype=np.int32)
         unique, inverse = np.unique(positions, axis=0, return_inverse=True)
         if len(unique) <= BOX_SEARCH_MAX:
-            found = np.array([self._locate_one(p) for p in unique], dtype=np.int64)
+            found = self._locate_few(unique)
         else:
             simplex = self.delaunay.find_simplex(unique)
             found = np.where(simplex >= 0, self.scipy_to_tet[np.maximum(simplex, 0)], -1)
         return found[inverse.reshape(-1)].astype(np.int32)
 
-    def _locate_one(self, position: np.ndarray) -> int:
-        found = self._walk(position)
-        return self._box_search(position) if found is None else found
+    def _locate_few(self, positions: np.ndarray) -> np.ndarray:
+        """locate() of distinct positions by walks (the box search where a walk cannot
+        tell), each answer remembered: a trainer locates the same few camera centres
+        in every step between two rebuilds (sixteen a step with patches of sixteen
+        views), and the mesh never changes once built."""
+        keys = [p.tobytes() for p in positions]
+        todo = [i for i, key in enumerate(keys) if key not in self._located]
+        if todo:
+            walked = self._walk(positions[todo])
+            for i, tet in zip(todo, walked, strict=True):
+                if tet == WALK_UNDECIDED:
+                    tet = self._box_search(positions[i])
+                if len(self._located) >= LOCATED_MAX:
+                    self._located.clear()
+                self._located[keys[i]] = int(tet)
+        return np.array([self._located[key] for key in keys], dtype=np.int64)
 
-    def _walk(self, position: np.ndarray) -> int | None:
-        """The tet holding ``position`` (barycentric coordinates >= 0 within rounding),
-        found by walking from a tet of the nearest point across, at each step, the face
-        behind which ``position`` lies farthest; None where the walk cannot tell (a flat
-        tet, the hull, or no end within WALK_MAX_STEPS). In a Delaunay mesh of its
-        points, which this is, such a walk always ends; the bound guards rounding."""
+    def _walk(self, positions: np.ndarray) -> np.ndarray:
+        """The tet holding each position (barycentric coordinates >= 0 within
+        rounding), found by walking from a tet of the nearest point across, at each
+        step, the face behind which the position lies farthest; WALK_UNDECIDED where
+        the walk cannot tell (a flat tet, the hull, or no end within WALK_MAX_STEPS).
+        In a Delaunay mesh of its points, which this is, such a walk always ends; the
+        bound guards rounding. All positions walk together, one step each per round
+        (each takes the steps it would take alone)."""
         points = self.delaunay.points
         if self._incident is None:
             self._incident = np.full(len(points), -1, dtype=np.int64)
             self._incident[self.tets.ravel()] = np.repeat(np.arange(len(self.tets)), 4)
-        tet = int(self._incident[self.nearest(position)[0]])
-        corners = np.empty((5, 4, 3))
-        for _ in range(WALK_MAX_STEPS if tet >= 0 else 0):
-            corners[:] = points[self.tets[tet]]
+        tet = self._incident[self.nearest(positions)].astype(np.int64)
+        result = np.full(len(positions), WALK_UNDECIDED, dtype=np.int64)
+        walking = np.nonzero(tet >= 0)[0]
+        for _ in range(WALK_MAX_STEPS):
+            if len(walking) == 0:
+                break
+            here = tet[walking]
+            corners = np.repeat(points[self.tets[here]][:, None], 5, axis=1)  # [W, 5, 4, 3]
             for k in range(4):
-                corners[k + 1, k] = position
-            volumes = _corner_volumes(corners)
-            if volumes[0] <= 0:
-                return None
-            k = int(np.argmin(volumes[1:]))
-            if volumes[1 + k] >= -1e-9 * volumes[0]:
-                return tet
-            tet = int(self.neighbors[tet, k])
-            if tet < 0:
-                return None
-        return None
+                corners[:, k + 1, k] = positions[walking]
+            volumes = _corner_volumes(corners.reshape(-1, 4, 3)).reshape(-1, 5)
+            face = np.argmin(volumes[:, 1:], axis=1)
+            inside = volumes[np.arange(len(walking)), 1 + face] >= -1e-9 * volumes[:, 0]
+            flat = volumes[:, 0] <= 0
+            done = ~flat & inside
+            result[walking[done]] = here[done]
+            onward = ~flat & ~inside
+            step_to = self.neighbors[here[onward], face[onward]]
+            tet[walking[onward]] = step_to
+            walking = walking[onward][step_to >= 0]
+        return result
 
     def _box_search(self, position: np.ndarray) -> int:
         """The tet whose bounding box holds ``position`` and whose smallest barycentric
