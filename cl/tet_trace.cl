@@ -550,8 +550,6 @@ typedef int8 intL;
 #define CONVERT_FLOAT_L convert_float8
 #define AS_FLOAT_L as_float8
 typedef long8 longL;
-#define VSTORE_LONG_L vstore8
-#define VLOAD_LONG_L vload8
 #define CONVERT_LONG_L convert_long8
 #elif LANES == 16
 typedef float16 floatL;
@@ -562,12 +560,33 @@ typedef int16 intL;
 #define CONVERT_FLOAT_L convert_float16
 #define AS_FLOAT_L as_float16
 typedef long16 longL;
-#define VSTORE_LONG_L vstore16
-#define VLOAD_LONG_L vload16
 #define CONVERT_LONG_L convert_long16
 #else
 #error "LANES must be 8 or 16"
 #endif
+
+/* A lane vector and its elements. PyPI's PoCL compiles vstoreN / vloadN to private
+ * arrays, and select(), as calls to its library (perf: _cl_vstore8, _cl_vload8,
+ * _cl_select, ~6% of a training step's samples); a union store and element reads
+ * stay in registers. */
+typedef union {
+    intL v;
+    int s[LANES];
+} IntLanes;
+typedef union {
+    floatL v;
+    float s[LANES];
+} FloatLanes;
+typedef union {
+    longL v;
+    long s[LANES];
+} LongLanes;
+
+/* LANES floats (ints) of a row whose start is a multiple of LANES elements from the
+ * start of its buffer: the vertex rows are VERTEX_ROW long, a multiple of LANES, and
+ * OpenCL aligns buffers to at least 128 bytes, so the vector load is aligned. */
+#define LOAD_ALIGNED_L(p) (*(__global const floatL *)(p))
+#define LOAD_ALIGNED_INT8(p) (*(__global const int8 *)(p))
 
 /* any() of a lane mask as an OR reduction of its elements (their sign bits): PoCL's
  * any() on 16 lanes is a chain of extracts with an early-exit branch per pair of lanes
@@ -670,15 +689,15 @@ INLINE floatL clamp0_lanes(floatL a) { return a > 0.0f ? a : (floatL)(0.0f); }
  * in lanes: value[j] holds element j of every lane's row. Loaded 8 ints a lane (at 16
  * lanes two lanes' rows to a vector: lane l and lane l + 8), then transposed. */
 INLINE void load_tet_lanes(__global const int *tet_rows, intL tet, intL *value) {  // [T, 8]; [8]
-    int ids[LANES];
-    VSTORE_L(tet, 0, ids);
+    IntLanes ids;
+    ids.v = tet;
 #pragma unroll
     for (int l = 0; l < 8; ++l) {
-        __global const int *row = tet_rows + 8 * (size_t)ids[l];
+        __global const int *row = tet_rows + 8 * (size_t)ids.s[l];
 #if LANES == 16
-        value[l] = (intL)(vload8(0, row), vload8(0, tet_rows + 8 * (size_t)ids[l + 8]));
+        value[l] = (intL)(LOAD_ALIGNED_INT8(row), LOAD_ALIGNED_INT8(tet_rows + 8 * (size_t)ids.s[l + 8]));
 #else
-        value[l] = vload8(0, row);
+        value[l] = LOAD_ALIGNED_INT8(row);
 #endif
     }
     transpose_groups_of_8(value);
@@ -702,14 +721,15 @@ INLINE VertexL make_vertex_lanes(intL id, const RayL *ray,
                                  __global const float *vertex_rows) {  // [N, VERTEX_ROW]
     VertexL v;
     v.id = id;
-    int ids[LANES];
-    VSTORE_L(id, 0, ids);
+    IntLanes ids;
+    ids.v = id;
     floatL value[VERTEX_ROW]; /* value i of every lane's vertex */
 #pragma unroll
     for (int b = 0; b < VERTEX_ROW / LANES; ++b) {
 #pragma unroll
         for (int l = 0; l < LANES; ++l)
-            value[b * LANES + l] = VLOAD_L(0, vertex_rows + (size_t)ids[l] * VERTEX_ROW + b * LANES);
+            value[b * LANES + l] =
+                LOAD_ALIGNED_L(vertex_rows + (size_t)ids.s[l] * VERTEX_ROW + b * LANES);
         transpose_lanes(value + b * LANES);
     }
     floatL px = value[0] - ray->ox, py = value[1] - ray->oy, pz = value[2] - ray->oz;
@@ -1988,10 +2008,10 @@ INLINE longL to_fixed_lanes(floatL value, __global int *status) {  // [2]
         for (int l = 0; l < LANES; ++l)
             if (flags[l]) atomic_inc(&status[values[l] - values[l] == 0.0f ? 1 : 0]);
     }
-    floatL rounded = scaled + select((floatL)(-0.5f), (floatL)(0.5f), scaled >= 0.0f);
+    floatL rounded = scaled + (scaled >= 0.0f ? (floatL)(0.5f) : (floatL)(-0.5f));
     /* Out-of-range elements are zeroed before the conversion, whose result they would
      * leave undefined. */
-    rounded = select((floatL)(0.0f), rounded, in_range);
+    rounded = in_range ? rounded : (floatL)(0.0f);
     return CONVERT_LONG_L(rounded);
 }
 
@@ -2017,9 +2037,9 @@ INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, con
     if (!any_lanes(mask)) return;
     __global int *status = out->status;
     floatL zero = (floatL)(0.0f);
-    floatL gr = select(zero, g->r, (v->unclamped & 1) != 0);
-    floatL gg = select(zero, g->g, (v->unclamped & 2) != 0);
-    floatL gb = select(zero, g->b, (v->unclamped & 4) != 0);
+    floatL gr = (v->unclamped & 1) != 0 ? g->r : zero;
+    floatL gg = (v->unclamped & 2) != 0 ? g->g : zero;
+    floatL gb = (v->unclamped & 4) != 0 ? g->b : zero;
     floatL values[GRAD_ROW];
     values[0] = g->px;
     values[1] = g->py;
@@ -2034,20 +2054,21 @@ INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, con
     for (int i = GRAD_VALUES; i < GRAD_ROW; ++i) values[i] = zero;
     for (int b = 0; b < GRAD_BLOCKS; ++b) transpose_lanes(values + b * LANES);
     /* The values past the blocks, one lane at a time. */
-    float rest[GRAD_VALUES - GRAD_BLOCKED + 1][LANES];
-    for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i) VSTORE_L(values[i], 0, rest[i - GRAD_BLOCKED]);
-    int id[LANES], live[LANES];
-    VSTORE_L(v->id, 0, id);
-    VSTORE_L(mask, 0, live);
+    FloatLanes rest[GRAD_VALUES - GRAD_BLOCKED + 1];
+    for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i) rest[i - GRAD_BLOCKED].v = values[i];
+    IntLanes id, live;
+    id.v = v->id;
+    live.v = mask;
     for (int l = 0; l < LANES; ++l) {
-        if (!live[l]) continue;
-        long *sum = cache_slot(cache, out, id[l]);
+        if (!live.s[l]) continue;
+        long *sum = cache_slot(cache, out, id.s[l]);
         for (int b = 0; b < GRAD_BLOCKS; ++b) {
-            longL fixed = to_fixed_lanes(values[b * LANES + l], status);
-            VSTORE_LONG_L(VLOAD_LONG_L(0, sum + b * LANES) + fixed, 0, sum + b * LANES);
+            LongLanes fixed;
+            fixed.v = to_fixed_lanes(values[b * LANES + l], status);
+            for (int i = 0; i < LANES; ++i) sum[b * LANES + i] += fixed.s[i];
         }
         for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i)
-            sum[i] += to_fixed(rest[i - GRAD_BLOCKED][l], status);
+            sum[i] += to_fixed(rest[i - GRAD_BLOCKED].s[l], status);
     }
 }
 
