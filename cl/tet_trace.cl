@@ -550,6 +550,8 @@ typedef int8 intL;
 #define CONVERT_FLOAT_L convert_float8
 #define AS_FLOAT_L as_float8
 typedef long8 longL;
+#define VLOAD_LONG_L vload8
+#define VSTORE_LONG_L vstore8
 #define CONVERT_LONG_L convert_long8
 #elif LANES == 16
 typedef float16 floatL;
@@ -560,6 +562,8 @@ typedef int16 intL;
 #define CONVERT_FLOAT_L convert_float16
 #define AS_FLOAT_L as_float16
 typedef long16 longL;
+#define VLOAD_LONG_L vload16
+#define VSTORE_LONG_L vstore16
 #define CONVERT_LONG_L convert_long16
 #else
 #error "LANES must be 8 or 16"
@@ -577,16 +581,28 @@ typedef union {
     floatL v;
     float s[LANES];
 } FloatLanes;
-typedef union {
-    longL v;
-    long s[LANES];
-} LongLanes;
 
 /* LANES floats (ints) of a row whose start is a multiple of LANES elements from the
  * start of its buffer: the vertex rows are VERTEX_ROW long, a multiple of LANES, and
  * OpenCL aligns buffers to at least 128 bytes, so the vector load is aligned. */
 #define LOAD_ALIGNED_L(p) (*(__global const floatL *)(p))
 #define LOAD_ALIGNED_INT8(p) (*(__global const int8 *)(p))
+
+/* row[0 .. LANES) += add, for a row of private memory at any 8-byte boundary (a table
+ * slot's block). With clang, memcpy is an unaligned vector load and store and `add`
+ * stays in registers; a union would put it through memory in halves, which the load
+ * of the whole vector then waits for (a store-forwarding stall: perf put 14% of the
+ * backward's samples on that add). */
+INLINE void add_to_row_lanes(long *row, longL add) {
+#if CLANG_BUILTINS
+    longL sum;
+    __builtin_memcpy(&sum, row, sizeof(longL));
+    sum += add;
+    __builtin_memcpy(row, &sum, sizeof(longL));
+#else
+    VSTORE_LONG_L(VLOAD_LONG_L(0, row) + add, 0, row);
+#endif
+}
 
 /* any() of a lane mask as an OR reduction of its elements (their sign bits): PoCL's
  * any() on 16 lanes is a chain of extracts with an early-exit branch per pair of lanes
@@ -2062,11 +2078,8 @@ INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, con
     for (int l = 0; l < LANES; ++l) {
         if (!live.s[l]) continue;
         long *sum = cache_slot(cache, out, id.s[l]);
-        for (int b = 0; b < GRAD_BLOCKS; ++b) {
-            LongLanes fixed;
-            fixed.v = to_fixed_lanes(values[b * LANES + l], status);
-            for (int i = 0; i < LANES; ++i) sum[b * LANES + i] += fixed.s[i];
-        }
+        for (int b = 0; b < GRAD_BLOCKS; ++b)
+            add_to_row_lanes(sum + b * LANES, to_fixed_lanes(values[b * LANES + l], status));
         for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i)
             sum[i] += to_fixed(rest[i - GRAD_BLOCKED].s[l], status);
     }
