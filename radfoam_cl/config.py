@@ -42,7 +42,9 @@ class TrainConfig:
     # a floor or a background that reaches far beyond the focus gets points too.
     init_frustum_share: float = 0.5
     init_near: float = 0.3
-    init_density: float = -3.0  # raw density of the initial points (nearly transparent)
+    # Raw density of the initial points (nearly transparent). 0 gained 0.5-0.7 dB at the
+    # quick preset (sessions 4, 17) and lost 0.1 at the default one (session 18).
+    init_density: float = -3.0
     # Training rays composite the field from this distance on (a fraction of the median
     # camera distance to the focus, as init_near), so that a camera's own neighbourhood
     # cannot explain its pixels. 0: from the camera centre. 0.25 cost 1.6 dB on
@@ -71,6 +73,8 @@ class TrainConfig:
     # random views (16: sixteen 16x16 patches of sixteen views), SSIM per patch; 0: one
     # crop of one view. Spreading a step's rays over the scene gives every point more,
     # less correlated gradient steps (NeRF trains on rays drawn from all images).
+    # +0.2-0.5 dB at the quick preset (sessions 5, 13, 17), within noise at the default
+    # one (checker360 +0.13, text +0.11 dB, text's SSIM -0.016; session 18): off.
     patch_size: int = 0
     ssim_weight: float = 0.2
     # The data term beside SSIM: "l1", or "smooth_l1", the official Radiant Foam code's
