@@ -129,6 +129,12 @@ class TrainConfig:
     # 19.57, two rebuilds fewer of 31 (benchmarks/README.md). 1: never (the default).
     freeze_positions: float = 1.0
     rebuild_every: int = 100
+    # Scheduled rebuilds when the points could have moved as far as in rebuild_every
+    # iterations at the initial position rate (Adam moves a parameter by about the rate
+    # per step): every rebuild_every iterations at first, then less often as the rate
+    # decays (at the default's cosine decay about half as many rebuilds in all).
+    # False: every rebuild_every iterations throughout.
+    rebuild_by_rate: bool = False
     # A scheduled rebuild triangulates on a host thread (scipy's qhull releases the GIL)
     # while training goes on over the old mesh; the new mesh, of the positions at the
     # schedule, replaces it at the first check this many iterations later (at most
@@ -242,6 +248,21 @@ class TrainConfig:
         every = max(1, round(self.densify_every * self.iterations))
         last = min(round(self.densify_until * self.iterations), self.iterations - 1)
         return list(range(first, last + 1, every))
+
+    def rebuild_iterations(self) -> frozenset[int]:
+        """The checks that start a scheduled rebuild (rebuild_every, rebuild_by_rate)."""
+        every, check = self.rebuild_every, self.check_every
+        if not self.rebuild_by_rate:
+            return frozenset(range(every, self.iterations + 1, every))
+        rate = self.schedules()["positions"]
+        budget = every * rate.start
+        scheduled, moved = [], 0.0
+        for it in range(1, self.iterations + 1):
+            moved += rate(it - 1)  # the rate of the step that ends at `it`
+            if it % check == 0 and moved >= budget * (1.0 - 1e-9):
+                scheduled.append(it)
+                moved = 0.0
+        return frozenset(scheduled)
 
     def freeze_iteration(self) -> int:
         """The first iteration whose step leaves the points where they are: the first

@@ -364,6 +364,7 @@ class Trainer:
         self.stats = PointStats(self.device, state.foam.n_points, state.point_stats)
         self.densify_steps = config.densify_steps()
         self.freeze_at = config.freeze_iteration()
+        self.rebuild_at = config.rebuild_iterations()
         self.schedules = config.schedules()
         self.loss = PhotometricLoss(self.device, config.ssim_weight, config.photometric)
         self.distortion = DistortionLoss(self.device, config.distortion_eps)
@@ -891,7 +892,7 @@ class Trainer:
             rebuilt = True
         inverted = self.count_inverted()
         changes = {"pruned": 0, "added": 0}
-        on_schedule = it % config.rebuild_every == 0
+        on_schedule = it in self.rebuild_at
         # In the background unless its mesh would come after the run's end (the last
         # mesh is then of the final positions, as with rebuild_lag 0).
         background = on_schedule and self._lag() > 0 and it + self._lag() <= config.iterations

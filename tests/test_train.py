@@ -143,6 +143,27 @@ def test_freeze_iteration_is_the_first_check_at_or_after_the_fraction():
         tiny_config(freeze_positions=1.5)
 
 
+def test_rebuilds_follow_the_position_rate_when_asked():
+    """rebuild_by_rate: a scheduled rebuild once the position rates summed since the
+    last reach rebuild_every steps at the initial rate; off, every rebuild_every."""
+    common = dict(iterations=1000, rebuild_every=100, check_every=10, warmup=0)
+    fixed = tiny_config(**common).rebuild_iterations()
+    assert fixed == frozenset(range(100, 1001, 100))
+    constant = tiny_config(**common, rebuild_by_rate=True, lr_decay="constant")
+    assert constant.rebuild_iterations() == fixed
+    cosine = tiny_config(**common, rebuild_by_rate=True, lr_decay="cosine",
+                         lr_positions=(2e-4, 1e-5))  # fmt: skip
+    scheduled = sorted(cosine.rebuild_iterations())
+    assert scheduled[0] == 110 and all(it % 10 == 0 for it in scheduled)  # rate < start
+    gaps = np.diff(scheduled)
+    assert (gaps[1:] >= gaps[:-1]).all() and gaps[-1] > 300
+    # The rates summed between two rebuilds: at least the budget, less than a check more.
+    rate = cosine.schedules()["positions"]
+    for start, end in zip([0, *scheduled[:-1]], scheduled, strict=True):
+        moved = sum(rate(it) for it in range(start, end))
+        assert 100 * 2e-4 * (1 - 1e-9) <= moved < 110 * 2e-4
+
+
 def test_frozen_points_stay_on_the_mesh_built_at_the_freeze(device, dataset, tmp_path):
     """freeze_positions: one rebuild at the freeze, then no position steps and no mesh
     work, while density and colour still train; a resume after the freeze continues the
