@@ -41,6 +41,10 @@ class Preset:
 # views for 1.2-1.6x the time (glassmirror -0.3, noise), and 1.6x the iterations
 # instead gave checker360 only +0.6 dB; at the default preset's budget the same trade
 # lost 0.6-0.8 dB.
+# The high preset, first measured in session 18 on checker360 (2-core Zen 3): 22.8 dB on
+# test views in 42.7 min, no better than the default's. Its foam fits the training
+# views 1.9 dB better and the validation views 2.25 dB worse: floaters in front of the
+# cameras, not the ray budget, limit it there (benchmarks/README.md).
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=100),
     "default": Preset(
