@@ -11,7 +11,13 @@ from conftest import tiny_config
 
 from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import MeshJob, StageTimes, Trainer, load_train_state, spacing_scale
+from radfoam_cl.train import (
+    MeshJob,
+    StageTimes,
+    Trainer,
+    load_train_state,
+    spacing_scale,
+)
 
 
 @pytest.fixture(scope="module")
@@ -162,6 +168,17 @@ def test_rebuilds_follow_the_position_rate_when_asked():
     for start, end in zip([0, *scheduled[:-1]], scheduled, strict=True):
         moved = sum(rate(it) for it in range(start, end))
         assert 100 * 2e-4 * (1 - 1e-9) <= moved < 110 * 2e-4
+
+
+def test_a_run_rebuilds_at_the_scheduled_checks_by_rate(device, dataset):
+    """With rebuild_by_rate the scheduled rebuilds are those of rebuild_iterations()
+    (no densification, no inversion rebuilds here)."""
+    config = tiny_config(iterations=120, warmup=0, densify=False, rebuild_by_rate=True,
+                         rebuild_on_inversion=False, rebuild_lag=0)  # fmt: skip
+    state = Trainer(config, dataset, device).train(progress=False)
+    rebuilt = {r["iteration"] for r in state.log if r["rebuilt"]}
+    assert rebuilt == set(config.rebuild_iterations()) and len(rebuilt) >= 2
+    assert rebuilt != set(range(20, 121, 20))  # the rate decays: fewer, later
 
 
 def test_frozen_points_stay_on_the_mesh_built_at_the_freeze(device, dataset, tmp_path):
