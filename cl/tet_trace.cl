@@ -582,9 +582,10 @@ typedef union {
     float s[LANES];
 } FloatLanes;
 
-/* LANES floats (ints) of a row whose start is a multiple of LANES elements from the
- * start of its buffer: the vertex rows are VERTEX_ROW long, a multiple of LANES, and
- * OpenCL aligns buffers to at least 128 bytes, so the vector load is aligned. */
+/* Vector loads by pointer, which must be aligned: LANES floats of a vertex row (rows
+ * are VERTEX_ROW long, a multiple of LANES) and the 8 ints of a tet row, each at a
+ * multiple of the vector's length from the start of a buffer, which OpenCL aligns to
+ * at least 128 bytes (CL_DEVICE_MEM_BASE_ADDR_ALIGN covers long16). */
 #define LOAD_ALIGNED_L(p) (*(__global const floatL *)(p))
 #define LOAD_ALIGNED_INT8(p) (*(__global const int8 *)(p))
 
