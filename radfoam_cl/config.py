@@ -135,7 +135,8 @@ class TrainConfig:
     # decays (at the default's cosine decay 62 scheduled rebuilds instead of 125).
     # At the default preset (session 18): 69 rebuilds instead of 132, 15-24% less wall
     # time, but checker360 val 23.91 dB against 24.01, text 21.66 against 21.46, glossy
-    # test 25.02 against 25.45: off until more runs show the quality holds.
+    # test 25.02 against 25.45, glassmirror test 19.36 against 19.42: off until more
+    # runs show the quality holds.
     # False: every rebuild_every iterations throughout.
     rebuild_by_rate: bool = False
     # A scheduled rebuild triangulates on a host thread (scipy's qhull releases the GIL)
