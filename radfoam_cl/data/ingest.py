@@ -267,7 +267,15 @@ def _ingest(
         # clock, so the same photos gave different inlier sets, and SfM different results.
         verification = pycolmap.TwoViewGeometryOptions()
         verification.ransac.random_seed = 0
-        match(database, verification_options=verification, device=pycolmap.Device.cpu)
+        # One thread, as for the features: the same photos then give the same matches.
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = 1
+        match(
+            database,
+            matching_options=matching,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
         seconds["matching"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -334,6 +342,10 @@ def _map(database: Path, images: Path, output: Path, n_photos: int, progress: bo
     output.mkdir()
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = 0
+    # One thread: with several (bundle adjustment, registration) a video of the built-in
+    # scene registered 21 of 32 frames in one run of tests/test_video.py and all of them
+    # in others (session 18).
+    options.num_threads = 1
     bar = tqdm(total=n_photos, desc="registering", unit="img", disable=not progress)
 
     def next_image():
