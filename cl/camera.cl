@@ -18,6 +18,16 @@ INLINE void write_world_ray(__global const float *c2w,  // [4, 4] row-major came
     ray_dirs[index] = (float4)(dx * inv_norm, dy * inv_norm, dz * inv_norm, 0.0f);
 }
 
+/* Camera-frame direction (not normalized) through the centre of pixel `index` of a
+ * window `width` wide at `offset`; intrinsics fx, fy, cx, cy. */
+INLINE float4 pinhole_direction(int index, int width, int2 offset, float4 intrinsics) {
+    int col = index % width + offset.x;
+    int row = index / width + offset.y;
+    float x = ((float)col + 0.5f - intrinsics.z) / intrinsics.x;
+    float y = ((float)row + 0.5f - intrinsics.w) / intrinsics.y;
+    return (float4)(x, y, 1.0f, 0.0f);
+}
+
 __kernel void pinhole_rays(const int width, const int height,  /* of the window */
                            const int2 offset,                  /* window origin in pixels */
                            const int first,                    /* output index of its first ray */
@@ -27,16 +37,13 @@ __kernel void pinhole_rays(const int width, const int height,  /* of the window 
                            __global float4 *ray_dirs) {        // [first + h*w]
     int gid = get_global_id(0);
     if (gid >= width * height) return;
-    int col = gid % width + offset.x;
-    int row = gid / width + offset.y;
-    float x = ((float)col + 0.5f - intrinsics.z) / intrinsics.x;
-    float y = ((float)row + 0.5f - intrinsics.w) / intrinsics.y;
-    write_world_ray(c2w, (float4)(x, y, 1.0f, 0.0f), first + gid, ray_origins, ray_dirs);
+    write_world_ray(c2w, pinhole_direction(gid, width, offset, intrinsics), first + gid,
+                    ray_origins, ray_dirs);
 }
 
 /* pinhole_rays of n_windows windows of one size, window k from ray k * width * height
  * on, in one launch (the trainer's patches of many views: a launch per patch cost more
- * than its rays). Each pixel's ray is pinhole_rays' to the bit. */
+ * than its rays). The same arithmetic as pinhole_rays: the same rays to the bit. */
 __kernel void pinhole_window_rays(const int width, const int height, /* of each window */
                                   const int n_windows,
                                   __global const int2 *offsets,       // [n_windows] origins
@@ -49,13 +56,8 @@ __kernel void pinhole_window_rays(const int width, const int height, /* of each 
     if (gid >= n_windows * pixels) return;
     int window = gid / pixels;
     int local_id = gid - window * pixels;
-    int2 offset = offsets[window];
-    float4 k = intrinsics[window];
-    int col = local_id % width + offset.x;
-    int row = local_id / width + offset.y;
-    float x = ((float)col + 0.5f - k.z) / k.x;
-    float y = ((float)row + 0.5f - k.w) / k.y;
-    write_world_ray(c2w + 16 * window, (float4)(x, y, 1.0f, 0.0f), gid, ray_origins, ray_dirs);
+    float4 d = pinhole_direction(local_id, width, offsets[window], intrinsics[window]);
+    write_world_ray(c2w + 16 * window, d, gid, ray_origins, ray_dirs);
 }
 
 /* Cameras with distortion: camera-frame rays per pixel, precomputed on the host from

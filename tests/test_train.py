@@ -11,13 +11,7 @@ from conftest import tiny_config
 
 from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import (
-    MeshJob,
-    StageTimes,
-    Trainer,
-    load_train_state,
-    spacing_scale,
-)
+from radfoam_cl.train import MeshJob, StageTimes, Trainer, load_train_state, spacing_scale
 
 
 @pytest.fixture(scope="module")
