@@ -33,6 +33,18 @@ INLINE float max_f(float a, float b) { return a > b ? a : b; }
 INLINE float clamp0(float a) { return a > 0.0f ? a : 0.0f; }
 INLINE float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
+/* The factor on the gradients of the ray segment [t_in, t_out]: min(1, (t_mid / rho)^2),
+ * inv_rho_sq = 1 / rho^2 (0: off). Cells right in front of a camera cover much of its
+ * image and little of any other's, so that camera's rays would push them hardest and
+ * they would grow into floaters that explain its pixels alone; scaled down, the views
+ * that see them from afar decide ("Floaters No More", Philip and Deschaintre 2023).
+ * A scaled gradient, not the gradient of a loss: the forward is unchanged. */
+INLINE float near_gradient_scale(float inv_rho_sq, float t_in, float t_out) {
+    float t = 0.5f * (t_in + t_out);
+    float s = t * t * inv_rho_sq;
+    return inv_rho_sq > 0.0f && s < 1.0f ? s : 1.0f;
+}
+
 /* 2D cross product: signed doubled area of the triangle (origin, a, b). */
 INLINE float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }
 

@@ -1452,6 +1452,7 @@ typedef struct {
     float final_depth;
     float final_depth_sq;
     float near;
+    float inv_near_gradient_sq; /* near_gradient_scale's 1 / rho^2; 0: off */
     float tail;       /* -T_final * dL/dalpha */
 #ifdef DEPTH_QUANTILES
     QuantileGrad quantiles;
@@ -1542,6 +1543,15 @@ INLINE SegmentGrad segment_backward(BackPixel *px, float t_in, float t_out, floa
         g.t_in = grad_f_span * (px->near - t_out);
         g.t_out -= grad_f_span * (px->near - t_in_uncut);
     }
+    float scale = near_gradient_scale(px->inv_near_gradient_sq, t_in, t_out);
+    if (scale < 1.0f) {
+        g.sigma_in *= scale;
+        g.sigma_out *= scale;
+        g.colour_in *= scale;
+        g.colour_out *= scale;
+        g.t_in *= scale;
+        g.t_out *= scale;
+    }
     return g;
 }
 
@@ -1613,7 +1623,8 @@ INLINE void start_inside_backward(BackPixel *px, const StartInside *s, const Ray
 
 /* The backward pixel of ray `gid`: the forward's results and the loss's gradients
  * (scaled into the fixed-point range). */
-INLINE void init_back_pixel(BackPixel *px, int gid, float near, float grad_scale,
+INLINE void init_back_pixel(BackPixel *px, int gid, float near, float inv_near_gradient_sq,
+                            float grad_scale,
                             __global const float4 *out_colour,   // [R] forward output
                             __global const float *out_depth,     // [R] forward output
                             __global const float *out_depth_sq,  // [R] forward output
@@ -1633,6 +1644,7 @@ INLINE void init_back_pixel(BackPixel *px, int gid, float near, float grad_scale
     px->final_depth = out_depth[gid];
     px->final_depth_sq = out_depth_sq[gid];
     px->near = near;
+    px->inv_near_gradient_sq = inv_near_gradient_sq;
     px->tail = -final.w * g_in.w; /* alpha = 1 - T_final */
 }
 
@@ -1670,6 +1682,7 @@ __kernel void tet_trace_backward(const int n_rays,
                                  __global const int *start_face,      // [R]
                                  const float transmittance_threshold, const int max_steps,
                                  const float near,
+                                 const float inv_near_gradient_sq,  // near_gradient_scale
                                  __global const float4 *out_colour,   // [R] forward output
                                  __global const float *out_depth,     // [R] forward output
                                  __global const float *out_depth_sq,  // [R] forward output
@@ -1694,8 +1707,8 @@ __kernel void tet_trace_backward(const int n_rays,
 
     GradTargets out = {grad_points, grad_sigma, grad_sh, status};
     BackPixel px;
-    init_back_pixel(&px, gid, near, grad_scale, out_colour, out_depth, out_depth_sq, grad_colour,
-                    grad_depth, grad_depth_sq);
+    init_back_pixel(&px, gid, near, inv_near_gradient_sq, grad_scale, out_colour, out_depth,
+                    out_depth_sq, grad_colour, grad_depth, grad_depth_sq);
 #ifdef DEPTH_QUANTILES
     quantile_grad_init(&px.quantiles, out_quantiles, grad_quantile_depth, grad_scale, gid);
 #endif
@@ -1799,6 +1812,7 @@ typedef struct {
     floatL transmittance, r, g, b, depth, depth_sq;
     floatL grad_r, grad_g, grad_b, grad_depth, grad_depth_sq;
     floatL final_r, final_g, final_b, final_depth, final_depth_sq, near, tail;
+    float inv_near_gradient_sq; /* the same for every lane */
 } BackPixelL;
 
 typedef struct {
@@ -1901,6 +1915,22 @@ INLINE SegmentGradL segment_backward_lanes(BackPixelL *px, intL live, floatL t_i
     g.b_in = was_cut ? g.b_in * keep : g.b_in;
     g.t_in = was_cut ? grad_f_span * (px->near - t_out) : g.t_in;
     g.t_out = was_cut ? g.t_out - grad_f_span * (px->near - t_in_uncut) : g.t_out;
+
+    if (px->inv_near_gradient_sq > 0.0f) { /* near_gradient_scale in lanes */
+        floatL t_mid = 0.5f * (t_in + t_out);
+        floatL scale = t_mid * t_mid * px->inv_near_gradient_sq;
+        scale = scale < 1.0f ? scale : (floatL)(1.0f);
+        g.sigma_in *= scale;
+        g.sigma_out *= scale;
+        g.r_in *= scale;
+        g.g_in *= scale;
+        g.b_in *= scale;
+        g.r_out *= scale;
+        g.g_out *= scale;
+        g.b_out *= scale;
+        g.t_in *= scale;
+        g.t_out *= scale;
+    }
 
     floatL zero = (floatL)(0.0f);
 #define MASK_FIELD(F) g.F = live ? g.F : zero
@@ -2098,6 +2128,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                                         __global const int *start_face,      // [R]
                                         const float transmittance_threshold,
                                         const int max_steps, const float near,
+                                        const float inv_near_gradient_sq,
                                         __global const float4 *out_colour,   // [R] forward
                                         __global const float *out_depth,     // [R] forward
                                         __global const float *out_depth_sq,  // [R] forward
@@ -2129,8 +2160,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
         int tet = start_tet[gid];
         bool started = first + l < n_rays && tet >= 0;
         BackPixel px;
-        init_back_pixel(&px, gid, near, grad_scale, out_colour, out_depth, out_depth_sq,
-                        grad_colour, grad_depth, grad_depth_sq);
+        init_back_pixel(&px, gid, near, inv_near_gradient_sq, grad_scale, out_colour,
+                        out_depth, out_depth_sq, grad_colour, grad_depth, grad_depth_sq);
         Ray ray;
         init_ray(&ray, ray_origins, ray_dirs, gid);
         WalkState st;
@@ -2181,6 +2212,7 @@ __kernel void tet_trace_backward_packet(const int n_rays,
     px.final_depth_sq = VLOAD_L(0, pixel[15]);
     px.near = VLOAD_L(0, pixel[16]);
     px.tail = VLOAD_L(0, pixel[17]);
+    px.inv_near_gradient_sq = inv_near_gradient_sq;
     VertexGradL face_grad[3];
     floatL pending_lam[3];
     for (int k = 0; k < 3; ++k) {

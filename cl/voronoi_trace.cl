@@ -379,6 +379,7 @@ __kernel void voronoi_trace_backward(const int n_rays,
                                      __global const int *start_cell,       // [R]
                                      const float transmittance_threshold, const int max_steps,
                                      const float near,
+                                     const float inv_near_gradient_sq,  // near_gradient_scale
                                      __global const float4 *out_colour,    // [R] forward output
                                      __global const float *out_depth,      // [R] forward output
                                      __global const float *out_depth_sq,   // [R] forward output
@@ -471,6 +472,11 @@ __kernel void voronoi_trace_backward(const int n_rays,
             grad_t_out += qg.t_out;
             if (!cut) grad_t_in += qg.t_in;
 #endif
+            float scale = near_gradient_scale(inv_near_gradient_sq, start, t_out);
+            g.sigma *= scale;
+            g.colour *= scale;
+            grad_t_in *= scale;
+            grad_t_out *= scale;
         }
         if (previous >= 0) {
             if (pending_moves)

@@ -51,6 +51,12 @@ class TrainConfig:
     # checker360's validation views (benchmarks/README.md): the cells a camera no longer
     # sees are left to views that see them from afar, and new views look through them.
     train_near: float = 0.0
+    # Each training ray's segments nearer than this (a fraction of the median camera
+    # distance to the focus, as train_near) have their gradients scaled by (t / rho)^2
+    # (cl/common.h near_gradient_scale): cells right in front of a camera, which its
+    # rays alone would push into floaters, are left to the views that see them from
+    # afar. 0: exact gradients.
+    near_gradient_distance: float = 0.0
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
     # In units of the scene's extent (scene_extent: the cameras' bounding radius, 1 after
@@ -302,6 +308,7 @@ CONFIG_RANGES = {
     "init_frustum_share": FRACTION,
     "init_near": FRACTION,
     "train_near": FRACTION,
+    "near_gradient_distance": FRACTION,
     "outer_points": AT_LEAST_0,
     "shell_points": AT_LEAST_1,
     "shell_radius": POSITIVE,

@@ -334,8 +334,12 @@ class TracedRays:
         check: bool = True,
         grad_depth_sq_buf=None,
         grad_quantile_buf=None,
+        near_gradient_distance: float = 0.0,
     ) -> None:
         """Accumulate into the foam's device gradient buffers (zeroed first).
+        ``near_gradient_distance`` rho > 0 scales each segment's gradients by
+        min(1, (t / rho)^2), t its distance along the ray (cl/common.h
+        near_gradient_scale: against floaters in front of the cameras; 0: exact).
         ``grad_colour_buf``: float4 [R] (dL/drgb, dL/dalpha); ``grad_depth_buf``: [R];
         ``grad_depth_sq_buf``: [R] dL/d(second moment of depth), None for zero;
         ``grad_scale`` brings the incoming values to order 1 (the fixed-point range).
@@ -356,6 +360,11 @@ class TracedRays:
             quantile_args = [self.quantiles_buf, grad_quantile_buf]
         elif grad_quantile_buf is not None:
             raise ValueError("a quantile depth gradient needs rays traced with depth quantiles")
+        if not (np.isfinite(near_gradient_distance) and near_gradient_distance >= 0.0):
+            raise ValueError("near_gradient_distance must be finite and >= 0")
+        inv_near_gradient_sq = (
+            1.0 / near_gradient_distance**2 if near_gradient_distance > 0.0 else 0.0
+        )
         kernel, n_items, local_size, packet_args = self._packet_or_scalar("backward")
         ev = device.launch(
             kernel,
@@ -368,6 +377,7 @@ class TracedRays:
             np.float32(self.config.transmittance_threshold),
             np.int32(self.config.max_steps),
             np.float32(self.config.near),
+            np.float32(inv_near_gradient_sq),
             self.colour_buf,
             self.depth_buf,
             self.depth_sq_buf,
@@ -406,12 +416,13 @@ class TracedRays:
 
     def backward(
         self, grad_rgb, grad_alpha=None, grad_depth=None, grad_depth_sq=None,
-        grad_quantile_depth=None,
+        grad_quantile_depth=None, near_gradient_distance: float = 0.0,
     ) -> Gradients:  # fmt: skip
         """Gradients of a loss given its gradients with respect to this trace's outputs
         (grad_rgb (R, 3), grad_alpha (R,), grad_depth (R,), grad_depth_sq (R,),
         grad_quantile_depth (R, 2) for rays traced with depth quantiles (ignored where a
-        quantile was not reached); None means zero)."""
+        quantile was not reached); None means zero). ``near_gradient_distance``: see
+        backward_device."""
         import pyopencl as cl
 
         n = self.n_rays
@@ -445,7 +456,7 @@ class TracedRays:
             quantile_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=quantile)
         self.backward_device(
             colour_buf, depth_buf, 1.0 / largest, grad_depth_sq_buf=depth_sq_buf,
-            grad_quantile_buf=quantile_buf,
+            grad_quantile_buf=quantile_buf, near_gradient_distance=near_gradient_distance,
         )  # fmt: skip
         return self.foam.read_gradients(self.device)
 

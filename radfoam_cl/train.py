@@ -413,6 +413,9 @@ class Trainer:
             config.max_steps,
             config.train_near * focus_point(dataset.cameras)[1],
         )
+        self.near_gradient_distance = (
+            config.near_gradient_distance * focus_point(dataset.cameras)[1]
+        )
         self.timings: dict[str, float] = {}
         self._position_scale = None  # device buffer (n_inner,) or None
         self._refresh_position_scale()
@@ -644,6 +647,7 @@ class Trainer:
             traced.backward_device(
                 grad, grad_depth, float(w * h), check=False, grad_depth_sq_buf=grad_depth_sq,
                 grad_quantile_buf=grad_quantiles,
+                near_gradient_distance=self.near_gradient_distance,
             )  # fmt: skip
             self.stats.accumulate(state.foam)
         with self._stage("adam"):

@@ -254,6 +254,48 @@ def test_near_cut_gradients(device, rng, lanes):
         assert abs(expected[0][i, axis] - numeric) <= 1e-6 + 1e-5 * abs(numeric)
 
 
+@pytest.mark.parametrize("near", [0.0, 0.3])
+def test_near_gradient_scale(device, rng, lanes, near):
+    """Gradients scaled near the ray origins (near_gradient_distance, against floaters):
+    the kernel against the reference's scaled sums; a distance below every segment's
+    middle changes nothing, one that reaches the segments of the inside rays does."""
+    foam = random_foam(rng, n_points=120, sh_degree=1, density_mean=0.5)
+    origins, directions = mixed_rays(rng, 12, 12)
+    cotangents = cotangent_with_depth_sq(rng, len(origins))
+    traced = rf.trace(
+        foam, origins, directions, background=BACKGROUND, transmittance_threshold=0.0,
+        device=device, near=near,
+    )  # fmt: skip
+    rho = 1.5
+    grads = traced.backward(*cotangents, near_gradient_distance=rho)
+    expected = tet_gradients.render_gradients(
+        foam.mesh.delaunay.points, foam.density_raw, foam.sh, foam.mesh.tets, origins,
+        directions, *cotangents[:3], BACKGROUND, cotangents[3], near, rho,
+    )  # fmt: skip
+    assert_gradients_match((grads.points, grads.density_raw, grads.sh), expected, 1e-2)
+
+    exact = reference_gradients(foam, origins, directions, cotangents, near)
+    tiny = tet_gradients.render_gradients(
+        foam.mesh.delaunay.points, foam.density_raw, foam.sh, foam.mesh.tets, origins,
+        directions, *cotangents[:3], BACKGROUND, cotangents[3], near, 1e-9,
+    )  # fmt: skip
+    for a, b in zip(tiny, exact, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.allclose(expected[1], exact[1], rtol=1e-3, atol=0.0)
+    # The outside rays start 3 units from the centre, at least 3 - sqrt(3) from any point.
+    outside = slice(12, None)
+    far = tet_gradients.render_gradients(
+        foam.mesh.delaunay.points, foam.density_raw, foam.sh, foam.mesh.tets,
+        origins[outside], directions[outside], *(c[outside] for c in cotangents[:3]),
+        BACKGROUND, cotangents[3][outside], near, 3.0 - np.sqrt(3.0),
+    )  # fmt: skip
+    exact_far = reference_gradients(
+        foam, origins[outside], directions[outside], [c[outside] for c in cotangents], near
+    )
+    for a, b in zip(far, exact_far, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_non_finite_contributions_are_counted_alike_in_packets(device, rng, monkeypatch):
     """A NaN cotangent makes every contribution of its ray non-finite: the backward
     refuses it, and the packet kernel (to_fixed_lanes) counts as many as the scalar."""

@@ -113,3 +113,23 @@ def test_gradients_match_finite_differences_of_the_reference(device, rng, near):
         foam, origins, directions, transmittance_threshold=0.0, device=device, near=near
     )
     np.testing.assert_array_equal(again.backward(*weights).points, grads.points)
+
+
+def test_near_gradient_scale(device, rng):
+    """near_gradient_distance rho on one ray: each crossed cell's SH gradient (its own
+    segment's colour gradient alone) is the exact one times min(1, (t_mid / rho)^2)."""
+    foam = voronoi_foam(rng, n_points=40, density_mean=-1.0)
+    origin, direction = np.array([[-0.9, 0.05, 0.02]]), unit(np.array([[1.0, 0.1, -0.05]]))
+    weights = (rng.normal(size=(1, 3)), np.zeros(1), np.zeros(1), np.zeros(1))
+    traced = rf.trace(foam, origin, direction, transmittance_threshold=0.0, device=device)
+    exact = traced.backward(*weights).sh
+    rho = 1.2
+    scaled = traced.backward(*weights, near_gradient_distance=rho).sh
+    segments = ref.cell_segments(foam.mesh.delaunay.points, origin[0], direction[0])
+    assert len(segments) >= 4 and len({c for c, _, _ in segments}) == len(segments)
+    for cell, t_in, t_out in segments:
+        factor = min(1.0, (0.5 * (t_in + t_out) / rho) ** 2)
+        np.testing.assert_allclose(
+            scaled[cell], factor * exact[cell], rtol=1e-5, atol=1e-6 * np.abs(exact).max()
+        )
+    assert any(0.5 * (t_in + t_out) < 0.5 * rho for _, t_in, t_out in segments)

@@ -104,11 +104,14 @@ def ray_gradients(
     background=(0.0, 0.0, 0.0),
     grad_depth_sq=0.0,
     near=0.0,
+    near_gradient_distance=0.0,
 ):
     """Gradients of <grad_rgb, rgb> + grad_alpha*alpha + grad_depth*depth +
     grad_depth_sq*depth_sq for one ray (no early termination): (points (N, 3),
     density_raw (N,), sh (N, K, 3)). depth_sq treats t^2 as linear along each segment,
-    as tet_render.render_ray does."""
+    as tet_render.render_ray does. ``near_gradient_distance`` rho > 0: each segment's
+    share scaled by min(1, (t_mid / rho)^2), t_mid the middle of its (near-cut) interval
+    (cl/common.h near_gradient_scale; no longer the gradient of anything)."""
     points = np.asarray(points, np.float64)
     origin = np.asarray(origin, np.float64)
     direction = np.asarray(direction, np.float64)
@@ -196,6 +199,12 @@ def ray_gradients(
         grad_length = grad_a * r["sigma0"] + grad_b * r["sigma1"] + gd * (psi - zeta)
         grad_t_in = -grad_length + gd * (1 - zeta) + gq * (1 - psi) * 2 * seg.t_in
         grad_t_out = grad_length + gq * (psi - zeta) * 2 * seg.t_out
+        if near_gradient_distance > 0:
+            scale = min(1.0, (0.5 * (seg.t_in + seg.t_out) / near_gradient_distance) ** 2)
+            grad_sigma0, grad_sigma1, grad_t_in, grad_t_out = (
+                scale * x for x in (grad_sigma0, grad_sigma1, grad_t_in, grad_t_out)
+            )
+            grad_c0, grad_c1 = scale * grad_c0, scale * grad_c1
 
         for lam, matrix, g_sig, g_col, g_t, face in (
             (r["lam_in"], r["m_in"], grad_sigma0, grad_c0, grad_t_in, seg.face_in),
@@ -233,8 +242,10 @@ def render_gradients(
     background=(0.0, 0.0, 0.0),
     grad_depth_sq=None,
     near=0.0,
+    near_gradient_distance=0.0,
 ):
-    """Sum of ray_gradients over rays: the vector-Jacobian product of render_rays."""
+    """Sum of ray_gradients over rays: the vector-Jacobian product of render_rays
+    (``near_gradient_distance`` > 0: its scaled variant, see ray_gradients)."""
     total = None
     for i in range(len(origins)):
         grads = ray_gradients(
@@ -250,6 +261,7 @@ def render_gradients(
             background,
             0.0 if grad_depth_sq is None else grad_depth_sq[i],
             near,
+            near_gradient_distance,
         )
         total = grads if total is None else tuple(t + g for t, g in zip(total, grads, strict=True))
     return total
