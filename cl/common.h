@@ -366,7 +366,9 @@ INLINE SegmentIntegral segment_integral(float a, float b) {
 #define CLANG_ATOMICS 0
 #endif
 #define FIXED_POINT_SCALE 1073741824.0f /* 2^30 */
-#define FIXED_POINT_LIMIT 4.5e15f       /* ~2^52: far below overflow of the sums */
+/* 2^51: far below overflow of the sums, and where the packet kernels' conversion
+ * (truncate_to_long_lanes) is exact. */
+#define FIXED_POINT_LIMIT 2.25e15f
 
 /* One contribution in fixed point; 0 for a zero, and for a non-finite or out-of-range
  * value, which is counted in status instead. */

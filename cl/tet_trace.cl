@@ -2040,6 +2040,33 @@ INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) 
     cache->id[slot] = -1;
 }
 
+/* (long)x of each lane (truncation). Without AVX-512 an x86 CPU has no packed float ->
+ * int64 conversion, and convert_longN became one scalar conversion per lane with
+ * inserts and extracts. With clang (PoCL's CPU devices, which have doubles) it goes
+ * through double instead: x truncated in float (exact; through int32 below 2^23, and
+ * above every float is whole; not trunc(), a library call on PoCL), widened (exact),
+ * and the integer read from the mantissa of d + 1.5 * 2^52, where one unit is one ulp:
+ * exact for |d| < 2^51, which FIXED_POINT_LIMIT guarantees. The cast's values. */
+#if CLANG_BUILTINS
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#if LANES == 8
+#define CONVERT_DOUBLE_L convert_double8
+#define AS_LONG_L as_long8
+#else
+#define CONVERT_DOUBLE_L convert_double16
+#define AS_LONG_L as_long16
+#endif
+INLINE longL truncate_to_long_lanes(floatL x) {
+    const double magic = 6755399441055744.0; /* 1.5 * 2^52 */
+    intL small = (x < 8388608.0f) & (x > -8388608.0f); /* |x| < 2^23 */
+    floatL through_int = CONVERT_FLOAT_L(CONVERT_INT_L(small ? x : (floatL)(0.0f)));
+    floatL whole = small ? through_int : x;
+    return AS_LONG_L(CONVERT_DOUBLE_L(whole) + magic) - (long)0x4338000000000000L;
+}
+#else
+INLINE longL truncate_to_long_lanes(floatL x) { return CONVERT_LONG_L(x); }
+#endif
+
 /* to_fixed of each element of `value` (one lane's values): the same float operations
  * (the same sums bit for bit), one vector conversion; rejected values are counted one
  * by one, as to_fixed counts them, and give 0. */
@@ -2059,7 +2086,7 @@ INLINE longL to_fixed_lanes(floatL value, __global int *status) {  // [2]
     /* Out-of-range elements are zeroed before the conversion, whose result they would
      * leave undefined. */
     rounded = in_range ? rounded : (floatL)(0.0f);
-    return CONVERT_LONG_L(rounded);
+    return truncate_to_long_lanes(rounded);
 }
 
 
