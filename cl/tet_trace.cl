@@ -943,11 +943,12 @@ INLINE VertexL select_vertex(intL keep_new, const VertexL *fresh, const VertexL 
     return v;
 }
 
-INLINE FacePointL select_face_point(intL keep_new, const FacePointL *fresh,
-                                    const FacePointL *old) {
-    FacePointL f;
-#define SELECT_FIELD(F) f.F = keep_new ? fresh->F : old->F
-    SELECT_FIELD(t);
+/* target = fresh (at distance fresh_t) where keep_new, field by field in place: a copy
+ * of the whole struct (384 bytes at 8 lanes) became a memcpy call on PoCL. */
+INLINE void select_face_point(intL keep_new, const FacePointL *fresh, floatL fresh_t,
+                              FacePointL *target) {
+    target->t = keep_new ? fresh_t : target->t;
+#define SELECT_FIELD(F) target->F = keep_new ? fresh->F : target->F
     SELECT_FIELD(sigma);
     SELECT_FIELD(r);
     SELECT_FIELD(g);
@@ -958,7 +959,6 @@ INLINE FacePointL select_face_point(intL keep_new, const FacePointL *fresh,
         SELECT_FIELD(weight[k]);
     }
 #undef SELECT_FIELD
-    return f;
 }
 
 /* Lane l of each value of the scalar walks' starts, collected in private arrays before
@@ -1130,9 +1130,7 @@ INLINE void advance_lanes(WalkStateL *st, const StepL *s, intL live) {
     st->face[0] = select_vertex(live, &s->n, &st->face[0]);
     st->face[1] = select_vertex(live, &x, &st->face[1]);
     st->face[2] = select_vertex(live, &y, &st->face[2]);
-    FacePointL entry = s->exit;
-    entry.t = s->t_out;
-    st->entry = select_face_point(live, &entry, &st->entry);
+    select_face_point(live, &s->exit, s->t_out, &st->entry);
     st->tet = live ? s->next : st->tet;
 }
 
