@@ -2008,7 +2008,10 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
  * written out (one atomic per nonzero sum) when another vertex needs it, and all of
  * them at the end. */
 #ifndef GRAD_CACHE
-#define GRAD_CACHE 128
+#define GRAD_CACHE 256 /* 128 was 1.5-3% slower with 4 packets per work-item */
+#endif
+#ifndef BACKWARD_PACKETS
+#define BACKWARD_PACKETS 1 /* packets per work-item (tet_trace_backward_packet) */
 #endif
 #define GRAD_VALUES (5 + 3 * SH_K) /* position xyz, weight, sigma, SH coefficients */
 /* A flush converts and adds its values LANES at a time in blocks (transpose_lanes turns
@@ -2168,142 +2171,148 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                                         __global const float *vertex_rows,  // [N, VERTEX_ROW]
                                         __global const int *tet_rows,       // [T, 8]
                                         const int tile_width) {  /* packet_ray; 0: in order */
-    int first = get_global_id(0) * LANES;
-    if (first >= n_rays) return;
+    /* BACKWARD_PACKETS neighbouring packets share one gradient table: the vertices
+     * their rays have in common are written out once. */
+    int first_packet = get_global_id(0) * BACKWARD_PACKETS;
+    if (first_packet * LANES >= n_rays) return;
     GradTargets out = {grad_points, grad_sigma, grad_sh, status};
     GradCache cache;
     for (int i = 0; i < GRAD_CACHE; ++i) cache.id[i] = -1;
 
-    /* Each lane's start, by the scalar code (start_backward flushes the first tet's
-     * vertex of a ray starting inside). */
-    WalkStaging ws;
-    float pixel[18][LANES];
-    float grads[3][8][LANES], pending[4][LANES];
-    int started_lanes[LANES], start_steps[LANES], ids[LANES];
-    for (int l = 0; l < LANES; ++l) {
-        int gid = ids[l] = packet_ray(first + l, n_rays, tile_width);
-        int tet = start_tet[gid];
-        bool started = first + l < n_rays && tet >= 0;
-        BackPixel px;
-        init_back_pixel(&px, gid, near, inv_near_gradient_sq, grad_scale, out_colour,
-                        out_depth, out_depth_sq, grad_colour, grad_depth, grad_depth_sq);
-        Ray ray;
-        init_ray(&ray, ray_origins, ray_dirs, gid);
-        WalkState st;
-        VertexGrad face_grad[3];
-        float pending_lam[3] = {0.0f, 0.0f, 0.0f}, pending_t = 0.0f;
-        int steps = 0;
-        if (started)
-            steps = start_backward(&st, &px, face_grad, pending_lam, &pending_t, &ray, &out, tet,
-                                   start_face[gid], points, sigma, sh, tets, neighbors);
-        else
-            for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
-        stage_walk(&ws, l, started, &st);
-        started_lanes[l] = started ? -1 : 0;
-        start_steps[l] = steps;
-        float values[18] = {px.transmittance, px.colour.x,    px.colour.y,     px.colour.z,
-                            px.depth,         px.depth_sq,    px.grad_rgb.x,   px.grad_rgb.y,
-                            px.grad_rgb.z,    px.grad_depth,  px.grad_depth_sq, px.final_rgb.x,
-                            px.final_rgb.y,   px.final_rgb.z, px.final_depth,  px.final_depth_sq,
-                            px.near,          px.tail};
-        for (int i = 0; i < 18; ++i) pixel[i][l] = values[i];
-        for (int k = 0; k < 3; ++k) {
-            const VertexGrad *g = &face_grad[k];
-            float gv[8] = {g->position.x, g->position.y, g->position.z, g->sigma,
-                           g->colour.x,   g->colour.y,   g->colour.z,   g->weight};
-            for (int i = 0; i < 8; ++i) grads[k][i][l] = gv[i];
-            pending[k][l] = pending_lam[k];
+    for (int packet = first_packet; packet < first_packet + BACKWARD_PACKETS; ++packet) {
+        int first = packet * LANES;
+        if (first >= n_rays) break;
+        /* Each lane's start, by the scalar code (start_backward flushes the first tet's
+         * vertex of a ray starting inside). */
+        WalkStaging ws;
+        float pixel[18][LANES];
+        float grads[3][8][LANES], pending[4][LANES];
+        int started_lanes[LANES], start_steps[LANES], ids[LANES];
+        for (int l = 0; l < LANES; ++l) {
+            int gid = ids[l] = packet_ray(first + l, n_rays, tile_width);
+            int tet = start_tet[gid];
+            bool started = first + l < n_rays && tet >= 0;
+            BackPixel px;
+            init_back_pixel(&px, gid, near, inv_near_gradient_sq, grad_scale, out_colour,
+                            out_depth, out_depth_sq, grad_colour, grad_depth, grad_depth_sq);
+            Ray ray;
+            init_ray(&ray, ray_origins, ray_dirs, gid);
+            WalkState st;
+            VertexGrad face_grad[3];
+            float pending_lam[3] = {0.0f, 0.0f, 0.0f}, pending_t = 0.0f;
+            int steps = 0;
+            if (started)
+                steps = start_backward(&st, &px, face_grad, pending_lam, &pending_t, &ray, &out, tet,
+                                       start_face[gid], points, sigma, sh, tets, neighbors);
+            else
+                for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
+            stage_walk(&ws, l, started, &st);
+            started_lanes[l] = started ? -1 : 0;
+            start_steps[l] = steps;
+            float values[18] = {px.transmittance, px.colour.x,    px.colour.y,     px.colour.z,
+                                px.depth,         px.depth_sq,    px.grad_rgb.x,   px.grad_rgb.y,
+                                px.grad_rgb.z,    px.grad_depth,  px.grad_depth_sq, px.final_rgb.x,
+                                px.final_rgb.y,   px.final_rgb.z, px.final_depth,  px.final_depth_sq,
+                                px.near,          px.tail};
+            for (int i = 0; i < 18; ++i) pixel[i][l] = values[i];
+            for (int k = 0; k < 3; ++k) {
+                const VertexGrad *g = &face_grad[k];
+                float gv[8] = {g->position.x, g->position.y, g->position.z, g->sigma,
+                               g->colour.x,   g->colour.y,   g->colour.z,   g->weight};
+                for (int i = 0; i < 8; ++i) grads[k][i][l] = gv[i];
+                pending[k][l] = pending_lam[k];
+            }
+            pending[3][l] = pending_t;
         }
-        pending[3][l] = pending_t;
-    }
-    RayL ray = load_rays(ids, ray_origins, ray_dirs);
-    WalkStateL st = load_walk(&ws);
-    BackPixelL px;
-    px.transmittance = VLOAD_L(0, pixel[0]);
-    px.r = VLOAD_L(0, pixel[1]);
-    px.g = VLOAD_L(0, pixel[2]);
-    px.b = VLOAD_L(0, pixel[3]);
-    px.depth = VLOAD_L(0, pixel[4]);
-    px.depth_sq = VLOAD_L(0, pixel[5]);
-    px.grad_r = VLOAD_L(0, pixel[6]);
-    px.grad_g = VLOAD_L(0, pixel[7]);
-    px.grad_b = VLOAD_L(0, pixel[8]);
-    px.grad_depth = VLOAD_L(0, pixel[9]);
-    px.grad_depth_sq = VLOAD_L(0, pixel[10]);
-    px.final_r = VLOAD_L(0, pixel[11]);
-    px.final_g = VLOAD_L(0, pixel[12]);
-    px.final_b = VLOAD_L(0, pixel[13]);
-    px.final_depth = VLOAD_L(0, pixel[14]);
-    px.final_depth_sq = VLOAD_L(0, pixel[15]);
-    px.near = VLOAD_L(0, pixel[16]);
-    px.tail = VLOAD_L(0, pixel[17]);
-    px.inv_near_gradient_sq = inv_near_gradient_sq;
-    VertexGradL face_grad[3];
-    floatL pending_lam[3];
-    for (int k = 0; k < 3; ++k) {
-        face_grad[k].px = VLOAD_L(0, grads[k][0]);
-        face_grad[k].py = VLOAD_L(0, grads[k][1]);
-        face_grad[k].pz = VLOAD_L(0, grads[k][2]);
-        face_grad[k].sigma = VLOAD_L(0, grads[k][3]);
-        face_grad[k].r = VLOAD_L(0, grads[k][4]);
-        face_grad[k].g = VLOAD_L(0, grads[k][5]);
-        face_grad[k].b = VLOAD_L(0, grads[k][6]);
-        face_grad[k].weight = VLOAD_L(0, grads[k][7]);
-        pending_lam[k] = VLOAD_L(0, pending[k]);
-    }
-    floatL pending_t = VLOAD_L(0, pending[3]);
-    intL steps = VLOAD_L(0, start_steps);
-    intL started = VLOAD_L(0, started_lanes);
+        RayL ray = load_rays(ids, ray_origins, ray_dirs);
+        WalkStateL st = load_walk(&ws);
+        BackPixelL px;
+        px.transmittance = VLOAD_L(0, pixel[0]);
+        px.r = VLOAD_L(0, pixel[1]);
+        px.g = VLOAD_L(0, pixel[2]);
+        px.b = VLOAD_L(0, pixel[3]);
+        px.depth = VLOAD_L(0, pixel[4]);
+        px.depth_sq = VLOAD_L(0, pixel[5]);
+        px.grad_r = VLOAD_L(0, pixel[6]);
+        px.grad_g = VLOAD_L(0, pixel[7]);
+        px.grad_b = VLOAD_L(0, pixel[8]);
+        px.grad_depth = VLOAD_L(0, pixel[9]);
+        px.grad_depth_sq = VLOAD_L(0, pixel[10]);
+        px.final_r = VLOAD_L(0, pixel[11]);
+        px.final_g = VLOAD_L(0, pixel[12]);
+        px.final_b = VLOAD_L(0, pixel[13]);
+        px.final_depth = VLOAD_L(0, pixel[14]);
+        px.final_depth_sq = VLOAD_L(0, pixel[15]);
+        px.near = VLOAD_L(0, pixel[16]);
+        px.tail = VLOAD_L(0, pixel[17]);
+        px.inv_near_gradient_sq = inv_near_gradient_sq;
+        VertexGradL face_grad[3];
+        floatL pending_lam[3];
+        for (int k = 0; k < 3; ++k) {
+            face_grad[k].px = VLOAD_L(0, grads[k][0]);
+            face_grad[k].py = VLOAD_L(0, grads[k][1]);
+            face_grad[k].pz = VLOAD_L(0, grads[k][2]);
+            face_grad[k].sigma = VLOAD_L(0, grads[k][3]);
+            face_grad[k].r = VLOAD_L(0, grads[k][4]);
+            face_grad[k].g = VLOAD_L(0, grads[k][5]);
+            face_grad[k].b = VLOAD_L(0, grads[k][6]);
+            face_grad[k].weight = VLOAD_L(0, grads[k][7]);
+            pending_lam[k] = VLOAD_L(0, pending[k]);
+        }
+        floatL pending_t = VLOAD_L(0, pending[3]);
+        intL steps = VLOAD_L(0, start_steps);
+        intL started = VLOAD_L(0, started_lanes);
 
-    intL live = started & (st.tet >= 0) & (steps < max_steps) &
-                (px.transmittance >= transmittance_threshold);
-    while (any_lanes(live)) {
-        StepL s = step_lanes(&st, live, &ray, vertex_rows, tet_rows);
-        live &= ~s.broken;
-        SegmentGradL g = segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
-        /* Entry point: finish its gradient and pull it back to the entry face. */
-        VertexGradL fg[3] = {face_grad[0], face_grad[1], face_grad[2]};
-        floatL lam_in[3];
-        for (int k = 0; k < 3; ++k) {
-            add_field_grad_lanes(&fg[k], st.entry.lam[k], g.sigma_in, g.r_in, g.g_in, g.b_in,
+        intL live = started & (st.tet >= 0) & (steps < max_steps) &
+                    (px.transmittance >= transmittance_threshold);
+        while (any_lanes(live)) {
+            StepL s = step_lanes(&st, live, &ray, vertex_rows, tet_rows);
+            live &= ~s.broken;
+            SegmentGradL g = segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
+            /* Entry point: finish its gradient and pull it back to the entry face. */
+            VertexGradL fg[3] = {face_grad[0], face_grad[1], face_grad[2]};
+            floatL lam_in[3];
+            for (int k = 0; k < 3; ++k) {
+                add_field_grad_lanes(&fg[k], st.entry.lam[k], g.sigma_in, g.r_in, g.g_in, g.b_in,
+                                     g.half_weight);
+                lam_in[k] = pending_lam[k] +
+                            grad_lam_lanes(&st.face[k], g.sigma_in, g.r_in, g.g_in, g.b_in);
+            }
+            face_point_backward_lanes(live, &st.entry, &st.face[0], &st.face[1], &st.face[2], lam_in,
+                                      pending_t + g.t_in, &ray, fg);
+            /* Exit point, on (N, X, Y). */
+            VertexGradL n_grad = zero_grad_lanes();
+            VertexGradL gx = pick_grad_lanes(s.xk, fg), gy = pick_grad_lanes(s.yk, fg);
+            add_field_grad_lanes(&n_grad, s.exit.lam[0], g.sigma_out, g.r_out, g.g_out, g.b_out,
                                  g.half_weight);
-            lam_in[k] = pending_lam[k] +
-                        grad_lam_lanes(&st.face[k], g.sigma_in, g.r_in, g.g_in, g.b_in);
+            add_field_grad_lanes(&gx, s.exit.lam[1], g.sigma_out, g.r_out, g.g_out, g.b_out,
+                                 g.half_weight);
+            add_field_grad_lanes(&gy, s.exit.lam[2], g.sigma_out, g.r_out, g.g_out, g.b_out,
+                                 g.half_weight);
+            VertexL v_drop = pick_lanes(s.drop, &st.face[0], &st.face[1], &st.face[2]);
+            VertexGradL g_drop = pick_grad_lanes(s.drop, fg);
+            flush_lanes(&cache, &out, live, &v_drop, &g_drop, &ray);
+            floatL next_lam[3] = {
+                grad_lam_lanes(&s.n, g.sigma_out, g.r_out, g.g_out, g.b_out),
+                grad_lam_lanes(&s.x, g.sigma_out, g.r_out, g.g_out, g.b_out),
+                grad_lam_lanes(&s.y, g.sigma_out, g.r_out, g.g_out, g.b_out)};
+            VertexGradL next_grad[3] = {n_grad, gx, gy};
+            for (int k = 0; k < 3; ++k) {
+                face_grad[k] = select_grad(live, &next_grad[k], &face_grad[k]);
+                pending_lam[k] = live ? next_lam[k] : pending_lam[k];
+            }
+            pending_t = live ? g.t_out : pending_t;
+            advance_lanes(&st, &s, live);
+            steps = live ? steps + 1 : steps;
+            live &= (st.tet >= 0) & (steps < max_steps) &
+                    (px.transmittance >= transmittance_threshold);
         }
-        face_point_backward_lanes(live, &st.entry, &st.face[0], &st.face[1], &st.face[2], lam_in,
-                                  pending_t + g.t_in, &ray, fg);
-        /* Exit point, on (N, X, Y). */
-        VertexGradL n_grad = zero_grad_lanes();
-        VertexGradL gx = pick_grad_lanes(s.xk, fg), gy = pick_grad_lanes(s.yk, fg);
-        add_field_grad_lanes(&n_grad, s.exit.lam[0], g.sigma_out, g.r_out, g.g_out, g.b_out,
-                             g.half_weight);
-        add_field_grad_lanes(&gx, s.exit.lam[1], g.sigma_out, g.r_out, g.g_out, g.b_out,
-                             g.half_weight);
-        add_field_grad_lanes(&gy, s.exit.lam[2], g.sigma_out, g.r_out, g.g_out, g.b_out,
-                             g.half_weight);
-        VertexL v_drop = pick_lanes(s.drop, &st.face[0], &st.face[1], &st.face[2]);
-        VertexGradL g_drop = pick_grad_lanes(s.drop, fg);
-        flush_lanes(&cache, &out, live, &v_drop, &g_drop, &ray);
-        floatL next_lam[3] = {
-            grad_lam_lanes(&s.n, g.sigma_out, g.r_out, g.g_out, g.b_out),
-            grad_lam_lanes(&s.x, g.sigma_out, g.r_out, g.g_out, g.b_out),
-            grad_lam_lanes(&s.y, g.sigma_out, g.r_out, g.g_out, g.b_out)};
-        VertexGradL next_grad[3] = {n_grad, gx, gy};
-        for (int k = 0; k < 3; ++k) {
-            face_grad[k] = select_grad(live, &next_grad[k], &face_grad[k]);
-            pending_lam[k] = live ? next_lam[k] : pending_lam[k];
-        }
-        pending_t = live ? g.t_out : pending_t;
-        advance_lanes(&st, &s, live);
-        steps = live ? steps + 1 : steps;
-        live &= (st.tet >= 0) & (steps < max_steps) &
-                (px.transmittance >= transmittance_threshold);
+        /* The last exit point, and the vertices still on the face. */
+        face_point_backward_lanes(started, &st.entry, &st.face[0], &st.face[1], &st.face[2],
+                                  pending_lam, pending_t, &ray, face_grad);
+        for (int k = 0; k < 3; ++k)
+            flush_lanes(&cache, &out, started, &st.face[k], &face_grad[k], &ray);
     }
-    /* The last exit point, and the vertices still on the face. */
-    face_point_backward_lanes(started, &st.entry, &st.face[0], &st.face[1], &st.face[2],
-                              pending_lam, pending_t, &ray, face_grad);
-    for (int k = 0; k < 3; ++k)
-        flush_lanes(&cache, &out, started, &st.face[k], &face_grad[k], &ray);
     for (int slot = 0; slot < GRAD_CACHE; ++slot) cache_write_out(&cache, slot, &out);
 }
 #endif /* LANES (backward) */

@@ -16,6 +16,10 @@ from .foam import FIXED_POINT_SCALE, Foam, Gradients
 DEFAULT_MAX_STEPS = 100_000
 # Work-items (packets of Device.packet_lanes rays) per work-group of the packet kernels.
 PACKET_LOCAL_SIZE = 8
+# Packets per work-item of the packet backward: neighbouring packets share one gradient
+# table, so the vertices their rays have in common are written out (64-bit atomic adds)
+# once. On training crops 4 took 7% off the backward against 1 (benchmarks/README.md).
+BACKWARD_PACKETS = 4
 
 
 def pass_seconds(kernel_seconds: dict, direction: str) -> float:
@@ -253,7 +257,8 @@ class TracedRays:
     def _packet_or_scalar(self, direction: str):
         """The kernel for ``direction``, its work-item count and work-group size: on a
         device that walks packets (Device.packet_lanes > 1) and a field that has them,
-        LANES rays per work-item (<stage>_<direction>_packet) in small work-groups (a
+        LANES rays per work-item (<stage>_<direction>_packet; the backward's work-items
+        walk BACKWARD_PACKETS packets one after another) in small work-groups (a
         training step's few thousand rays make only a few hundred packets: groups of 64
         would leave one of two cores idle for a third of the time); the depth quantiles
         are traced by the scalar kernels only. The last item: the packet kernels' extra
@@ -262,15 +267,18 @@ class TracedRays:
         lanes = self.device.packet_lanes
         field = self.foam.field_model
         if lanes > 1 and field.supports_packets and self.quantile_levels_buf is None:
-            kernel = self.device.kernel(field.stage, f"{field.stage}_{direction}_packet",
-                                        LANES=lanes, **self._defines())  # fmt: skip
+            per_item = BACKWARD_PACKETS if direction == "backward" else 1
+            defines = {"LANES": lanes, **self._defines()}
+            if per_item > 1:
+                defines["BACKWARD_PACKETS"] = per_item
+            kernel = self.device.kernel(field.stage, f"{field.stage}_{direction}_packet", **defines)
             local_size = self.device.local_size(kernel, PACKET_LOCAL_SIZE)
             extra = [
                 self._vertex_rows(lanes, f"{direction}_vertex_rows"),
                 *field.packet_arguments(self.foam.on(self.device).packet_buffers()),
                 np.int32(self.tile_width),
             ]
-            return kernel, -(-self.n_rays // lanes), local_size, extra
+            return kernel, -(-self.n_rays // (lanes * per_item)), local_size, extra
         return self._kernel(direction), self.n_rays, None, []
 
     def _vertex_rows(self, lanes: int, timing: str):
