@@ -16,10 +16,12 @@ from .foam import FIXED_POINT_SCALE, Foam, Gradients
 DEFAULT_MAX_STEPS = 100_000
 # Work-items (packets of Device.packet_lanes rays) per work-group of the packet kernels.
 PACKET_LOCAL_SIZE = 8
-# Packets per work-item of the packet backward: neighbouring packets share one gradient
-# table, so the vertices their rays have in common are written out (64-bit atomic adds)
-# once. On training crops 4 took 7% off the backward against 1 (benchmarks/README.md).
-BACKWARD_PACKETS = 4
+# Rays per work-item of the packet backward, as LANES-wide packets walked one after
+# another: neighbouring packets share one gradient table, so the vertices their rays
+# have in common are written out (64-bit atomic adds) once. With 8 lanes four packets
+# took 7% off the backward against one; with 16 lanes two were within noise of one
+# (backward history items 7 and 11 in benchmarks/README.md).
+BACKWARD_RAYS_PER_ITEM = 32
 
 
 def pass_seconds(kernel_seconds: dict, direction: str) -> float:
@@ -258,7 +260,7 @@ class TracedRays:
         """The kernel for ``direction``, its work-item count and work-group size: on a
         device that walks packets (Device.packet_lanes > 1) and a field that has them,
         LANES rays per work-item (<stage>_<direction>_packet; the backward's work-items
-        walk BACKWARD_PACKETS packets one after another) in small work-groups (a
+        walk BACKWARD_RAYS_PER_ITEM rays, a packet at a time) in small work-groups (a
         training step's few thousand rays make only a few hundred packets: groups of 64
         would leave one of two cores idle for a third of the time); the depth quantiles
         are traced by the scalar kernels only. The last item: the packet kernels' extra
@@ -267,7 +269,7 @@ class TracedRays:
         lanes = self.device.packet_lanes
         field = self.foam.field_model
         if lanes > 1 and field.supports_packets and self.quantile_levels_buf is None:
-            per_item = BACKWARD_PACKETS if direction == "backward" else 1
+            per_item = max(1, BACKWARD_RAYS_PER_ITEM // lanes) if direction == "backward" else 1
             defines = {"LANES": lanes, **self._defines()}
             if per_item > 1:
                 defines["BACKWARD_PACKETS"] = per_item
