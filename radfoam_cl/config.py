@@ -55,7 +55,9 @@ class TrainConfig:
     # distance to the focus, as train_near) have their gradients scaled by (t / rho)^2
     # (cl/common.h near_gradient_scale): cells right in front of a camera, which its
     # rays alone would push into floaters, are left to the views that see them from
-    # afar. 0: exact gradients.
+    # afar. 0: exact gradients. 0.5 cost 0.5 dB on checker360's validation views and
+    # left more opaque points near the cameras, not fewer (benchmarks/README.md,
+    # session 19): the views that paint a floater see it from afar.
     near_gradient_distance: float = 0.0
     outer_points: int = 0  # between the init ball and the shell, log-uniform in radius
     shell_points: int = 600  # far bounding shell: every camera is inside the mesh
