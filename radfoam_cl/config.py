@@ -92,7 +92,8 @@ class TrainConfig:
     # Distortion regularizer (loss.py DistortionLoss): weight of the mean over rays of
     # the compositing weights' spread along each ray relative to its depth. It pulls
     # haze spread through free space onto the surfaces behind it; 0 turns it off (on
-    # checker360's validation views 0.01 gave +0.2 dB, within noise, and 0.1 -1.2 dB).
+    # checker360's validation views 0.01 gave +0.2 dB, within noise, and 0.1 -1.2 dB;
+    # at the high preset 0.01 made the floaters at the cameras more opaque: session 19).
     distortion_weight: float = 0.0
     distortion_eps: float = 0.05  # depth floor in its denominator (normalized units)
     # Depth-quantile regularizer (the official code's; loss.py QuantileLoss): weight of
