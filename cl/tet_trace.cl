@@ -2202,18 +2202,19 @@ __kernel void tet_trace_backward_packet(const int n_rays,
             float pending_lam[3] = {0.0f, 0.0f, 0.0f}, pending_t = 0.0f;
             int steps = 0;
             if (started)
-                steps = start_backward(&st, &px, face_grad, pending_lam, &pending_t, &ray, &out, tet,
-                                       start_face[gid], points, sigma, sh, tets, neighbors);
+                steps = start_backward(&st, &px, face_grad, pending_lam, &pending_t, &ray, &out,
+                                       tet, start_face[gid], points, sigma, sh, tets, neighbors);
             else
                 for (int k = 0; k < 3; ++k) face_grad[k] = zero_grad();
             stage_walk(&ws, l, started, &st);
             started_lanes[l] = started ? -1 : 0;
             start_steps[l] = steps;
-            float values[18] = {px.transmittance, px.colour.x,    px.colour.y,     px.colour.z,
-                                px.depth,         px.depth_sq,    px.grad_rgb.x,   px.grad_rgb.y,
-                                px.grad_rgb.z,    px.grad_depth,  px.grad_depth_sq, px.final_rgb.x,
-                                px.final_rgb.y,   px.final_rgb.z, px.final_depth,  px.final_depth_sq,
-                                px.near,          px.tail};
+            float values[18] = {px.transmittance, px.colour.x,      px.colour.y,
+                                px.colour.z,      px.depth,         px.depth_sq,
+                                px.grad_rgb.x,    px.grad_rgb.y,    px.grad_rgb.z,
+                                px.grad_depth,    px.grad_depth_sq, px.final_rgb.x,
+                                px.final_rgb.y,   px.final_rgb.z,   px.final_depth,
+                                px.final_depth_sq, px.near,         px.tail};
             for (int i = 0; i < 18; ++i) pixel[i][l] = values[i];
             for (int k = 0; k < 3; ++k) {
                 const VertexGrad *g = &face_grad[k];
@@ -2268,7 +2269,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
         while (any_lanes(live)) {
             StepL s = step_lanes(&st, live, &ray, vertex_rows, tet_rows);
             live &= ~s.broken;
-            SegmentGradL g = segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
+            SegmentGradL g =
+                segment_backward_lanes(&px, live, st.entry.t, s.t_out, &st.entry, &s.exit);
             /* Entry point: finish its gradient and pull it back to the entry face. */
             VertexGradL fg[3] = {face_grad[0], face_grad[1], face_grad[2]};
             floatL lam_in[3];
@@ -2278,8 +2280,8 @@ __kernel void tet_trace_backward_packet(const int n_rays,
                 lam_in[k] = pending_lam[k] +
                             grad_lam_lanes(&st.face[k], g.sigma_in, g.r_in, g.g_in, g.b_in);
             }
-            face_point_backward_lanes(live, &st.entry, &st.face[0], &st.face[1], &st.face[2], lam_in,
-                                      pending_t + g.t_in, &ray, fg);
+            face_point_backward_lanes(live, &st.entry, &st.face[0], &st.face[1], &st.face[2],
+                                      lam_in, pending_t + g.t_in, &ray, fg);
             /* Exit point, on (N, X, Y). */
             VertexGradL n_grad = zero_grad_lanes();
             VertexGradL gx = pick_grad_lanes(s.xk, fg), gy = pick_grad_lanes(s.yk, fg);
