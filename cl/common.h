@@ -38,12 +38,15 @@ INLINE float dot3(float4 a, float4 b) { return a.x * b.x + a.y * b.y + a.z * b.z
  * image and little of any other's, so that camera's rays would push them hardest and
  * they would grow into floaters that explain its pixels alone; scaled down, the views
  * that see them from afar decide ("Floaters No More", Philip and Deschaintre 2023).
- * A scaled gradient, not the gradient of a loss: the forward is unchanged. */
-INLINE float near_gradient_scale(float inv_rho_sq, float t_in, float t_out) {
-    float t = 0.5f * (t_in + t_out);
-    float s = t * t * inv_rho_sq;
-    return inv_rho_sq > 0.0f && s < 1.0f ? s : 1.0f;
-}
+ * A scaled gradient, not the gradient of a loss: the forward is unchanged. A macro over
+ * the type, so the packet backward uses the same expression in lanes. */
+#define DEFINE_NEAR_GRADIENT_SCALE(NAME, T)                                             \
+    INLINE T NAME(float inv_rho_sq, T t_in, T t_out) {                                  \
+        T t = 0.5f * (t_in + t_out);                                                    \
+        T s = inv_rho_sq > 0.0f ? t * t * inv_rho_sq : (T)(1.0f);                       \
+        return s < 1.0f ? s : (T)(1.0f);                                                \
+    }
+DEFINE_NEAR_GRADIENT_SCALE(near_gradient_scale, float)
 
 /* 2D cross product: signed doubled area of the triangle (origin, a, b). */
 INLINE float cross2(vec2 a, vec2 b) { return a.x * b.y - a.y * b.x; }

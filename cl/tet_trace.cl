@@ -697,6 +697,7 @@ DEFINE_SUPPORT_END(support_end_lanes, floatL)
 DEFINE_RAY_BASIS(ray_basis_lanes, floatL)
 DEFINE_SH_BASIS(sh_basis_lanes, floatL)
 DEFINE_EXP_NEG(exp_neg_lanes, floatL, intL, CONVERT_INT_L, CONVERT_FLOAT_L, AS_FLOAT_L)
+DEFINE_NEAR_GRADIENT_SCALE(near_gradient_scale_lanes, floatL)
 DEFINE_ONE_MINUS_EXP_NEG(one_minus_exp_neg_lanes, floatL, intL, CONVERT_INT_L,
                          CONVERT_FLOAT_L, AS_FLOAT_L)
 
@@ -1914,10 +1915,8 @@ INLINE SegmentGradL segment_backward_lanes(BackPixelL *px, intL live, floatL t_i
     g.t_in = was_cut ? grad_f_span * (px->near - t_out) : g.t_in;
     g.t_out = was_cut ? g.t_out - grad_f_span * (px->near - t_in_uncut) : g.t_out;
 
-    if (px->inv_near_gradient_sq > 0.0f) { /* near_gradient_scale in lanes */
-        floatL t_mid = 0.5f * (t_in + t_out);
-        floatL scale = t_mid * t_mid * px->inv_near_gradient_sq;
-        scale = scale < 1.0f ? scale : (floatL)(1.0f);
+    if (px->inv_near_gradient_sq > 0.0f) { /* off: no multiplies */
+        floatL scale = near_gradient_scale_lanes(px->inv_near_gradient_sq, t_in, t_out);
         g.sigma_in *= scale;
         g.sigma_out *= scale;
         g.r_in *= scale;
