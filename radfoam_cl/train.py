@@ -407,15 +407,14 @@ class Trainer:
         self._mesh_job: MeshJob | None = None  # the thread of state.pending_rebuild
         if state.pending_rebuild is not None:  # resumed from a checkpoint taken meanwhile
             self._start_mesh_job(state.pending_rebuild)
+        camera_distance = focus_point(dataset.cameras)[1]  # train_near's unit, and this one's
         self.render_config = RenderConfig(
             (0.0, 0.0, 0.0),
             config.transmittance_threshold,
             config.max_steps,
-            config.train_near * focus_point(dataset.cameras)[1],
+            config.train_near * camera_distance,
         )
-        self.near_gradient_distance = (
-            config.near_gradient_distance * focus_point(dataset.cameras)[1]
-        )
+        self.near_gradient_distance = config.near_gradient_distance * camera_distance
         self.timings: dict[str, float] = {}
         self._position_scale = None  # device buffer (n_inner,) or None
         self._refresh_position_scale()
