@@ -369,8 +369,8 @@ INLINE SegmentIntegral segment_integral(float a, float b) {
 #define CLANG_ATOMICS 0
 #endif
 #define FIXED_POINT_SCALE 1073741824.0f /* 2^30 */
-/* 2^51: far below overflow of the sums, and where the packet kernels' conversion
- * (truncate_to_long_lanes) is exact. */
+/* 2^51: far below overflow of the sums (a contribution is at most 2^30 after the
+ * callers' scaling; a packet work-item's table sums a few hundred of them). */
 #define FIXED_POINT_LIMIT 2.25e15f
 
 /* One contribution in fixed point; 0 for a zero, and for a non-finite or out-of-range

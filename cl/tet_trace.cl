@@ -549,10 +549,6 @@ typedef int8 intL;
 #define CONVERT_INT_L convert_int8
 #define CONVERT_FLOAT_L convert_float8
 #define AS_FLOAT_L as_float8
-typedef long8 longL;
-#define VLOAD_LONG_L vload8
-#define VSTORE_LONG_L vstore8
-#define CONVERT_LONG_L convert_long8
 #elif LANES == 16
 typedef float16 floatL;
 typedef int16 intL;
@@ -561,10 +557,6 @@ typedef int16 intL;
 #define CONVERT_INT_L convert_int16
 #define CONVERT_FLOAT_L convert_float16
 #define AS_FLOAT_L as_float16
-typedef long16 longL;
-#define VLOAD_LONG_L vload16
-#define VSTORE_LONG_L vstore16
-#define CONVERT_LONG_L convert_long16
 #else
 #error "LANES must be 8 or 16"
 #endif
@@ -589,19 +581,19 @@ typedef union {
 #define LOAD_ALIGNED_L(p) (*(__global const floatL *)(p))
 #define LOAD_ALIGNED_INT8(p) (*(__global const int8 *)(p))
 
-/* row[0 .. LANES) += add, for a row of private memory at any 8-byte boundary (a table
+/* row[0 .. LANES) += add, for a row of private memory at any 4-byte boundary (a table
  * slot's block). With clang, memcpy is an unaligned vector load and store and `add`
  * stays in registers; a union would put it through memory in halves, which the load
  * of the whole vector then waits for (a store-forwarding stall: perf put 14% of the
  * backward's samples on that add). */
-INLINE void add_to_row_lanes(long *row, longL add) {
+INLINE void add_to_row_lanes(float *row, floatL add) {
 #if CLANG_BUILTINS
-    longL sum;
-    __builtin_memcpy(&sum, row, sizeof(longL));
+    floatL sum;
+    __builtin_memcpy(&sum, row, sizeof(floatL));
     sum += add;
-    __builtin_memcpy(row, &sum, sizeof(longL));
+    __builtin_memcpy(row, &sum, sizeof(floatL));
 #else
-    VSTORE_LONG_L(VLOAD_LONG_L(0, row) + add, 0, row);
+    VSTORE_L(VLOAD_L(0, row) + add, 0, row);
 #endif
 }
 
@@ -2000,22 +1992,25 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
  * contended 64-bit atomic adds of writing each vertex once per ray were most of the
  * backward's time.  A small direct-mapped table (slot = id mod GRAD_CACHE; point ids
  * are Morton-ordered, so a packet's vertices spread over the slots) holds each
- * vertex's sums in fixed point: every contribution is converted exactly as
- * atomic_add_fixed converts it (to_fixed_lanes: to_fixed's float operations on a
- * vector of values, same rounding, same status counts), and integer sums do not depend
- * on their order, so the gradients are the scalar kernel's bit for bit.  A slot is
- * written out (one atomic per nonzero sum) when another vertex needs it, and all of
- * them at the end. */
+ * vertex's sums in float; a slot is converted to fixed point and written out (one
+ * atomic_add_fixed per nonzero sum: non-finite and out-of-range sums counted in
+ * status) when another vertex needs it, and all of them at the end.  The sums in a
+ * slot come in the order the work-item's rays drop the vertex, which depends only on
+ * the rays, so the gradients are the same on every run and resume; they equal the
+ * scalar kernel's (one fixed-point add per ray and vertex) to float rounding.  Until
+ * session 20 the table summed each contribution in fixed point, the scalar kernel's
+ * sums bit for bit; converting every contribution was a third of the backward's
+ * time (benchmarks/README.md, backward history item 12). */
 #ifndef GRAD_CACHE
-#define GRAD_CACHE 256 /* 128 was 1.5-3% slower with 4 packets per work-item */
+#define GRAD_CACHE 512 /* floats: the footprint of 256 slots of fixed point */
 #endif
 #ifndef BACKWARD_PACKETS
 #define BACKWARD_PACKETS 1 /* packets per work-item (tet_trace_backward_packet) */
 #endif
 #define GRAD_VALUES (5 + 3 * SH_K) /* position xyz, weight, sigma, SH coefficients */
-/* A flush converts and adds its values LANES at a time in blocks (transpose_lanes turns
- * the lanes' value vectors into one vector of values per lane); values past the last
- * block go one by one. A partial block is padded with zeros when it is more than a
+/* A flush adds its values LANES at a time in blocks (transpose_lanes turns the lanes'
+ * value vectors into one vector of values per lane); values past the last block go
+ * one by one. A partial block is padded with zeros when it is more than a
  * quarter full (at 16 lanes: SH 0's 8 values are one block, SH 1's 17 one block and 1). */
 #define GRAD_BLOCKS (GRAD_VALUES / LANES + (GRAD_VALUES % LANES > LANES / 4 ? 1 : 0))
 #define GRAD_BLOCKED (GRAD_BLOCKS * LANES < GRAD_VALUES ? GRAD_BLOCKS * LANES : GRAD_VALUES)
@@ -2023,93 +2018,41 @@ INLINE void face_point_backward_lanes(intL live, const FacePointL *f, const Vert
 
 typedef struct {
     int id[GRAD_CACHE]; /* -1: empty */
-    long sum[GRAD_CACHE][GRAD_ROW]; /* past GRAD_VALUES: padding, always 0 */
+    float sum[GRAD_CACHE][GRAD_ROW]; /* past GRAD_VALUES: padding, always 0 */
 } GradCache;
 
+/* A slot's sums into the global fixed-point sums (atomic_add_fixed: a non-finite or
+ * out-of-range sum is counted in status, as a contribution would be). */
 INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) {
     int id = cache->id[slot];
     if (id < 0) return;
     size_t point = (size_t)id;
-    const long *sum = cache->sum[slot];
-    for (int i = 0; i < 4; ++i)
-        if (sum[i] != 0) atomic_add_long(&out->points[4 * point + i], sum[i]);
-    if (sum[4] != 0) atomic_add_long(&out->sigma[point], sum[4]);
+    const float *sum = cache->sum[slot];
+    for (int i = 0; i < 4; ++i) atomic_add_fixed(&out->points[4 * point + i], sum[i], out->status);
+    atomic_add_fixed(&out->sigma[point], sum[4], out->status);
     __global long *sh_grad = out->sh + point * (SH_K * 3);
-    for (int j = 0; j < 3 * SH_K; ++j)
-        if (sum[5 + j] != 0) atomic_add_long(&sh_grad[j], sum[5 + j]);
+    for (int j = 0; j < 3 * SH_K; ++j) atomic_add_fixed(&sh_grad[j], sum[5 + j], out->status);
     cache->id[slot] = -1;
 }
 
-/* (long)x of each lane (truncation). Without AVX-512 an x86 CPU has no packed float ->
- * int64 conversion, and convert_longN became one scalar conversion per lane with
- * inserts and extracts. With clang (PoCL's CPU devices, which have doubles) it goes
- * through double instead: x truncated in float (exact; through int32 below 2^23, and
- * above every float is whole; not trunc(), a library call on PoCL), widened (exact),
- * and the integer read from the mantissa of d + 1.5 * 2^52, where one unit is one ulp:
- * exact for |d| < 2^51, which FIXED_POINT_LIMIT guarantees. The cast's values. */
-#if CLANG_BUILTINS
-#pragma OPENCL EXTENSION cl_khr_fp64 : enable
-#if LANES == 8
-#define CONVERT_DOUBLE_L convert_double8
-#define AS_LONG_L as_long8
-#else
-#define CONVERT_DOUBLE_L convert_double16
-#define AS_LONG_L as_long16
-#endif
-INLINE longL truncate_to_long_lanes(floatL x) {
-    const double magic = 6755399441055744.0; /* 1.5 * 2^52 */
-    intL small = (x < 8388608.0f) & (x > -8388608.0f); /* |x| < 2^23 */
-    floatL through_int = CONVERT_FLOAT_L(CONVERT_INT_L(small ? x : (floatL)(0.0f)));
-    floatL whole = small ? through_int : x;
-    return AS_LONG_L(CONVERT_DOUBLE_L(whole) + magic) - (long)0x4338000000000000L;
-}
-#else
-INLINE longL truncate_to_long_lanes(floatL x) { return CONVERT_LONG_L(x); }
-#endif
-
-/* to_fixed of each element of `value` (one lane's values): the same float operations
- * (the same sums bit for bit), one vector conversion; rejected values are counted one
- * by one, as to_fixed counts them, and give 0. */
-INLINE longL to_fixed_lanes(floatL value, __global int *status) {  // [2]
-    floatL scaled = value * FIXED_POINT_SCALE;
-    intL in_range = (scaled > -FIXED_POINT_LIMIT) & (scaled < FIXED_POINT_LIMIT);
-    intL rejected = (value != 0.0f) & ~in_range;
-    if (any_lanes(rejected)) {
-        int flags[LANES];
-        float values[LANES];
-        VSTORE_L(rejected, 0, flags);
-        VSTORE_L(scaled, 0, values);
-        for (int l = 0; l < LANES; ++l)
-            if (flags[l]) atomic_inc(&status[values[l] - values[l] == 0.0f ? 1 : 0]);
-    }
-    floatL rounded = scaled + (scaled >= 0.0f ? (floatL)(0.5f) : (floatL)(-0.5f));
-    /* Out-of-range elements are zeroed before the conversion, whose result they would
-     * leave undefined. */
-    rounded = in_range ? rounded : (floatL)(0.0f);
-    return truncate_to_long_lanes(rounded);
-}
-
-
 /* The table slot of `point`, written out and cleared first if another point holds it. */
-INLINE long *cache_slot(GradCache *cache, const GradTargets *out, int point) {
+INLINE float *cache_slot(GradCache *cache, const GradTargets *out, int point) {
     int slot = point & (GRAD_CACHE - 1);
     if (cache->id[slot] != point) {
         cache_write_out(cache, slot, out);
         cache->id[slot] = point;
-        for (int i = 0; i < GRAD_ROW; ++i) cache->sum[slot][i] = 0;
+        for (int i = 0; i < GRAD_ROW; ++i) cache->sum[slot][i] = 0.0f;
     }
     return cache->sum[slot];
 }
 
 /* flush_vertex for the lanes in `mask` into the table. The values are computed in lanes
  * (one vector per value), transposed into one vector per lane, and each live lane's
- * values converted and added to its vertex's slot a block at a time: every contribution
- * converted as to_fixed converts it, integer sums, so the same as adding value by value
- * (the scalar kernel's sums bit for bit). Dead lanes' values are never read. */
+ * values added to its vertex's slot a block at a time. Dead lanes' values are never
+ * read. */
 INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, const VertexL *v,
                         const VertexGradL *g, const RayL *ray) {
     if (!any_lanes(mask)) return;
-    __global int *status = out->status;
     floatL zero = (floatL)(0.0f);
     floatL gr = (v->unclamped & 1) != 0 ? g->r : zero;
     floatL gg = (v->unclamped & 2) != 0 ? g->g : zero;
@@ -2135,11 +2078,9 @@ INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, con
     live.v = mask;
     for (int l = 0; l < LANES; ++l) {
         if (!live.s[l]) continue;
-        long *sum = cache_slot(cache, out, id.s[l]);
-        for (int b = 0; b < GRAD_BLOCKS; ++b)
-            add_to_row_lanes(sum + b * LANES, to_fixed_lanes(values[b * LANES + l], status));
-        for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i)
-            sum[i] += to_fixed(rest[i - GRAD_BLOCKED].s[l], status);
+        float *sum = cache_slot(cache, out, id.s[l]);
+        for (int b = 0; b < GRAD_BLOCKS; ++b) add_to_row_lanes(sum + b * LANES, values[b * LANES + l]);
+        for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i) sum[i] += rest[i - GRAD_BLOCKED].s[l];
     }
 }
 

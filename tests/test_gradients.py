@@ -296,9 +296,19 @@ def test_near_gradient_scale(device, rng, lanes, near):
         np.testing.assert_array_equal(a, b)
 
 
-def test_non_finite_contributions_are_counted_alike_in_packets(device, rng, monkeypatch):
+def assert_packet_sums(got, want, name):
+    """The packet backward's gradients against the scalar kernel's: its table sums each
+    vertex's contributions in float before the fixed-point add (cl/tet_trace.cl), so
+    they agree to float rounding of those sums, not bit for bit."""
+    assert np.isfinite(got).all(), name
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * scale, err_msg=name)
+
+
+def test_non_finite_contributions_are_caught_in_packets(device, rng, monkeypatch):
     """A NaN cotangent makes every contribution of its ray non-finite: the backward
-    refuses it, and the packet kernel (to_fixed_lanes) counts as many as the scalar."""
+    refuses it, in the scalar kernel and in packets, whose table sums carry the NaN to
+    the fixed-point add that counts it."""
     foam = random_foam(rng, n_points=300, sh_degree=1, density_mean=1.0)
     origins, directions = mixed_rays(rng, 37, 29)
     grad_colour = np.zeros((len(origins), 4), np.float32)
@@ -314,13 +324,15 @@ def test_non_finite_contributions_are_counted_alike_in_packets(device, rng, monk
         with pytest.raises(FloatingPointError, match="non-finite") as caught:
             traced.backward_device(colour_buf, zero_buf, 1.0)
         messages.append(str(caught.value))
-    assert messages[0] == messages[1]
+    counts = [int(message.split()[3]) for message in messages]  # "...produced N non-finite"
+    assert 1 <= counts[1] <= counts[0], messages
 
 
 @pytest.mark.parametrize("packet_lanes", [8, 16])
 def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, packet_lanes):
     """A camera window walked in tiles of pixels (cl/tet_trace.cl packet_ray) sums the
-    scalar backward's gradients exactly, rows after the last whole band included."""
+    scalar backward's gradients (to float rounding), rows after the last whole band
+    included."""
     from radfoam_cl.rendering import trace_camera
 
     foam = random_foam(rng, n_points=300, sh_degree=1, density_mean=1.0)
@@ -334,7 +346,7 @@ def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, 
             assert traced.tile_width == 23
             sums.append(traced.backward(*cotangents))
         for name in ("points", "density_raw", "sh", "contribution"):
-            np.testing.assert_array_equal(getattr(sums[1], name), getattr(sums[0], name), name)
+            assert_packet_sums(getattr(sums[1], name), getattr(sums[0], name), name)
         assert np.abs(sums[0].points).max() > 0
 
 
@@ -342,12 +354,12 @@ def test_tiled_window_backward_is_the_scalar_backward(device, rng, monkeypatch, 
 # degree the tiled tests build them for: each (lanes, degree) is a program to compile,
 # ~20 s on a cold kernel cache.
 @pytest.mark.parametrize(("packet_lanes", "sh_degree"), [(16, 0), (16, 3), (8, 1)])
-def test_packet_backward_is_the_scalar_backward_bit_for_bit(device, rng, monkeypatch,
-                                                            packet_lanes, sh_degree):  # fmt: skip
-    """tet_trace_backward_packet writes each vertex's gradient with the scalar flush from
-    the scalar expressions in lanes: the same fixed-point sums exactly, for every
-    quadrature tier, near cuts, thresholds, step caps, misses, and a ray count that is
-    not a multiple of the lanes."""
+def test_packet_backward_is_the_scalar_backward(device, rng, monkeypatch, packet_lanes,
+                                                sh_degree):  # fmt: skip
+    """tet_trace_backward_packet computes each vertex's gradient from the scalar
+    expressions in lanes and sums it in its table: the scalar kernel's sums to float
+    rounding, for every quadrature tier, near cuts, thresholds, step caps, misses, and a
+    ray count that is not a multiple of the lanes."""
     for density_mean in (-4.0, 1.0, 6.0):
         foam = random_foam(rng, n_points=300, sh_degree=sh_degree, density_mean=density_mean)
         origins, directions = mixed_rays(rng, 37, 29)
@@ -361,7 +373,5 @@ def test_packet_backward_is_the_scalar_backward_bit_for_bit(device, rng, monkeyp
                 traced = rf.trace(foam, origins, directions, device=device, **options)
                 sums.append(traced.backward(*cotangents))
             for name in ("points", "density_raw", "sh", "contribution"):
-                got, want = getattr(sums[1], name), getattr(sums[0], name)
-                assert np.isfinite(got).all()
-                np.testing.assert_array_equal(got, want, name)
+                assert_packet_sums(getattr(sums[1], name), getattr(sums[0], name), name)
             assert np.abs(sums[0].points).max() > 0
