@@ -2079,7 +2079,8 @@ INLINE void flush_lanes(GradCache *cache, const GradTargets *out, intL mask, con
     for (int l = 0; l < LANES; ++l) {
         if (!live.s[l]) continue;
         float *sum = cache_slot(cache, out, id.s[l]);
-        for (int b = 0; b < GRAD_BLOCKS; ++b) add_to_row_lanes(sum + b * LANES, values[b * LANES + l]);
+        for (int b = 0; b < GRAD_BLOCKS; ++b)
+            add_to_row_lanes(sum + b * LANES, values[b * LANES + l]);
         for (int i = GRAD_BLOCKED; i < GRAD_VALUES; ++i) sum[i] += rest[i - GRAD_BLOCKED].s[l];
     }
 }
