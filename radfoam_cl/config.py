@@ -225,6 +225,16 @@ class TrainConfig:
     # a unit; benchmarks/README.md). 0: never (the default).
     density_reset_every: int = 0
     density_reset_alpha: float = 0.05
+    # Free space in front of the cameras: every inner point in the view cone of a
+    # training camera out to this depth (a fraction of the median camera distance to
+    # the focus), the camera placed anywhere on the segments that join it to its
+    # nearest cameras, has its density capped as density_reset_alpha caps it and
+    # frozen, refreshed at every mesh rebuild (radfoam_cl/clearance.py). New views are
+    # taken where the training cameras are and between them, and a camera does not sit
+    # in an object; without this, the views across the scene paint what lies behind it
+    # (a far floor) on cells beside the training cameras, where a new camera looks
+    # through them or sits in them (benchmarks/README.md, sessions 18-20). 0: off.
+    camera_clearance: float = 0.0
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
     # ray's pixel colour: surfaces the foam paints in front of where they are (a far
@@ -349,6 +359,7 @@ CONFIG_RANGES = {
     "prune_threshold": AT_LEAST_0,
     "density_reset_every": AT_LEAST_0,
     "density_reset_alpha": Range(0, 1, low_open=True, high_open=True),
+    "camera_clearance": Range(0, 1),
     "ray_insert_share": FRACTION,
     "ray_insert_reach": AT_LEAST_1,
 }

@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .camera import focus_point  # noqa: F401 (re-exported)
+from .clearance import CameraClearance
 from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (re-exported)
 from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask
@@ -59,8 +60,15 @@ def reset_density_cap(points: np.ndarray, alpha: float) -> np.ndarray:
     """Raw density at which a cell of each point's nearest-neighbour spacing has opacity
     ``alpha`` across it: softplus^-1(-ln(1 - alpha) / spacing)."""
     points = np.asarray(points, dtype=np.float64)
-    spacing = np.maximum(nearest_neighbour_distance(points, len(points)), 1e-12)
-    sigma = -np.log1p(-alpha) / spacing
+    return density_cap(points, np.arange(len(points)), alpha)
+
+
+def density_cap(points: np.ndarray, rows: np.ndarray, alpha: float) -> np.ndarray:
+    """reset_density_cap of points[rows] alone, their spacing among all ``points``."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(points).query(points[rows], k=2)
+    sigma = -np.log1p(-alpha) / np.maximum(distance[:, 1], 1e-12)
     return sigma + np.log(-np.expm1(-sigma))  # softplus^-1, stable for large sigma
 
 
@@ -418,6 +426,11 @@ class Trainer:
         self.timings: dict[str, float] = {}
         self._position_scale = None  # device buffer (n_inner,) or None
         self._refresh_position_scale()
+        depth = config.camera_clearance * camera_distance
+        self._clearance = CameraClearance(dataset.cameras, depth) if depth > 0 else None
+        self._density_scale = None  # device buffer (n_points,) or None
+        self.cleared_points = 0  # inner points in the camera clearance, at the last mesh
+        self._refresh_clearance()
 
     def _refresh_position_scale(self) -> None:
         """The per-point position step multipliers for the current mesh
@@ -433,6 +446,33 @@ class Trainer:
         )  # fmt: skip
         flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
         self._position_scale = cl.Buffer(self.device.context, flags, hostbuf=scale)
+
+    def _refresh_clearance(self) -> None:
+        """Cap and freeze the density of the inner points in the cameras' free space
+        (TrainConfig.camera_clearance), on the device, for the current mesh."""
+        import pyopencl as cl
+
+        if self._clearance is None:
+            return
+        foam, queue = self.state.foam, self.device.queue
+        n_inner = foam.n_points - self.state.n_shell
+        # The positions the mesh was built on (checkpointed): a resumed run clears what
+        # the uninterrupted one did.
+        inner = np.asarray(self.state.mesh_points[:n_inner], dtype=np.float64)
+        near = np.nonzero(self._clearance.mask(inner))[0]
+        scale = np.ones(foam.n_points, dtype=np.float32)
+        scale[near] = 0.0
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        self._density_scale = cl.Buffer(self.device.context, flags, hostbuf=scale)
+        self.cleared_points = len(near)
+        if len(near) == 0:
+            return
+        buffer = foam.device_buffers(self.device)["density_raw"]
+        density = np.empty(foam.n_points, dtype=np.float32)
+        cl.enqueue_copy(queue, density, buffer)
+        cap = density_cap(inner, near, self.config.density_reset_alpha)
+        density[near] = np.minimum(density[near], cap)
+        cl.enqueue_copy(queue, buffer, density)
 
     # -- one iteration ---------------------------------------------------------------
     def _window(self, camera, size: int | None = None):
@@ -476,6 +516,7 @@ class Trainer:
                 "density",
                 self.config.density_relative_above,
                 self.config.density_decay,
+                self._density_scale,
             ),
             "sh": (b["sh"], g["sh"], foam.n_points * k3, k3, 3, "sh_dc", "sh_rest"),
         }
@@ -785,6 +826,7 @@ class Trainer:
         state.foam = new_foam
         state.mesh_points = prepared.points
         self._refresh_position_scale()
+        self._refresh_clearance()
 
     def densify(self) -> dict:
         """Prune negligible points, split where the error is, rebuild; reset statistics."""
@@ -933,6 +975,7 @@ class Trainer:
             "inverted": inverted,
             "restored": restored,
             "rebuilt": rebuilt,
+            "cleared": self.cleared_points,  # TrainConfig.camera_clearance
             "distortion": (
                 self.distortion.mean_value() if self.config.distortion_weight > 0 else 0.0
             ),
