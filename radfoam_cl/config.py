@@ -233,8 +233,12 @@ class TrainConfig:
     # taken where the training cameras are and between them, and a camera does not sit
     # in an object; without this, the views across the scene paint what lies behind it
     # (a far floor) on cells beside the training cameras, where a new camera looks
-    # through them or sits in them (benchmarks/README.md, sessions 18-20). 0: off.
-    camera_clearance: float = 0.0
+    # through them or sits in them (benchmarks/README.md, sessions 18-20). checker360's
+    # validation views: quick 21.62 dB (21.57 without), default 24.00 (24.01), high
+    # 23.92 (21.84: a validation camera sat in a floater). 0.1 stays clear of the
+    # suite's surfaces (the unbounded scene's ground under its lowest cameras enters at
+    # 0.16). 0: off.
+    camera_clearance: float = 0.1
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
     # ray's pixel colour: surfaces the foam paints in front of where they are (a far

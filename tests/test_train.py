@@ -108,17 +108,20 @@ def test_same_seed_same_run(device, dataset):
     assert not np.array_equal(other.foam.points, runs[0].foam.points)
 
 
-@pytest.mark.parametrize("option", ["", "position_step_by_spacing", "camera_clearance"])
-def test_resume_equals_uninterrupted(device, dataset, tmp_path, option):
+@pytest.mark.parametrize(
+    "options",
+    [{"camera_clearance": 0.0}, {"position_step_by_spacing": True}, {"camera_clearance": 0.3}],
+    ids=["plain", "by_spacing", "clearance"],
+)
+def test_resume_equals_uninterrupted(device, dataset, tmp_path, options):
     """N + N iterations with a checkpoint and resume in between equal 2N without one,
     with densification before and after the resume (its statistics are checkpointed).
     Gradients are summed in fixed point, so the runs agree bit for bit. With position
     steps by spacing the scales, and with a camera clearance the cleared points, are
     found again from the checkpointed mesh points."""
-    options = {"position_step_by_spacing": True, "camera_clearance": 0.3}
     config = tiny_config(
         iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.75,
-        target_points=2000, **({option: options[option]} if option else {}),
+        target_points=2000, **options,
     )  # fmt: skip
     straight = Trainer(config, dataset, device).train(progress=False)
     assert [r["iteration"] for r in straight.log if r["added"]] == [10, 30]
