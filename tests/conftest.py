@@ -73,3 +73,14 @@ def tiny_config(**overrides):
     )
     values.update(overrides)
     return TrainConfig(**values)
+
+
+def assert_packet_sums(got, want, name):
+    """The packet backward's gradients against the scalar kernel's: its table sums each
+    vertex's contributions in float before the fixed-point add (cl/tet_trace.cl), so
+    they agree to float rounding of those sums, not bit for bit."""
+    import numpy as np
+
+    assert np.isfinite(got).all(), name
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * scale, err_msg=name)

@@ -6,7 +6,7 @@ a training run with the regularizer on."""
 
 import numpy as np
 import pytest
-from conftest import inside_rays, outside_rays, random_foam, tiny_config
+from conftest import assert_packet_sums, inside_rays, outside_rays, random_foam, tiny_config
 
 import radfoam_cl as rf
 from radfoam_cl.reference import depth_quantiles as ref
@@ -70,7 +70,9 @@ def test_quantile_depths_match_reference(device, rng, field, near):
 
 @pytest.mark.parametrize("field", ["tet", "voronoi"])
 def test_quantiles_change_nothing_else(device, rng, field):
-    """The same rgb, alpha, depth and (with a zero quantile cotangent) gradients."""
+    """The same rgb, alpha, depth and (with a zero quantile cotangent) gradients. With
+    quantiles the tet field traces one ray per work-item; without, on a CPU, in packets,
+    whose gradients equal the scalar kernel's to float rounding (test_gradients.py)."""
     foam = field_foam(rng, field, 120)
     origins, directions = rays(rng, 20, 20)
     cotangent = (rng.normal(size=(40, 3)), rng.normal(size=40), rng.normal(size=40))
@@ -84,8 +86,13 @@ def test_quantiles_change_nothing_else(device, rng, field):
     assert a.quantile_depth is None and b.quantile_depth.shape == (40, 2)
     ga = plain.backward(*cotangent)
     gb = with_q.backward(*cotangent, grad_quantile_depth=np.zeros((40, 2)))
+    packets = field == "tet" and device.packet_lanes > 1
     for name in ("points", "density_raw", "sh"):
-        np.testing.assert_array_equal(getattr(ga, name), getattr(gb, name), err_msg=name)
+        got, want = getattr(ga, name), getattr(gb, name)
+        if packets:
+            assert_packet_sums(got, want, name)
+        else:
+            np.testing.assert_array_equal(got, want, err_msg=name)
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,7 @@ faces and edges with probability one: no outliers are allowed."""
 import numpy as np
 import pyopencl as cl
 import pytest
-from conftest import inside_rays, outside_rays, random_foam
+from conftest import assert_packet_sums, inside_rays, outside_rays, random_foam
 
 import radfoam_cl as rf
 from radfoam_cl.reference import tet_gradients, tet_render
@@ -294,15 +294,6 @@ def test_near_gradient_scale(device, rng, lanes, near):
     )
     for a, b in zip(far, exact_far, strict=True):
         np.testing.assert_array_equal(a, b)
-
-
-def assert_packet_sums(got, want, name):
-    """The packet backward's gradients against the scalar kernel's: its table sums each
-    vertex's contributions in float before the fixed-point add (cl/tet_trace.cl), so
-    they agree to float rounding of those sums, not bit for bit."""
-    assert np.isfinite(got).all(), name
-    scale = np.abs(want).max()
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * scale, err_msg=name)
 
 
 def test_non_finite_contributions_are_caught_in_packets(device, rng, monkeypatch):
