@@ -65,8 +65,7 @@ def view_frusta(cameras) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rotations, bounds, cosines = [], [], []
     for camera in cameras:
         rotation = camera.c2w[:3, :3]
-        _, directions = camera.rays()
-        local = directions @ rotation  # camera frame: x right, y down, z forward
+        local = camera_frame_rays(camera)  # x right, y down, z forward
         local = local / np.linalg.norm(local, axis=1, keepdims=True)
         z = local[:, 2]
         if (z > 1e-6).all():
@@ -77,6 +76,18 @@ def view_frusta(cameras) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rotations.append(rotation.T)
         cosines.append(float(z.min()))
     return np.array(rotations), np.array(bounds), np.array(cosines)
+
+
+def camera_frame_rays(camera) -> np.ndarray:
+    """(R, 3) camera-frame directions that bound the camera's rays: a pinhole camera's
+    four corner pixels (its bounds and widest ray; its every ray, Camera.rays, would
+    take seconds for a few hundred photos of a few megapixels), a ray table whole."""
+    if camera.ray_table is not None:
+        return np.asarray(camera.ray_table, dtype=np.float64)
+    x = (np.array([0.5, camera.width - 0.5]) - camera.cx) / camera.fx
+    y = (np.array([0.5, camera.height - 0.5]) - camera.cy) / camera.fy
+    xs, ys = np.meshgrid(x, y)
+    return np.stack([xs.ravel(), ys.ravel(), np.ones(4)], axis=1)
 
 
 class CameraClearance:
