@@ -2028,10 +2028,11 @@ INLINE void cache_write_out(GradCache *cache, int slot, const GradTargets *out) 
     if (id < 0) return;
     size_t point = (size_t)id;
     const float *sum = cache->sum[slot];
-    for (int i = 0; i < 4; ++i) atomic_add_fixed(&out->points[4 * point + i], sum[i], out->status);
-    atomic_add_fixed(&out->sigma[point], sum[4], out->status);
+    __global int *status = out->status;
+    for (int i = 0; i < 4; ++i) atomic_add_fixed(&out->points[4 * point + i], sum[i], status);
+    atomic_add_fixed(&out->sigma[point], sum[4], status);
     __global long *sh_grad = out->sh + point * (SH_K * 3);
-    for (int j = 0; j < 3 * SH_K; ++j) atomic_add_fixed(&sh_grad[j], sum[5 + j], out->status);
+    for (int j = 0; j < 3 * SH_K; ++j) atomic_add_fixed(&sh_grad[j], sum[5 + j], status);
     cache->id[slot] = -1;
 }
 
