@@ -57,11 +57,11 @@ def camera_graph(centres: np.ndarray, spacing: float) -> tuple[np.ndarray, np.nd
 
 
 def view_frusta(cameras) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What each camera sees, from its own rays: (C, 3, 3) world-to-camera rotations;
-    (C, 4) the bounds of x / z and y / z over its rays (the image rectangle of a pinhole
-    camera), NaN for a camera with rays at or behind its image plane (a wide fisheye,
-    a panorama); and (C,) the cosine of its widest ray from the optical axis, which
-    bounds what those see."""
+    """What each camera sees, from the rays that bound its view (camera_frame_rays):
+    (C, 3, 3) world-to-camera rotations; (C, 4) the bounds of x / z and y / z over those
+    rays (the image rectangle of a pinhole camera), NaN for a camera with rays at or
+    behind its image plane (a wide fisheye, a panorama); and (C,) the cosine of its
+    widest ray from the optical axis, which bounds what those see."""
     rotations, bounds, cosines = [], [], []
     for camera in cameras:
         rotation = camera.c2w[:3, :3]
@@ -104,14 +104,16 @@ class CameraClearance:
         centres = np.array([camera.centre for camera in cameras]).reshape(-1, 3)
         # Graph points at most a tenth of the depth apart: none is missed by more than
         # a twentieth of it.
-        self.positions, self.ends = camera_graph(centres, max(self.depth, 1e-12) / 10.0)
-        self.tree = cKDTree(self.positions) if len(self.positions) else None
+        self.tree = None  # no graph for no depth: nothing is cleared
+        if self.depth > 0.0 and len(centres):
+            self.positions, self.ends = camera_graph(centres, self.depth / 10.0)
+            self.tree = cKDTree(self.positions)
 
     def mask(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: which of ``points`` lie in the cleared space."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         mask = np.zeros(len(points), dtype=bool)
-        if self.depth <= 0.0 or len(points) == 0 or self.tree is None:
+        if len(points) == 0 or self.tree is None:
             return mask
         # The few points near the graph first, then each one's graph points in reach.
         distance, _ = self.tree.query(points, k=1, distance_upper_bound=self.depth)
@@ -141,10 +143,3 @@ class CameraClearance:
             )  # fmt: skip
         in_cone = z >= np.linalg.norm(offset, axis=1) * self.cosines[camera]
         return np.where(np.isnan(box[:, 0]), in_cone, in_frame)
-
-
-def clearance_mask(points: np.ndarray, cameras, depth: float) -> np.ndarray:
-    """(N,) bool: CameraClearance(cameras, depth).mask(points)."""
-    if depth <= 0.0 or len(cameras) == 0:
-        return np.zeros(len(np.asarray(points).reshape(-1, 3)), dtype=bool)
-    return CameraClearance(cameras, depth).mask(points)

@@ -7,7 +7,7 @@ import pytest
 from conftest import tiny_config
 
 from radfoam_cl.camera import Camera, focus_point, look_at
-from radfoam_cl.clearance import LONGEST_SEGMENT, camera_graph, clearance_mask, view_frusta
+from radfoam_cl.clearance import LONGEST_SEGMENT, CameraClearance, camera_graph, view_frusta
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.train import Trainer, density_cap
 
@@ -86,17 +86,17 @@ def test_clearance_is_the_views_along_the_graph_and_a_ball():
         np.zeros(3),  # the scene
     ])  # fmt: skip
     np.testing.assert_array_equal(
-        clearance_mask(points, cameras, depth),
+        CameraClearance(cameras, depth).mask(points),
         [True, False, False, True, False, True, False, False],
     )
     # A panorama sees all around: the whole ball of the depth is clear.
     panoramas = [Camera.equirect(32, 16, c.c2w) for c in cameras]
     np.testing.assert_array_equal(
-        clearance_mask(points, panoramas, depth),
+        CameraClearance(panoramas, depth).mask(points),
         [True, False, True, True, True, True, True, False],
     )
-    assert not clearance_mask(points, cameras, 0.0).any()
-    assert clearance_mask(np.zeros((0, 3)), cameras, depth).shape == (0,)
+    assert not CameraClearance(cameras, 0.0).mask(points).any()
+    assert CameraClearance(cameras, depth).mask(np.zeros((0, 3))).shape == (0,)
 
 
 def test_cleared_points_stay_capped_and_frozen(device, dataset):
@@ -116,7 +116,7 @@ def test_cleared_points_stay_capped_and_frozen(device, dataset):
         state.foam.download(device)
         inner = state.mesh_points[:n_inner].astype(np.float64)
         depth = 0.3 * focus_point(dataset.cameras)[1]
-        near = np.nonzero(clearance_mask(inner, dataset.cameras, depth))[0]
+        near = np.nonzero(CameraClearance(dataset.cameras, depth).mask(inner))[0]
         return inner, near, state.foam.density_raw.copy()
 
     inner, near, start = cleared_and_density()
