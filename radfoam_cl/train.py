@@ -24,7 +24,7 @@ from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (
 from .data.dataset import Dataset
 from .densify import PointStats, contribution_share, count_to_add, prune_mask
 from .device import Device, as_float4, get_device
-from .fields.delaunay import DelaunayMesh, build_mesh
+from .fields.delaunay import DelaunayMesh, build_mesh, has_duplicates
 from .foam import Foam
 from .loss import DistortionLoss, PhotometricLoss, PixelSamples, QuantileLoss
 from .optim import Adam
@@ -1104,6 +1104,8 @@ def half_resolution(camera, image: np.ndarray):
 def _separate_duplicates(points: np.ndarray) -> np.ndarray:
     """Points the optimizer pushed onto each other get a tiny nudge (Delaunay needs
     distinct points)."""
+    if not has_duplicates(points):
+        return points
     _, first, counts = np.unique(points, axis=0, return_index=True, return_counts=True)
     if (counts == 1).all():
         return points

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from radfoam_cl.fields.delaunay import FACE_VERTS, WALK_UNDECIDED, build_mesh
+from radfoam_cl.fields import delaunay
+from radfoam_cl.fields.delaunay import FACE_VERTS, WALK_UNDECIDED, build_mesh, has_duplicates
 
 
 def check_tables(points, mesh):
@@ -131,3 +132,21 @@ def test_locations_are_remembered_per_mesh(rng):
 def test_bad_points_raise_named_errors(points, message):
     with pytest.raises(ValueError, match=message):
         build_mesh(points)
+
+
+def test_duplicates_are_found_by_value(rng, monkeypatch):
+    """The hash check agrees with np.unique: equal rows are found wherever they are,
+    -0.0 equals 0.0, and rows one float apart are distinct."""
+    points = rng.normal(size=(5000, 3))
+    assert not has_duplicates(points)
+    repeated = np.vstack([points, points[1234:1235]])
+    assert has_duplicates(repeated[rng.permutation(len(repeated))])
+    signed = np.array([[0.0, 1.0, 2.0], [-0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])
+    assert has_duplicates(signed)
+    apart = np.array([[0.5, 1.0, 2.0], [np.nextafter(0.5, 1.0), 1.0, 2.0]])
+    assert not has_duplicates(apart)
+    # Hashes that collide without the rows being equal are settled exactly: with the
+    # multipliers zeroed every hash is 0.
+    monkeypatch.setattr(delaunay, "_HASH_MULTIPLIERS", np.zeros(3, dtype=np.uint64))
+    assert not has_duplicates(points)
+    assert has_duplicates(repeated)

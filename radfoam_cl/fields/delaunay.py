@@ -207,8 +207,8 @@ def validate_points(points: np.ndarray) -> np.ndarray:
             f"points span only {span:.3g}: a foam must be at least {MIN_SPAN:g} across "
             "(the float32 kernels are exact there); rescale the scene"
         )
-    n_unique = len(np.unique(points, axis=0))
-    if n_unique < len(points):
+    if has_duplicates(points):
+        n_unique = len(np.unique(points, axis=0))
         raise ValueError(
             f"{len(points) - n_unique} duplicate point(s): every point must be distinct"
         )
@@ -219,20 +219,49 @@ def validate_points(points: np.ndarray) -> np.ndarray:
     return points
 
 
+# Odd 64-bit multipliers that mix a point's three coordinates into one hash.
+_HASH_MULTIPLIERS = np.array(
+    [0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64
+)
+
+
+def has_duplicates(points: np.ndarray) -> bool:
+    """Whether two of the (N, 3) finite ``points`` are equal. Sorting one hash per point
+    takes ~1 ms at 32k points where np.unique of the rows takes ~40 ms (it ran twice
+    per mesh rebuild); equal hashes are settled exactly."""
+    # + 0.0 turns -0.0 into 0.0, the one pair of equal floats with different bits.
+    rows = np.ascontiguousarray(np.asarray(points, dtype=np.float64) + 0.0)
+    keys = rows.view(np.uint64).reshape(-1, 3)
+    hashes = np.sort(np.bitwise_xor.reduce(keys * _HASH_MULTIPLIERS, axis=1))
+    if not (hashes[1:] == hashes[:-1]).any():
+        return False
+    return len(np.unique(rows, axis=0)) < len(rows)
+
+
+def _edge_volumes(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """det[a, b, c] of (K, 3) edge vectors, by cofactors: 3-4x faster than
+    np.linalg.det on (K, 3, 3) stacks, which factorizes each one."""
+    ax, ay, az = a.T
+    bx, by, bz = b.T
+    cx, cy, cz = c.T
+    return ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+
+
 def _corner_volumes(v: np.ndarray) -> np.ndarray:
     """det[v1 - v0, v2 - v0, v3 - v0] of (K, 4, 3) corners (6x the signed volume)."""
-    return np.linalg.det(v[:, 1:] - v[:, :1])
+    return _edge_volumes(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], v[:, 3] - v[:, 0])
 
 
-def _signed_volumes(points: np.ndarray, simplices: np.ndarray) -> np.ndarray:
-    return _corner_volumes(points[simplices])
-
-
-def _flat_mask(points: np.ndarray, simplices: np.ndarray, volumes: np.ndarray) -> np.ndarray:
+def _volumes_and_flat(points: np.ndarray, simplices: np.ndarray):
+    """(T,) signed volumes (6x) of ``simplices`` and whether each is flat: |volume| at
+    most FLAT_TOLERANCE times the cube of its longest edge."""
     v = points[simplices]
-    edges = v[:, [1, 2, 3, 2, 3, 3]] - v[:, [0, 0, 0, 1, 1, 2]]
-    longest = np.sqrt((edges**2).sum(axis=2).max(axis=1))
-    return np.abs(volumes) <= FLAT_TOLERANCE * longest**3
+    a, b, c = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], v[:, 3] - v[:, 0]
+    volumes = _edge_volumes(a, b, c)
+    longest_sq = np.maximum.reduce(
+        [np.einsum("ij,ij->i", e, e) for e in (a, b, c, b - a, c - a, c - b)]
+    )
+    return volumes, np.abs(volumes) <= FLAT_TOLERANCE * longest_sq**1.5
 
 
 def build_mesh(points: np.ndarray) -> DelaunayMesh:
@@ -244,7 +273,7 @@ def build_mesh(points: np.ndarray) -> DelaunayMesh:
     simplices = delaunay.simplices.astype(np.int64).copy()
     neighbors = delaunay.neighbors.astype(np.int64).copy()
 
-    volumes = _signed_volumes(points, simplices)
+    volumes, flat = _volumes_and_flat(points, simplices)
     negative = volumes < 0
     simplices[negative, 0], simplices[negative, 1] = (
         simplices[negative, 1].copy(),
@@ -255,7 +284,7 @@ def build_mesh(points: np.ndarray) -> DelaunayMesh:
         neighbors[negative, 0].copy(),
     )
 
-    keep = _drop_flat_hull_tets(neighbors, _flat_mask(points, simplices, volumes))
+    keep = _drop_flat_hull_tets(neighbors, flat)
     scipy_to_tet = np.full(len(simplices), -1, dtype=np.int64)
     scipy_to_tet[keep] = np.arange(int(keep.sum()))
     tets = simplices[keep]
