@@ -421,7 +421,8 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
                          __global const int4 *hull_faces,     // [H] (v0, v1, v2, tet*4+face), outward
                          __global const float4 *ray_origins,  // [R]
                          __global const float4 *ray_dirs,     // [R]
-                         __global const int *inside_tet,      // [R] tet holding the origin, -1 if none
+                         __global const int *inside_tet,      // [R], or [1] with stride 0: tet holding the origin, -1 if none
+                         const int inside_stride,  /* 0: every ray's origin is the one located */
                          __global int *start_tet,             // [R] out: tet, -1 = miss
                          __global int *start_face) {          // [R] out: entry face, -1 = inside
     int gid = get_global_id(0);
@@ -432,7 +433,7 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
     d.w = 0.0f;
     float4 e1, e2;
     ray_basis(d, &e1, &e2);
-    int located = inside_tet[gid];
+    int located = inside_tet[gid * inside_stride];
     if (located >= 0 && has_exit_face(located, o, e1, e2, points, tets)) {
         start_tet[gid] = located;
         start_face[gid] = -1;
@@ -447,6 +448,89 @@ __kernel void hull_entry(const int n_rays, const int n_hull_faces,
         start_tet[gid] = code >> 2;
         start_face[gid] = code & 3;
     }
+}
+
+/* The barycentric coordinates of `position` in `tet` (volumes with the position in
+ * place of vertex k over the tet's): an inverted tet (points moved since the mesh was
+ * built) gets them as well as any; false for a flat one, which has none. */
+INLINE bool barycentrics(int tet, float4 position, __global const float4 *points,
+                         __global const int4 *tets, float lam[4]) {
+    int4 tv = tets[tet];
+    float4 p[4]; /* vertices relative to the position: no digits lost to large coordinates */
+    for (int k = 0; k < 4; ++k) p[k] = points[tet_vertex(tv, k)] - position;
+    float4 zero = (float4)(0.0f);
+    float volume = orient3(p[0], p[1], p[2], p[3]);
+    if (volume == 0.0f || !isfinite(volume)) return false;
+    float inv = 1.0f / volume;
+    lam[0] = orient3(zero, p[1], p[2], p[3]) * inv;
+    lam[1] = orient3(p[0], zero, p[2], p[3]) * inv;
+    lam[2] = orient3(p[0], p[1], zero, p[3]) * inv;
+    lam[3] = orient3(p[0], p[1], p[2], zero) * inv;
+    return true;
+}
+
+INLINE int smallest_of(const float lam[4]) {
+    int k = 0;
+    for (int j = 1; j < 4; ++j)
+        if (lam[j] < lam[k]) k = j;
+    return k;
+}
+
+/* A barycentric coordinate this far below 0 still counts as inside: float rounding. */
+#define LOCATE_TOLERANCE 1e-5f
+
+/* The tet holding `position`, -1 outside the mesh, by every tet in turn: the one whose
+ * smallest barycentric coordinate there is largest (lowest index on ties), if it is
+ * inside within LOCATE_TOLERANCE. */
+INLINE int scan_tets(float4 position, int n_tets, __global const float4 *points,
+                     __global const int4 *tets) {
+    int best = -1;
+    float best_lam = -INFINITY;
+    for (int tet = 0; tet < n_tets; ++tet) {
+        float lam[4];
+        if (!barycentrics(tet, position, points, tets, lam)) continue;
+        float smallest = lam[smallest_of(lam)];
+        if (smallest > best_lam) {
+            best_lam = smallest;
+            best = tet;
+        }
+    }
+    return best_lam >= -LOCATE_TOLERANCE ? best : -1;
+}
+
+/* The start tet of rays from `position` (a camera centre), located on the device so a
+ * training step needs no host work or wait for it (the host's DelaunayMesh.locate
+ * stays for everything else).  A visibility walk from tet `first_tet`: across the face
+ * the position lies farthest beyond, until it lies beyond none (found).  It walks the
+ * points' current positions, which the trace kernels see: the tet found holds the
+ * origin as they walk it (the host locates in the positions the mesh was built on,
+ * which the points have moved from since).  In a Delaunay mesh
+ * such a walk always ends; in one whose points moved since, or under float rounding,
+ * it may circle, so after `max_steps`, at a flat tet, or past a hull face (outside the
+ * mesh, or a wrong turn in an inverted tet), every tet is tried (scan_tets: -1 outside),
+ * as the host's box search backs its walk.  One work-item. */
+__kernel void locate_position(const float4 position, const int first_tet, const int n_tets,
+                              const int max_steps,
+                              __global const float4 *points,    // [N]
+                              __global const int4 *tets,        // [T]
+                              __global const int4 *neighbors,   // [T]
+                              __global int *located) {          // [1] out: tet, -1 outside
+    if (get_global_id(0) != 0) return;
+    float4 q = position;
+    q.w = 0.0f;
+    int tet = first_tet;
+    for (int step = 0; step < max_steps && tet >= 0; ++step) {
+        float lam[4];
+        if (!barycentrics(tet, q, points, tets, lam)) break;
+        int face = smallest_of(lam);
+        if (lam[face] >= -LOCATE_TOLERANCE) {
+            located[0] = tet;
+            return;
+        }
+        int4 nb = neighbors[tet];
+        tet = face == 0 ? nb.x : (face == 1 ? nb.y : (face == 2 ? nb.z : nb.w));
+    }
+    located[0] = scan_tets(q, n_tets, points, tets);
 }
 
 /* Starts the walk of ray `gid`.  Returns false for a ray that misses the mesh. */

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -489,6 +490,13 @@ def _buffer(device: Device, name: str, nbytes: int, scratch: bool):
     return cl.Buffer(device.context, cl.mem_flags.READ_WRITE, size=nbytes)
 
 
+class SharedStart(NamedTuple):
+    """Rays that all start where Field.locate_on_device found their shared origin."""
+
+    buffer: object  # device int32 [1]
+    n_rays: int
+
+
 def locate_starts(foam: Foam, positions: np.ndarray) -> np.ndarray:
     """Per position, the cell a ray from it starts in (Field.locate)."""
     return foam.field_model.locate(foam.mesh, positions)
@@ -499,21 +507,23 @@ def _start_rays(
     device: Device,
     origins_buf,
     dirs_buf,
-    located: np.ndarray,
+    located,
     config: RenderConfig,
     entry_faces: np.ndarray | None = None,
     scratch: bool = False,
 ) -> TracedRays:
     """Activate the density, find every ray's start from ``located`` (locate_starts of
-    its origin), and return the (not yet traced) rays. ``entry_faces`` restricts where
-    rays from outside may enter the field (Field.entry_faces; default: anywhere)."""
+    its origin, or a SharedStart), and return the (not yet traced) rays.
+    ``entry_faces`` restricts where rays from outside may enter the field
+    (Field.entry_faces; default: anywhere)."""
     import pyopencl as cl
 
     ctx = device.context
-    n_rays = len(located)
     buffers = foam.device_buffers(device)
     mf = cl.mem_flags
     timings = {}
+    shared = isinstance(located, SharedStart)
+    n_rays = located.n_rays if shared else len(located)
     ev = device.launch(
         device.kernel("activations", "activate_density"),
         foam.n_points,
@@ -523,6 +533,14 @@ def _start_rays(
     )
     timings["activate"] = device.event_seconds(ev)
 
+    if shared:
+        start_args = foam.field_model.start(
+            foam, device, buffers, (origins_buf, dirs_buf, n_rays), located.buffer, entry_faces,
+            timings, allocate=device.scratch if scratch else None, located_stride=0,
+        )  # fmt: skip
+        return TracedRays(
+            foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings, scratch
+        )
     located = np.ascontiguousarray(located, dtype=np.int32)
     if scratch:
         located_buf = device.scratch("trace.located", located.nbytes)
@@ -756,13 +774,16 @@ def trace_camera(
     max_bounces: int = 8,
     scratch: bool = False,
     depth_quantiles=None,
+    locate_on_device: bool = False,
 ) -> TracedRays:
     """trace() for a camera's pixels, or a ``window`` (x, y, w, h) of them; rays are
     generated on the device. ``near``: nothing nearer than this along a ray is seen.
     ``objects``, ``max_bounces``: as in render_rays (then there is no backward).
     ``scratch``: rays and results in the device's scratch buffers (Device.scratch:
     valid until the next scratch trace; the trainer's steps). ``depth_quantiles``: as in
-    trace() (or a device buffer of float2 per ray)."""
+    trace() (or a device buffer of float2 per ray). ``locate_on_device``: the start cell
+    of the camera centre found by a kernel (Field.locate_on_device), where the field has
+    one, instead of on the host: no host work for it (the trainer's steps)."""
     if not camera.is_central:
         raise ValueError(
             f"a {camera.model} camera's rays do not share an origin: render it with "
@@ -773,10 +794,21 @@ def trace_camera(
     origins_buf, dirs_buf, ray_seconds = camera_rays_on_device(camera, device, window, scratch)
     n_rays = camera.n_pixels if window is None else window[2] * window[3]
     # Every pixel shares the camera centre: one point location for the whole image.
-    start = int(locate_starts(foam, camera.centre[None])[0])
-    located = np.full(n_rays, start, dtype=np.int32)
-    outside = foam.field_model.outside(start)
-    entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
+    on_device = None
+    if locate_on_device:
+
+        def allocate(name, nbytes):
+            return _buffer(device, name, nbytes, scratch)
+
+        on_device = foam.field_model.locate_on_device(foam, device, camera.centre, allocate)
+    if on_device is not None:
+        # (A camera outside the field: its rays search every hull face for their entry.)
+        located, entry = SharedStart(on_device, n_rays), None
+    else:
+        start = int(locate_starts(foam, camera.centre[None])[0])
+        located = np.full(n_rays, start, dtype=np.int32)
+        outside = foam.field_model.outside(start)
+        entry = foam.field_model.entry_faces(foam.mesh, camera.centre) if outside else None
     traced = _start_rays(foam, device, origins_buf, dirs_buf, located, config, entry, scratch)
     traced.kernel_seconds["rays"] = ray_seconds
     _, _, width, height = (0, 0, camera.width, camera.height) if window is None else window

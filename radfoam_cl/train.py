@@ -537,6 +537,7 @@ class Trainer:
             cfg.near,
             scratch=True,
             depth_quantiles=self._quantile_levels(window[2] * window[3]),
+            locate_on_device=True,
         )
 
     def _quantile_weight(self) -> float:

@@ -324,3 +324,83 @@ def test_device_lanes_choice(monkeypatch):
     monkeypatch.setenv(device_module.LANES_ENV_VAR, "5")
     with pytest.raises(rf.DeviceError, match="1, 8 or 16"):
         lanes("cpu", 16)
+
+
+def _located_on_device(foam, device, position, monkeypatch=None, max_steps=None):
+    import pyopencl as cl
+
+    from radfoam_cl.fields import tet
+
+    if max_steps is not None:
+        monkeypatch.setattr(tet, "LOCATE_MAX_STEPS", max_steps)
+
+    def allocate(name, nbytes):
+        return cl.Buffer(device.context, cl.mem_flags.READ_WRITE, size=nbytes)
+
+    buffer = foam.field_model.locate_on_device(foam, device, position, allocate)
+    located = np.empty(1, dtype=np.int32)
+    cl.enqueue_copy(device.queue, located, buffer)
+    return int(located[0])
+
+
+def _holds(foam, tet, position, tolerance=1e-5):
+    corners = foam.points[foam.mesh.tets[tet]].astype(np.float64)
+    lam = np.linalg.solve(
+        np.vstack([corners.T, np.ones(4)]), np.append(np.asarray(position, np.float64), 1.0)
+    )
+    return lam.min() >= -tolerance
+
+
+@pytest.mark.parametrize("max_steps", [None, 0], ids=["walk", "scan"])
+def test_device_location_finds_the_host_tet(device, rng, monkeypatch, max_steps):
+    """locate_position (a walk, or with no steps every tet tried) puts positions in the
+    tet the host's locate finds, -1 outside the mesh; a position on a face or at a
+    vertex goes to a tet that holds it."""
+    foam = random_foam(rng, n_points=400, sh_degree=1)
+    inside = rng.uniform(-0.8, 0.8, (40, 3))
+    for position in inside:
+        found = _located_on_device(foam, device, position, monkeypatch, max_steps)
+        assert found == foam.mesh.locate(position[None])[0]
+    for position in ([3.0, 0.0, 0.0], [0.0, -2.5, 1.0]):
+        assert _located_on_device(foam, device, position, monkeypatch, max_steps) == -1
+    tet = foam.mesh.tets[7]
+    on_face = foam.points[tet[:3]].astype(np.float64).mean(axis=0)
+    for position in (on_face, foam.points[tet[0]]):
+        found = _located_on_device(foam, device, position, monkeypatch, max_steps)
+        assert found >= 0 and _holds(foam, found, position)
+
+
+def test_device_location_follows_moved_points(device, rng):
+    """Between rebuilds the points move and some tets invert: the walk locates the
+    camera in the points' current positions (where the kernels trace), a tet that holds
+    it there."""
+    foam = random_foam(rng, n_points=400, sh_degree=1)
+    foam.points[:] += rng.normal(0.0, 0.03, foam.points.shape).astype(foam.points.dtype)
+    corners = foam.points[foam.mesh.tets].astype(np.float64)
+    inverted = (np.linalg.det(corners[:, 1:] - corners[:, :1]) < 0).sum()
+    assert inverted > 0  # the case this test is for
+    for position in rng.uniform(-0.7, 0.7, (30, 3)):
+        found = _located_on_device(foam, device, position)
+        assert found >= 0 and _holds(foam, found, position, tolerance=1e-4)
+
+
+def test_cameras_located_on_device_render_as_located_on_the_host(device, rng):
+    """trace_camera(locate_on_device=True) (the trainer's steps) gives the host path's
+    image, inside the hull and outside it, forward and backward."""
+    from radfoam_cl.rendering import trace_camera
+
+    foam = random_foam(rng, n_points=300, sh_degree=1)
+    cotangent = rng.normal(0.0, 1.0, (24 * 16, 3))
+    for eye in ([0.1, -0.2, 0.05], [0.0, -3.0, 0.5]):
+        camera = rf.Camera.pinhole(24, 16, 20.0, 20.0, 12.0, 8.0, rf.look_at(eye, [0, 0, 0]))
+        results = []
+        for on_device in (False, True):
+            traced = trace_camera(
+                foam, camera, BACKGROUND, device=device, locate_on_device=on_device
+            )
+            results.append((traced.output(), traced.backward(cotangent)))
+        (host, host_grad), (dev, dev_grad) = results
+        np.testing.assert_array_equal(dev.rgb, host.rgb)
+        np.testing.assert_array_equal(dev.depth, host.depth)
+        np.testing.assert_array_equal(dev_grad.points, host_grad.points)
+        np.testing.assert_array_equal(dev_grad.sh, host_grad.sh)

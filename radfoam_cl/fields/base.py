@@ -90,6 +90,13 @@ class Field(ABC):
         """(P,) int32: per position, the cell a ray from there starts in (-1 where a
         ray must first enter the field from outside)."""
 
+    def locate_on_device(self, foam, device, position: np.ndarray, allocate):
+        """A device int32 [1] buffer that will hold the cell rays from ``position`` start
+        in (-1 outside), found by a kernel queued now, so a training step neither waits
+        nor works on the host for it; ``allocate(name, nbytes)`` as in Field.start.
+        None where the field has no such kernel (the host's locate serves)."""
+        return None
+
     def outside(self, located: int) -> bool:
         """Whether a camera located in ``located`` sees the field from outside."""
         return located < 0
@@ -101,10 +108,20 @@ class Field(ABC):
 
     @abstractmethod
     def start(
-        self, foam, device, buffers: dict, rays, located_buf, entry_faces, timings, allocate=None
+        self,
+        foam,
+        device,
+        buffers: dict,
+        rays,
+        located_buf,
+        entry_faces,
+        timings,
+        allocate=None,
+        located_stride: int = 1,
     ):
         """The kernels' start arguments for rays (origins_buf, dirs_buf, n_rays) whose
-        origins were located in ``located_buf`` (device int32 per ray): a list of
+        origins were located in ``located_buf`` (device int32 per ray; with
+        ``located_stride`` 0 one for all of them, from locate_on_device): a list of
         buffers, [start cell] or [start cell, entry face]. ``entry_faces``: from
         entry_faces, or None; ``timings``: kernel seconds are added to it;
         ``allocate(name, nbytes)``: where new buffers come from (Device.scratch), None

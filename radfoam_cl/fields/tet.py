@@ -8,6 +8,11 @@ import numpy as np
 
 from .base import Field
 
+# locate_position's walk: steps before it gives up and tries every tet. A walk from the
+# middle of a Delaunay mesh takes about the cube root of its tets times a few; one that
+# circles (points moved since the build) is cut off here.
+LOCATE_MAX_STEPS = 4096
+
 
 class TetField(Field):
     name = "tet"
@@ -48,7 +53,32 @@ class TetField(Field):
         scale = np.linalg.norm(normal, axis=1) * (np.linalg.norm(eye - a, axis=1) + 1.0)
         return faces[side > -1e-6 * scale]
 
-    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings, allocate=None):
+    def locate_on_device(self, foam, device, position, allocate):
+        """cl/tet_trace.cl locate_position: a walk from the middle tet (a few hundred
+        steps at most in a mesh of a million points), every tet tried where it fails."""
+        import pyopencl as cl
+
+        position = np.asarray(position, dtype=np.float64).reshape(3)
+        buffers = foam.device_buffers(device)
+        located = allocate("start.located", 4)
+        n_tets = foam.mesh.n_tets
+        device.launch(
+            device.kernel(self.stage, "locate_position", SH_DEGREE=foam.sh_degree),
+            1,
+            cl.cltypes.make_float4(*position.astype(np.float32), 0.0),
+            np.int32(n_tets // 2),
+            np.int32(n_tets),
+            np.int32(LOCATE_MAX_STEPS),
+            buffers["points"],
+            buffers["tets"],
+            buffers["neighbors"],
+            located,
+            local_size=1,
+        )
+        return located
+
+    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings, allocate=None,
+              located_stride=1):  # fmt: skip
         import pyopencl as cl
 
         origins_buf, dirs_buf, n_rays = rays
@@ -80,6 +110,7 @@ class TetField(Field):
             origins_buf,
             dirs_buf,
             located_buf,
+            np.int32(located_stride),
             start_tet,
             start_face,
         )

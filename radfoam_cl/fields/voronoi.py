@@ -31,7 +31,10 @@ class VoronoiField(Field):
     def outside(self, located: int) -> bool:
         return False  # no outside: the nearest site's cell holds every origin
 
-    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings, allocate=None):
+    def start(self, foam, device, buffers, rays, located_buf, hull_faces, timings, allocate=None,
+              located_stride=1):  # fmt: skip
+        if located_stride != 1:
+            raise ValueError("the Voronoi field's kernels read one located cell per ray")
         return [located_buf]
 
     def split(self, foam, error, n_inner, count, rng, shell=False):
