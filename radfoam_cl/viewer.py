@@ -69,8 +69,10 @@ def depth_picture(depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
 
 
 # How often _serve_client sets a new browser's first view again while the browser
-# still reports another camera (about 0.05 s apart).
-FIRST_VIEW_TRIES = 40
+# still reports another camera (about 0.05 s apart: up to 10 s). 40 (2 s) were too few
+# for a browser starting beside two training runs on two cores: it reported its
+# default camera after them, and that was the view shown (the browser test failed so).
+FIRST_VIEW_TRIES = 200
 
 
 @dataclass
