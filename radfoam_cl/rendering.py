@@ -533,16 +533,11 @@ def _start_rays(
     )
     timings["activate"] = device.event_seconds(ev)
 
+    stride = 1  # a located cell per ray
     if shared:
-        start_args = foam.field_model.start(
-            foam, device, buffers, (origins_buf, dirs_buf, n_rays), located.buffer, entry_faces,
-            timings, allocate=device.scratch if scratch else None, located_stride=0,
-        )  # fmt: skip
-        return TracedRays(
-            foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings, scratch
-        )
-    located = np.ascontiguousarray(located, dtype=np.int32)
-    if scratch:
+        located_buf, stride = located.buffer, 0
+    elif scratch:
+        located = np.ascontiguousarray(located, dtype=np.int32)
         located_buf = device.scratch("trace.located", located.nbytes)
         if n_rays and (located == located[0]).all():
             # A camera's rays (a training step's): a fill is queued like a kernel,
@@ -552,10 +547,11 @@ def _start_rays(
         else:
             cl.enqueue_copy(device.queue, located_buf, located)
     else:
+        located = np.ascontiguousarray(located, dtype=np.int32)
         located_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=located)
     start_args = foam.field_model.start(
         foam, device, buffers, (origins_buf, dirs_buf, n_rays), located_buf, entry_faces, timings,
-        allocate=device.scratch if scratch else None,
+        allocate=device.scratch if scratch else None, located_stride=stride,
     )  # fmt: skip
     return TracedRays(
         foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings, scratch
