@@ -504,11 +504,11 @@ INLINE int scan_tets(float4 position, int n_tets, __global const float4 *points,
  * the position lies farthest beyond, until it lies beyond none (found).  It walks the
  * points' current positions, which the trace kernels see: the tet found holds the
  * origin as they walk it (the host locates in the positions the mesh was built on,
- * which the points have moved from since).  In a Delaunay mesh
- * such a walk always ends; in one whose points moved since, or under float rounding,
- * it may circle, so after `max_steps`, at a flat tet, or past a hull face (outside the
- * mesh, or a wrong turn in an inverted tet), every tet is tried (scan_tets: -1 outside),
- * as the host's box search backs its walk.  One work-item. */
+ * which the points have moved from since).  In a Delaunay mesh such a walk always
+ * ends; in one whose points moved since, or under float rounding, it may circle, so
+ * after `max_steps`, at a flat tet, or past a hull face (outside the mesh, or a wrong
+ * turn in an inverted tet), every tet is tried (scan_tets: -1 outside), as the host's
+ * box search backs its walk.  One work-item. */
 __kernel void locate_position(const float4 position, const int first_tet, const int n_tets,
                               const int max_steps,
                               __global const float4 *points,    // [N]
