@@ -7,8 +7,9 @@ Why: on checker360 the quick preset scored 22.22 dB initialized from 2,763 surfa
 points against 20.93 from random points (benchmarks/README.md, session 13): points on
 the surfaces let the foam start where the images say something is.
 
-Deterministic for a given dataset: extraction on one thread (image ids follow the file
-names), a fixed RANSAC seed, a fixed triangulation seed (data/ingest.py says why each).
+Deterministic for a given dataset: extraction, matching and triangulation on one thread
+(image ids follow the file names), a fixed RANSAC seed, a fixed triangulation seed
+(data/ingest.py says why each).
 """
 
 from __future__ import annotations
@@ -157,8 +158,13 @@ def _match(database: Path, pair_file: Path, names: list[str], pairs) -> None:
     pairing.match_list_path = str(pair_file)
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0  # see data/ingest.py
+    matching = pycolmap.FeatureMatchingOptions()
+    # One thread, as data/ingest.py matches: with several, the same views once gave 196
+    # points where they had given 195 (tests/test_triangulate.py).
+    matching.num_threads = 1
     pycolmap.match_image_pairs(
         database,
+        matching_options=matching,
         pairing_options=pairing,
         verification_options=verification,
         device=pycolmap.Device.cpu,
@@ -188,6 +194,7 @@ def _triangulate(database: Path, work: Path, camera_of: dict):
         db.close()
     options = pycolmap.IncrementalPipelineOptions()
     options.triangulation.random_seed = 0
+    options.num_threads = 1  # as data/ingest.py's mapper: the same points every run
     output = work / "model"
     output.mkdir()
     model = pycolmap.triangulate_points(model, database, work / "images", output, options=options)
