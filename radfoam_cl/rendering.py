@@ -516,11 +516,7 @@ def _start_rays(
     its origin, or a SharedStart), and return the (not yet traced) rays.
     ``entry_faces`` restricts where rays from outside may enter the field
     (Field.entry_faces; default: anywhere)."""
-    import pyopencl as cl
-
-    ctx = device.context
     buffers = foam.device_buffers(device)
-    mf = cl.mem_flags
     timings = {}
     shared = isinstance(located, SharedStart)
     n_rays = located.n_rays if shared else len(located)
@@ -533,22 +529,10 @@ def _start_rays(
     )
     timings["activate"] = device.event_seconds(ev)
 
-    stride = 1  # a located cell per ray
     if shared:
         located_buf, stride = located.buffer, 0
-    elif scratch:
-        located = np.ascontiguousarray(located, dtype=np.int32)
-        located_buf = device.scratch("trace.located", located.nbytes)
-        if n_rays and (located == located[0]).all():
-            # A camera's rays (a training step's): a fill is queued like a kernel,
-            # where PoCL's write from host memory holds the host until the queue has
-            # run (non-blocking or not), so it could not prepare the next step.
-            cl.enqueue_fill_buffer(device.queue, located_buf, located[0], 0, located.nbytes)
-        else:
-            cl.enqueue_copy(device.queue, located_buf, located)
     else:
-        located = np.ascontiguousarray(located, dtype=np.int32)
-        located_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=located)
+        located_buf, stride = _located_buffer(device, located, scratch), 1
     start_args = foam.field_model.start(
         foam, device, buffers, (origins_buf, dirs_buf, n_rays), located_buf, entry_faces, timings,
         allocate=device.scratch if scratch else None, located_stride=stride,
@@ -556,6 +540,25 @@ def _start_rays(
     return TracedRays(
         foam, device, origins_buf, dirs_buf, start_args, n_rays, config, timings, scratch
     )
+
+
+def _located_buffer(device: Device, located, scratch: bool):
+    """A device copy of the host's located cell per ray."""
+    import pyopencl as cl
+
+    located = np.ascontiguousarray(located, dtype=np.int32)
+    if not scratch:
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        return cl.Buffer(device.context, flags, hostbuf=located)
+    buffer = device.scratch("trace.located", located.nbytes)
+    if len(located) and (located == located[0]).all():
+        # A camera's rays (a training step's): a fill is queued like a kernel, where
+        # PoCL's write from host memory holds the host until the queue has run
+        # (non-blocking or not), so it could not prepare the next step.
+        cl.enqueue_fill_buffer(device.queue, buffer, located[0], 0, located.nbytes)
+    else:
+        cl.enqueue_copy(device.queue, buffer, located)
+    return buffer
 
 
 def _config(background, transmittance_threshold, max_steps, near=0.0) -> RenderConfig:

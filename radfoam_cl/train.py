@@ -1107,9 +1107,7 @@ def _separate_duplicates(points: np.ndarray) -> np.ndarray:
     distinct points)."""
     if not has_duplicates(points):
         return points
-    _, first, counts = np.unique(points, axis=0, return_index=True, return_counts=True)
-    if (counts == 1).all():
-        return points
+    _, first = np.unique(points, axis=0, return_index=True)
     points = points.copy()
     seen = np.zeros(len(points), dtype=bool)
     seen[first] = True
