@@ -10,8 +10,9 @@ first. Each stage is timed with the queue drained around it, so stages do not ov
 With ``--scene DATA``: an end-to-end run instead, Trainer.train on that dataset with a
 preset's configuration (``--set KEY=JSON`` on top) up to ``--until`` (a fraction of the
 preset's iterations, so the coarse-to-fine and densification schedules are the real
-ones): training rays per second over the whole wall time, and the share of it spent
-in mesh rebuilds and densification on the host.
+ones): training rays per second over the whole wall time, the share of it spent
+in mesh rebuilds and densification on the host, and the CPU time of the scheduled
+triangulations' thread (on a CPU device it runs on the kernels' cores).
 
     python benchmarks/bench_train.py --scene benchmarks/scenes/cache/checker360 --preset default
 
@@ -67,7 +68,8 @@ def end_to_end(args, device) -> None:
         f"{profile.rays / wall / 1e3:.1f} k training rays/s; mesh rebuilds and "
         f"densification {host:.1f} s ({100 * host / wall:.1f}%, {n_host} of them: "
         f"{profile.calls.get('rebuild', 0)} rebuilds, {profile.calls.get('densify', 0)} "
-        "densifications)"
+        f"densifications); the scheduled triangulations' thread {trainer.mesh_thread_seconds:.1f} "
+        "s of CPU"
     )
     if args.stages:
         # Each stage timed with the queue drained around it (the whole run is slower).
@@ -103,7 +105,8 @@ def resumed(args, device) -> None:
             f"{args.steps} iterations from {start} ({trainer.state.foam.n_points} points"
             f"{', ' + ' '.join(args.set) if args.set else ''}): {wall:.1f} s, "
             f"{wall / args.steps * 1e3:.1f} ms each, {profile.rays / wall / 1e3:.1f} k rays/s; "
-            f"rebuilds {profile.calls.get('rebuild', 0)}, on the host {host:.1f} s",
+            f"rebuilds {profile.calls.get('rebuild', 0)}, on the host {host:.1f} s, "
+            f"on the mesh thread {trainer.mesh_thread_seconds:.1f} s of CPU",
             flush=True,
         )
 

@@ -132,6 +132,7 @@ def run_scene(
         "rebuilds": int(sum(r["rebuilt"] for r in state.log)),
         "training_rays_per_second": profile.rays / seconds,
         "host_mesh_seconds": profile.host_seconds(),
+        "mesh_thread_cpu_seconds": trainer.mesh_thread_seconds,
         "checks": len(state.log),
         "alpha_mean": result["alpha_mean"],
         "alpha_below_099": result["alpha_below_099"],
@@ -142,18 +143,23 @@ def run_scene(
 def table(rows) -> str:
     lines = [
         "| scene | layout | test PSNR | ceiling | SSIM | LPIPS | alpha mean | alpha<0.99 "
-        "| train time | points | FPS | k rays/s | host mesh work |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| train time | points | FPS | k rays/s | host mesh work | mesh thread CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lpips = "–" if r.get("lpips") is None else f"{r['lpips']:.3f}"
+        # The scheduled triangulations' thread (older results files lack it): on a
+        # CPU device it runs on the kernels' cores, so it is part of the rebuilds' cost.
+        thread = r.get("mesh_thread_cpu_seconds")
+        thread_cpu = "–" if thread is None else f"{thread:.0f} s"
         lines.append(
             f"| {r['scene']} | {r['layout']} | {r['psnr']:.2f} | {r['noise_ceiling']:.1f} "
             f"| {r['ssim']:.3f} | {lpips} | {r['alpha_mean']:.3f} "
             f"| {100 * r['alpha_below_099']:.0f}% "
             f"| {r['train_seconds'] / 60:.1f} min | {r['points']} | {r['fps']:.1f} "
             f"| {r['training_rays_per_second'] / 1e3:.1f} "
-            f"| {100 * r['host_mesh_seconds'] / r['train_seconds']:.1f}% |"
+            f"| {100 * r['host_mesh_seconds'] / r['train_seconds']:.1f}% "
+            f"| {thread_cpu} |"
         )
     return "\n".join(lines)
 

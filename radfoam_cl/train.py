@@ -278,6 +278,8 @@ class MeshJob:
     def __init__(self, inner: np.ndarray, shell: np.ndarray):
         self._result: PreparedMesh | None = None
         self._error: BaseException | None = None
+        # CPU time of the thread: on a CPU device it is taken from the kernels' cores.
+        self.cpu_seconds = 0.0
         self._done = threading.Event()
         thread = threading.Thread(
             target=self._run, args=(inner, shell), name="radfoam-mesh", daemon=True
@@ -285,11 +287,13 @@ class MeshJob:
         thread.start()
 
     def _run(self, inner, shell) -> None:
+        start = time.thread_time()
         try:
             self._result = prepare_mesh(inner, shell)
         except BaseException as exc:  # re-raised in the training thread by result()
             self._error = exc
         finally:
+            self.cpu_seconds = time.thread_time() - start
             self._done.set()
 
     def result(self) -> PreparedMesh:
@@ -413,6 +417,7 @@ class Trainer:
         self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
         self._mesh_points = None  # (mesh_points, its device copy, marks): restore_inverted
         self._mesh_job: MeshJob | None = None  # the thread of state.pending_rebuild
+        self.mesh_thread_seconds = 0.0  # CPU time of the adopted rebuilds' threads
         if state.pending_rebuild is not None:  # resumed from a checkpoint taken meanwhile
             self._start_mesh_job(state.pending_rebuild)
         camera_distance = focus_point(dataset.cameras)[1]  # train_near's unit, and this one's
@@ -773,6 +778,7 @@ class Trainer:
         becomes mesh_points, where restore_inverted puts back a point whose tet the
         moves inverted."""
         prepared = self._mesh_job.result()
+        self.mesh_thread_seconds += self._mesh_job.cpu_seconds
         snapshot = self.state.pending_rebuild.points
         self.cancel_rebuild()
         foam = self.state.foam

@@ -304,8 +304,10 @@ def test_a_background_rebuild_is_the_immediate_one_of_the_snapshot(device, datas
         if background:
             trainer.start_rebuild()
             assert trainer.state.pending_rebuild.started == 10
+            assert trainer.mesh_thread_seconds == 0.0
             trainer.adopt_rebuild()
             assert trainer.state.pending_rebuild is None
+            assert trainer.mesh_thread_seconds > 0.0  # the triangulation's CPU time
         else:
             trainer.rebuild_mesh()
         runs.append((trainer, *_foam_and_moments(trainer, device)))
