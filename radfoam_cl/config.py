@@ -141,13 +141,15 @@ class TrainConfig:
     # Scheduled rebuilds when the points could have moved as far as in rebuild_every
     # iterations at the initial position rate (Adam moves a parameter by about the rate
     # per step): every rebuild_every iterations at first, then less often as the rate
-    # decays (at the default's cosine decay 62 scheduled rebuilds instead of 125).
-    # At the default preset (session 18): 69 rebuilds instead of 132, 15-24% less wall
-    # time, but checker360 val 23.91 dB against 24.01, text 21.66 against 21.46, glossy
-    # test 25.02 against 25.45, glassmirror test 19.36 against 19.42: off until more
-    # runs show the quality holds.
-    # False: every rebuild_every iterations throughout.
-    rebuild_by_rate: bool = False
+    # decays (at the default preset 69 rebuilds instead of 132, densifications
+    # included). On the suite's test views at the default preset (session 22): PSNR
+    # -0.30 / +0.37 / -0.06 / -0.43 / +0.16 / +0.02 dB (mean -0.04) on checker360,
+    # glassmirror, text, glossy, forward and unbounded, in 8-27% less wall time (the
+    # four runs on a quiet CPU both ways); on checker360's and text's validation views
+    # (session 18) -0.10 and +0.20. glossy lost 0.4 dB in both sessions: the one scene
+    # where it may cost something (benchmarks/README.md). False: every rebuild_every
+    # iterations throughout.
+    rebuild_by_rate: bool = True
     # A scheduled rebuild triangulates on a host thread (scipy's qhull releases the GIL)
     # while training goes on over the old mesh; the new mesh, of the positions at the
     # schedule, replaces it at the first check this many iterations later (at most

@@ -66,6 +66,9 @@ def tiny_config(**overrides):
         crop_size=24,
         check_every=10,
         rebuild_every=20,
+        # A scheduled rebuild every rebuild_every iterations: by the rate (the default)
+        # a 40-iteration cosine decay would leave these short runs one or none.
+        rebuild_by_rate=False,
         sh_degree=1,
         # TrainConfig's 12,000 would grow a 32x32 scene's foam eightfold within a few
         # checks, and every check's rebuild with it.

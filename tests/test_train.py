@@ -11,7 +11,14 @@ from conftest import tiny_config
 
 from radfoam_cl.checkpoint import CheckpointError, load_foam, save_checkpoint
 from radfoam_cl.data.dataset import load_dataset
-from radfoam_cl.train import MeshJob, StageTimes, Trainer, load_train_state, spacing_scale
+from radfoam_cl.train import (
+    MeshJob,
+    StageTimes,
+    TrainConfig,
+    Trainer,
+    load_train_state,
+    spacing_scale,
+)
 
 
 @pytest.fixture(scope="module")
@@ -148,11 +155,13 @@ def test_freeze_iteration_is_the_first_check_at_or_after_the_fraction():
         tiny_config(freeze_positions=1.5)
 
 
-def test_rebuilds_follow_the_position_rate_when_asked():
-    """rebuild_by_rate: a scheduled rebuild once the position rates summed since the
-    last reach rebuild_every steps at the initial rate; off, every rebuild_every."""
+def test_rebuilds_follow_the_position_rate():
+    """rebuild_by_rate (the default): a scheduled rebuild once the position rates summed
+    since the last reach rebuild_every steps at the initial rate; off, every
+    rebuild_every."""
     common = dict(iterations=1000, rebuild_every=100, check_every=10, warmup=0)
-    fixed = tiny_config(**common).rebuild_iterations()
+    assert TrainConfig().rebuild_by_rate
+    fixed = tiny_config(**common, rebuild_by_rate=False).rebuild_iterations()
     assert fixed == frozenset(range(100, 1001, 100))
     constant = tiny_config(**common, rebuild_by_rate=True, lr_decay="constant")
     assert constant.rebuild_iterations() == fixed
@@ -348,7 +357,7 @@ def test_scheduled_rebuilds_are_adopted_a_lag_later_and_resume_bit_for_bit(
     the uninterrupted run; the last schedule (40, the end) rebuilds at once."""
     config = tiny_config(
         iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.25,
-        rebuild_lag=10, rebuild_on_inversion=False,
+        rebuild_lag=10, rebuild_on_inversion=False, rebuild_by_rate=False,
     )  # fmt: skip
     straight = Trainer(config, dataset, device).train(progress=False)
     rebuilt = [r["iteration"] for r in straight.log if r["rebuilt"]]
