@@ -144,11 +144,12 @@ class TrainConfig:
     # decays (at the default preset 69 rebuilds instead of 132, densifications
     # included). On the suite's test views at the default preset (session 22): PSNR
     # -0.30 / +0.37 / -0.06 / -0.43 / +0.16 / +0.02 dB (mean -0.04) on checker360,
-    # glassmirror, text, glossy, forward and unbounded, in 8-27% less wall time (the
-    # four runs on a quiet CPU both ways); on checker360's and text's validation views
-    # (session 18) -0.10 and +0.20. glossy lost 0.4 dB in both sessions: the one scene
-    # where it may cost something (benchmarks/README.md). False: every rebuild_every
-    # iterations throughout.
+    # glassmirror, text, glossy, forward and unbounded; on checker360's and text's
+    # validation views (session 18) -0.10 and +0.20. glossy lost 0.4 dB in both
+    # sessions: the one scene where it may cost something. The rebuilds' cost in a
+    # default checker360 run (the trainer's waits plus the mesh thread's CPU spread over
+    # the 2 cores it shares with the kernels): 13.5% -> 5.8% of the wall time
+    # (benchmarks/README.md). False: every rebuild_every iterations throughout.
     rebuild_by_rate: bool = True
     # A scheduled rebuild triangulates on a host thread (scipy's qhull releases the GIL)
     # while training goes on over the old mesh; the new mesh, of the positions at the
