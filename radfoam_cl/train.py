@@ -296,6 +296,9 @@ class MeshJob:
             self.cpu_seconds = time.thread_time() - start
             self._done.set()
 
+    def done(self) -> bool:
+        return self._done.is_set()
+
     def result(self) -> PreparedMesh:
         self._done.wait()
         if self._error is not None:
@@ -417,7 +420,9 @@ class Trainer:
         self.inverted = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4)
         self._mesh_points = None  # (mesh_points, its device copy, marks): restore_inverted
         self._mesh_job: MeshJob | None = None  # the thread of state.pending_rebuild
-        self.mesh_thread_seconds = 0.0  # CPU time of the adopted rebuilds' threads
+        # Threads not yet counted in mesh_thread_seconds, and the CPU time of those counted.
+        self._mesh_jobs: list[MeshJob] = []
+        self._mesh_job_seconds = 0.0
         if state.pending_rebuild is not None:  # resumed from a checkpoint taken meanwhile
             self._start_mesh_job(state.pending_rebuild)
         camera_distance = focus_point(dataset.cameras)[1]  # train_near's unit, and this one's
@@ -759,6 +764,8 @@ class Trainer:
     def _start_mesh_job(self, pending: PendingRebuild) -> None:
         n_inner = len(pending.points) - self.state.n_shell
         self._mesh_job = MeshJob(pending.points[:n_inner], pending.points[n_inner:])
+        self._count_finished_mesh_jobs()
+        self._mesh_jobs.append(self._mesh_job)
 
     def start_rebuild(self) -> None:
         """Snapshot the positions and triangulate them on a host thread; training goes
@@ -772,13 +779,30 @@ class Trainer:
     def cancel_rebuild(self) -> None:
         self.state.pending_rebuild, self._mesh_job = None, None
 
+    @property
+    def mesh_thread_seconds(self) -> float:
+        """CPU time of the scheduled triangulations' threads so far, dropped ones
+        included (a dropped thread runs to its end): on a CPU device it comes out of the
+        kernels' cores. A thread still running counts from when it finishes."""
+        self._count_finished_mesh_jobs()
+        return self._mesh_job_seconds
+
+    def _count_finished_mesh_jobs(self) -> None:
+        """Add the finished threads' CPU time and let go of them (and their meshes)."""
+        running = []
+        for job in self._mesh_jobs:
+            if job.done():
+                self._mesh_job_seconds += job.cpu_seconds
+            else:
+                running.append(job)
+        self._mesh_jobs = running
+
     def adopt_rebuild(self) -> None:
         """Replace the mesh by the pending one (waiting for it if need be). The points
         keep their current positions, which moved on since the snapshot; the snapshot
         becomes mesh_points, where restore_inverted puts back a point whose tet the
         moves inverted."""
         prepared = self._mesh_job.result()
-        self.mesh_thread_seconds += self._mesh_job.cpu_seconds
         snapshot = self.state.pending_rebuild.points
         self.cancel_rebuild()
         foam = self.state.foam

@@ -311,9 +311,9 @@ def test_a_background_rebuild_is_the_immediate_one_of_the_snapshot(device, datas
         trainer = Trainer(tiny_config(iterations=10), dataset, device)
         trainer.train(progress=False)
         if background:
+            assert trainer.mesh_thread_seconds == 0.0  # no scheduled rebuild yet
             trainer.start_rebuild()
             assert trainer.state.pending_rebuild.started == 10
-            assert trainer.mesh_thread_seconds == 0.0
             trainer.adopt_rebuild()
             assert trainer.state.pending_rebuild is None
             assert trainer.mesh_thread_seconds > 0.0  # the triangulation's CPU time
@@ -343,10 +343,15 @@ def test_a_background_rebuild_is_the_immediate_one_of_the_snapshot(device, datas
     source = np.array([order[tuple(p)] for p in after.mesh_points.astype(np.float32)])
     np.testing.assert_array_equal(after.foam.points, moved[source])
     assert np.array_equal(after.foam.mesh.delaunay.points, after.mesh_points)
-    # A rebuild in between makes the pending one's order stale: it is dropped.
+    # A rebuild in between makes the pending one's order stale: it is dropped. Its
+    # thread runs to its end all the same, and its CPU time counts.
+    counted = trainer.mesh_thread_seconds
     trainer.start_rebuild()
+    dropped = trainer._mesh_job
     trainer.rebuild_mesh()
     assert trainer.state.pending_rebuild is None and trainer._mesh_job is None
+    dropped.result()
+    assert trainer.mesh_thread_seconds == counted + dropped.cpu_seconds > counted
 
 
 def test_scheduled_rebuilds_are_adopted_a_lag_later_and_resume_bit_for_bit(
