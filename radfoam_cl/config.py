@@ -145,8 +145,9 @@ class TrainConfig:
     # included). On the suite's test views at the default preset (session 22): PSNR
     # -0.30 / +0.37 / -0.06 / -0.43 / +0.16 / +0.02 dB (mean -0.04) on checker360,
     # glassmirror, text, glossy, forward and unbounded; on checker360's and text's
-    # validation views (session 18) -0.10 and +0.20. glossy lost 0.4 dB in both
-    # sessions: the one scene where it may cost something. The rebuilds' cost in a
+    # validation views (session 18) -0.10 and +0.20. glossy lost 0.4 dB all three times
+    # it was measured (test views twice, validation views -0.36): on view-dependent
+    # scenes it costs a little, for ~12% less time there. The rebuilds' cost in a
     # default checker360 run (the trainer's waits plus the mesh thread's CPU spread over
     # the 2 cores it shares with the kernels): 13.5% -> 5.8% of the wall time
     # (benchmarks/README.md). False: every rebuild_every iterations throughout.
