@@ -71,6 +71,13 @@ from .options import given_on_command_line, quiet_option
     "from SfM points (about a minute for 80 views of 200x200; pinhole cameras).",
 )
 @click.option(
+    "--no-stereo",
+    is_flag=True,
+    help="A dataset with poses but no SfM points: start from random points instead of "
+    "plane-sweep stereo points (the default: surface points from the training views "
+    "and their poses, about 20 s for 80 views of 200x200; pinhole cameras).",
+)
+@click.option(
     "--resume",
     is_flag=True,
     help="Continue from RUN/checkpoint.h5 with its stored config (only --iterations, to "
@@ -103,6 +110,7 @@ def train(
     downsample,
     no_densify,
     triangulate,
+    no_stereo,
     resume,
     force,
     stop_after,
@@ -136,6 +144,7 @@ def train(
             "downsample": int(downsample) if downsample else None,
             "densify": False if no_densify else None,
             "init_triangulate": True if triangulate else None,
+            "init_stereo": False if no_stereo else None,
         }
         values = {} if resume else load_config_values(config_file, overrides)
         outcome = train_run(
@@ -182,4 +191,5 @@ RESUME_IGNORES = (
     "downsample",
     "no_densify",
     "triangulate",
+    "no_stereo",
 )

@@ -34,6 +34,12 @@ class TrainConfig:
     # between its training views with those poses (data/triangulate.py) and use the
     # points as SfM points. Pinhole cameras only; no points found: random init.
     init_triangulate: bool = False
+    # A dataset with poses but no SfM points, when init_triangulate is off: plane-sweep
+    # stereo with those poses (data/stereo.py) gives init_points surface points and their
+    # colours, used as SfM points (pinhole cameras only; too little texture: random
+    # init). On the suite's validation views at the default preset (benchmarks/README.md,
+    # session 23): checker360 23.87 -> 24.80 dB, ~20 s of NumPy at 80 views of 200^2.
+    init_stereo: bool = True
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it ...
     # ... except this share of them, which lie on the rays of random training pixels

@@ -126,7 +126,8 @@ def on_training_rays(
     return out
 
 
-# Fewer triangulated points than this are not worth their noise: random init instead.
+# Fewer triangulated (or stereo) points than this are not worth their noise: random
+# init instead.
 MIN_TRIANGULATED = 10
 
 
@@ -201,15 +202,25 @@ def initial_foam(
 def initial_points(
     config: TrainConfig, dataset: Dataset, tell=None
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Triangulated (points, colours) for a dataset without SfM points when
-    ``config.init_triangulate`` asks for them (data/triangulate.py), else None (the
-    dataset's own points, or random init). None also where its cameras cannot be
-    triangulated or no point was found: the message says so."""
+    """(points, colours) that stand in for SfM points in a dataset without them:
+    triangulated SIFT matches when ``config.init_triangulate`` asks for them
+    (data/triangulate.py), else plane-sweep stereo points when ``config.init_stereo``
+    does (data/stereo.py); None for the dataset's own points, or random init. None also
+    where its cameras cannot be handled or too few points were found: the message says
+    so."""
+    tell = tell or (lambda message: None)
+    if dataset.points is not None:
+        return None
+    if config.init_triangulate:
+        return _triangulated_points(dataset, tell)
+    if config.init_stereo:
+        return _stereo_points(config, dataset, tell)
+    return None
+
+
+def _triangulated_points(dataset: Dataset, tell) -> tuple[np.ndarray, np.ndarray] | None:
     from .data.triangulate import triangulate, triangulation_problem
 
-    tell = tell or (lambda message: None)
-    if not config.init_triangulate or dataset.points is not None:
-        return None
     problem = triangulation_problem(dataset)
     if problem:
         tell(f"note: random initial points: {problem}")
@@ -222,6 +233,33 @@ def initial_points(
         )
         return None
     tell(f"triangulated {len(found.points)} initial points in {found.seconds:.0f} s")
+    return found.points, found.colours
+
+
+def _stereo_points(
+    config: TrainConfig, dataset: Dataset, tell
+) -> tuple[np.ndarray, np.ndarray] | None:
+    from .data.stereo import stereo_points, stereo_problem
+
+    problem = stereo_problem(dataset)
+    if problem:
+        tell(f"note: random initial points: {problem} for stereo")
+        return None
+    _, distance = focus_point(dataset.cameras)
+    # The depths random init spreads its ray points over: from init_near to the shell.
+    near = config.init_near * distance
+    far = 0.9 * config.shell_radius * scene_extent(dataset)
+    found = stereo_points(dataset, config.init_points, near, far, seed=config.seed, tell=tell)
+    if len(found.points) < MIN_TRIANGULATED:
+        tell(
+            f"note: random initial points: stereo found {len(found.points)} "
+            "(too little texture the views agree on)"
+        )
+        return None
+    tell(
+        f"stereo: {len(found.points)} initial points (of {found.candidates} consistent "
+        f"pixels) in {found.seconds:.0f} s"
+    )
     return found.points, found.colours
 
 
@@ -356,7 +394,7 @@ class Trainer:
         """``profiler``: a StageTimes (or anything with its two methods) that times each
         stage of every step and the host's mesh work, and counts the traced rays.
         ``tell``: called with a one-line message for each stage of a new run's set-up
-        that takes a while (triangulating initial points)."""
+        that takes a while (triangulating or sweeping initial points)."""
         import pyopencl as cl
 
         self.config, self.dataset = config, dataset

@@ -69,6 +69,9 @@ def tiny_config(**overrides):
         # A scheduled rebuild every rebuild_every iterations: by the rate (the default)
         # a 40-iteration cosine decay would leave these short runs one or none.
         rebuild_by_rate=False,
+        # Random initial points, as before stereo init (the default) existed: these
+        # tests' scenes and budgets were chosen with them; tests/test_stereo.py covers it.
+        init_stereo=False,
         sh_degree=1,
         # TrainConfig's 12,000 would grow a 32x32 scene's foam eightfold within a few
         # checks, and every check's rebuild with it.

@@ -1,0 +1,288 @@
+"""Initial points for datasets that have poses but no SfM points (the NeRF-synthetic
+layout), by plane-sweep stereo with the dataset's own poses: for each training view,
+depth hypotheses on planes in front of it are scored by how well its image agrees with
+its nearest views warped onto each plane (zero-mean normalized cross-correlation over a
+small window), the best plane per pixel is kept where the window has texture, the
+agreement is good and the depth agrees with the neighbours' own depth maps; the
+surviving pixels' 3D points and colours are what an SfM model would give, denser and on
+every textured surface (triangulated SIFT corners, data/triangulate.py, leave the
+surfaces without corners, a far floor above all).
+
+Why: on checker360 the foam initialized from 2,763 surface points (the COLMAP layout's)
+scored 22.22 dB on the validation views at the quick preset against 20.93 from random
+points (benchmarks/README.md, session 13).
+
+NumPy only, deterministic (no random draws but the final subsample, seeded).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import uniform_filter
+
+# Views swept for depth maps, spread over the dataset (initial points need far fewer
+# pixels than all views hold).
+DEFAULT_REFERENCES = 24
+# Views a depth map is scored against: the nearest by optical axis and centre.
+DEFAULT_NEIGHBOURS = 4
+# Depth hypotheses per view, uniform in inverse depth between near and far.
+DEFAULT_PLANES = 96
+# Side of the correlation window, in working-resolution pixels.
+DEFAULT_WINDOW = 7
+# Images are box-downsampled until their longer side is at most this (the sweep's cost
+# grows with the pixels; initial points need no more).
+DEFAULT_MAX_SIDE = 200
+# A pixel's depth is kept when the mean of its best half of the neighbours' correlations
+# reaches this, its window's grey-level standard deviation reaches MIN_TEXTURE ...
+MIN_CORRELATION = 0.7
+MIN_TEXTURE = 0.02
+# ... and at least MIN_CONSISTENT of the CONSISTENCY_VIEWS nearest other swept views'
+# depth maps put a surface within CONSISTENT_PLANES plane spacings (in inverse depth) of it.
+CONSISTENCY_VIEWS = 2
+MIN_CONSISTENT = 1
+CONSISTENT_PLANES = 2.0
+MIN_VIEWS = 3
+
+
+@dataclass
+class StereoPoints:
+    points: np.ndarray  # (P, 3) in the dataset's (normalized) frame
+    colours: np.ndarray  # (P, 3) in [0, 1]
+    candidates: int  # consistent depth pixels over all views, before the subsample
+    seconds: float
+
+
+def stereo_problem(dataset) -> str | None:
+    """Why ``dataset``'s views cannot be swept, or None."""
+    if len(dataset) < MIN_VIEWS:
+        return f"{len(dataset)} training views (stereo needs at least {MIN_VIEWS})"
+    odd = [c.model for c in dataset.cameras if c.model != "pinhole" or c.ray_table is not None]
+    if odd:
+        return f"{len(odd)} camera(s) are not pinhole (e.g. {odd[0]!r})"
+    return None
+
+
+def nearest_views(cameras, neighbours: int) -> np.ndarray:
+    """(V, K) indices: each view's ``neighbours`` nearest others, nearness being the
+    angle between optical axes plus the distance between centres (as
+    data/triangulate.py's neighbour_pairs)."""
+    axes = np.array([c.c2w[:3, 2] for c in cameras], dtype=np.float64)
+    centres = np.array([c.c2w[:3, 3] for c in cameras], dtype=np.float64)
+    angle = np.arccos(np.clip(axes @ axes.T, -1.0, 1.0))
+    distance = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    score = angle + distance
+    np.fill_diagonal(score, np.inf)
+    k = min(neighbours, len(cameras) - 1)
+    return np.argsort(score, axis=1, kind="stable")[:, :k]
+
+
+@dataclass
+class _View:
+    """One view at working resolution: pinhole intrinsics, world-to-camera rotation
+    and centre, grey and colour images."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    rotation: np.ndarray  # (3, 3) camera-to-world
+    centre: np.ndarray  # (3,)
+    grey: np.ndarray  # (H, W) float32
+    colour: np.ndarray  # (H, W, 3) float32
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.grey.shape
+
+    def camera_rays(self) -> np.ndarray:
+        """(H*W, 3) camera-frame rays with z = 1 through the pixel centres."""
+        h, w = self.shape
+        cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        x = (cols.reshape(-1) - self.cx) / self.fx
+        y = (rows.reshape(-1) - self.cy) / self.fy
+        return np.stack([x, y, np.ones_like(x)], axis=1)
+
+
+def _working_view(camera, image: np.ndarray, max_side: int) -> _View:
+    factor = max(1, int(np.ceil(max(camera.width, camera.height) / max_side)))
+    h, w = camera.height // factor, camera.width // factor
+    colour = image[: h * factor, : w * factor].reshape(h, factor, w, factor, 3).mean(axis=(1, 3))
+    colour = colour.astype(np.float32)
+    grey = colour @ np.array([0.299, 0.587, 0.114], np.float32)
+    return _View(
+        camera.fx / factor, camera.fy / factor, camera.cx / factor, camera.cy / factor,
+        camera.c2w[:3, :3].copy(), camera.c2w[:3, 3].copy(), grey, colour,
+    )  # fmt: skip
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """image sampled at (x, y) in pixel-index units (pixel centres at integers),
+    clamped to the image (callers mask what falls outside)."""
+    h, w = image.shape
+    x = np.clip(x, 0, w - 1.001)
+    y = np.clip(y, 0, h - 1.001)
+    x0, y0 = x.astype(np.int32), y.astype(np.int32)
+    fx, fy = x - x0, y - y0
+    flat = image.reshape(-1)
+    i = y0 * w + x0
+    top = flat[i] + (flat[i + 1] - flat[i]) * fx
+    bottom = flat[i + w] + (flat[i + w + 1] - flat[i + w]) * fx
+    return top + (bottom - top) * fy
+
+
+def _project(view: _View, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) and camera depth z of world points (..., 3)."""
+    local = (points - view.centre) @ view.rotation
+    z = local[..., 2]
+    safe = np.where(z > 1e-9, z, 1e-9)
+    return view.fx * local[..., 0] / safe + view.cx, view.fy * local[..., 1] / safe + view.cy, z
+
+
+def _cost_volume(ref: _View, other: _View, depths: np.ndarray, window: int) -> np.ndarray:
+    """(D, H, W) 1 - ZNCC between ``ref`` and ``other`` warped onto each depth plane
+    (2 where the warp leaves ``other`` or its window has no contrast)."""
+    h, w = ref.shape
+    # A pixel's point at depth z, in the other camera's frame: offset + z * ray (a
+    # plane-induced homography, evaluated per plane in float32).
+    offset = ((ref.centre - other.centre) @ other.rotation).astype(np.float32)
+    rays = (ref.camera_rays() @ ref.rotation.T @ other.rotation).astype(np.float32)
+    warped = np.empty((len(depths), h, w), np.float32)
+    valid = np.empty((len(depths), h, w), bool)
+    height, width = other.shape
+    fx, fy = np.float32(other.fx), np.float32(other.fy)
+    cx, cy = np.float32(other.cx - 0.5), np.float32(other.cy - 0.5)  # pixel-index units
+    for k, z in enumerate(depths.astype(np.float32)):
+        local_z = offset[2] + z * rays[:, 2]
+        in_front = local_z > 1e-6
+        inverse = np.float32(1.0) / np.where(in_front, local_z, np.float32(1.0))
+        x = (offset[0] + z * rays[:, 0]) * inverse * fx + cx
+        y = (offset[1] + z * rays[:, 1]) * inverse * fy + cy
+        inside = in_front & (x >= 0) & (y >= 0) & (x <= width - 1) & (y <= height - 1)
+        warped[k] = _bilinear(other.grey, x, y).reshape(h, w)
+        valid[k] = inside.reshape(h, w)
+    size = (1, window, window)
+    mean_r = uniform_filter(ref.grey, window)[None]
+    var_r = uniform_filter(ref.grey * ref.grey, window)[None] - mean_r * mean_r
+    mean_w = uniform_filter(warped, size)
+    var_w = uniform_filter(warped * warped, size) - mean_w * mean_w
+    cov = uniform_filter(warped * ref.grey[None], size) - mean_w * mean_r
+    denominator = np.sqrt(np.maximum(var_r, 0) * np.maximum(var_w, 0))
+    ok = valid & (denominator > 1e-6)
+    cov /= np.where(ok, denominator, np.float32(1.0))
+    return np.where(ok, np.float32(1.0) - cov, np.float32(2.0))
+
+
+def _best_half_mean(costs: list[np.ndarray]) -> np.ndarray:
+    """The mean of the lower half of the neighbours' costs, elementwise: a surface
+    occluded in some neighbours still scores by the others."""
+    if len(costs) == 4:  # the default, without a partition of the whole stack
+        low_ab, high_ab = np.minimum(costs[0], costs[1]), np.maximum(costs[0], costs[1])
+        low_cd, high_cd = np.minimum(costs[2], costs[3]), np.maximum(costs[2], costs[3])
+        second = np.minimum(np.maximum(low_ab, low_cd), np.minimum(high_ab, high_cd))
+        return 0.5 * (np.minimum(low_ab, low_cd) + second)
+    best_half = max(1, (len(costs) + 1) // 2)
+    return np.partition(np.stack(costs), best_half - 1, axis=0)[:best_half].mean(axis=0)
+
+
+def depth_map(
+    ref: _View, others: list[_View], depths: np.ndarray, window: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) camera depth of each pixel of ``ref`` (NaN where rejected) and the
+    aggregated cost at it."""
+    aggregated = _best_half_mean([_cost_volume(ref, other, depths, window) for other in others])
+    best = np.argmin(aggregated, axis=0)
+    cost = np.take_along_axis(aggregated, best[None], axis=0)[0]
+    # A parabola through the neighbouring planes' costs, in inverse depth.
+    inverse = 1.0 / depths
+    inner = np.clip(best, 1, len(depths) - 2)
+    before = np.take_along_axis(aggregated, (inner - 1)[None], axis=0)[0]
+    at = np.take_along_axis(aggregated, inner[None], axis=0)[0]
+    after = np.take_along_axis(aggregated, (inner + 1)[None], axis=0)[0]
+    curvature = before - 2 * at + after
+    shift = np.where(curvature > 1e-6, 0.5 * (before - after) / np.maximum(curvature, 1e-6), 0.0)
+    step = inverse[1] - inverse[0]
+    refined = 1.0 / (inverse[inner] + np.clip(shift, -0.5, 0.5) * step)
+    std_r = np.sqrt(
+        np.maximum(uniform_filter(ref.grey**2, window) - uniform_filter(ref.grey, window) ** 2, 0)
+    )
+    keep = (
+        (best > 0)
+        & (best < len(depths) - 1)
+        & (cost <= 1.0 - MIN_CORRELATION)
+        & (std_r >= MIN_TEXTURE)
+    )
+    return np.where(keep, refined, np.nan), cost
+
+
+def stereo_points(
+    dataset,
+    n_points: int,
+    near: float,
+    far: float,
+    references: int = DEFAULT_REFERENCES,
+    neighbours: int = DEFAULT_NEIGHBOURS,
+    planes: int = DEFAULT_PLANES,
+    window: int = DEFAULT_WINDOW,
+    max_side: int = DEFAULT_MAX_SIDE,
+    seed: int = 0,
+    tell=None,
+) -> StereoPoints:
+    """At most ``n_points`` surface points of ``dataset``'s training views (depths swept
+    from ``near`` to ``far`` in the dataset's normalized units, camera z), drawn evenly
+    from the consistent depth pixels of ``references`` views spread over the dataset
+    (each matched against its ``neighbours`` nearest views, checked against the depth
+    maps of the nearest other references)."""
+    problem = stereo_problem(dataset)
+    if problem:
+        raise ValueError(f"cannot sweep depths: {problem}")
+    tell = tell or (lambda message: None)
+    start = time.perf_counter()
+    cameras = dataset.cameras
+    views = [_working_view(c, im, max_side) for c, im in zip(cameras, dataset.images, strict=True)]
+    chosen = np.unique(
+        np.linspace(0, len(views) - 1, min(references, len(views))).round().astype(int)
+    )
+    nearest = nearest_views(cameras, neighbours)
+    depths = 1.0 / np.linspace(1.0 / near, 1.0 / far, planes)
+    tell(
+        f"stereo: depth maps of {len(chosen)} of {len(views)} views ({planes} planes, "
+        f"{nearest.shape[1]} neighbours each)"
+    )
+    maps = [depth_map(views[i], [views[j] for j in nearest[i]], depths, window)[0] for i in chosen]
+    checked_against = nearest_views([cameras[i] for i in chosen], CONSISTENCY_VIEWS)
+    step = (1.0 / near - 1.0 / far) / (planes - 1)
+    all_points, all_colours = [], []
+    for a, i in enumerate(chosen):
+        view = views[i]
+        z = maps[a].reshape(-1)
+        has = np.isfinite(z)
+        points = view.centre + z[has, None] * (view.camera_rays()[has] @ view.rotation.T)
+        agree = np.zeros(len(points), dtype=np.int32)
+        for b in checked_against[a]:
+            agree += _agrees(views[chosen[b]], maps[b], points, CONSISTENT_PLANES * step)
+        ok = agree >= MIN_CONSISTENT
+        all_points.append(points[ok])
+        all_colours.append(view.colour.reshape(-1, 3)[has][ok])
+    points = np.concatenate(all_points)
+    colours = np.concatenate(all_colours).astype(np.float64)
+    candidates = len(points)
+    if candidates > n_points:
+        take = np.sort(np.random.default_rng(seed).choice(candidates, n_points, replace=False))
+        points, colours = points[take], colours[take]
+    return StereoPoints(points, colours, candidates, time.perf_counter() - start)
+
+
+def _agrees(view: _View, depths: np.ndarray, points: np.ndarray, tolerance: float) -> np.ndarray:
+    """(P,) bool: ``view``'s depth map (NaN: none) puts a surface within ``tolerance``
+    in inverse depth of each world point it sees."""
+    u, v, z = _project(view, points)
+    h, w = view.shape
+    col, row = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    inside = (col >= 0) & (row >= 0) & (col < w) & (row < h) & (z > 0)
+    theirs = np.full(len(points), np.nan)
+    theirs[inside] = depths[row[inside], col[inside]]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.isfinite(theirs) & (np.abs(1.0 / z - 1.0 / theirs) <= tolerance)
