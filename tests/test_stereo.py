@@ -16,6 +16,7 @@ from radfoam_cl.config import TrainConfig
 from radfoam_cl.data import stereo
 from radfoam_cl.data.dataset import load_dataset
 from radfoam_cl.data.synthetic import SceneSpec, write_scene
+from radfoam_cl.data.views import nearest_views
 from radfoam_cl.train import initial_points, scene_extent
 
 # Fewer swept views and planes than the defaults: a test-sized sweep (about a second).
@@ -89,7 +90,7 @@ def test_each_view_has_its_nearest_views_as_neighbours():
         Camera.pinhole(8, 8, 8, 8, 4, 4, look_at([np.cos(a), np.sin(a), 0.0], [0, 0, 0]))
         for a in angles
     ]
-    nearest = stereo.nearest_views(cameras, 2)
+    nearest = nearest_views(cameras, 2)
     for i, row in enumerate(nearest):
         assert set(row) == {(i + 1) % 8, (i - 1) % 8}
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import uniform_filter
 
+from .views import nearest_views, pinhole_views_problem
+
 # Views swept for depth maps, spread over the dataset (initial points need far fewer
 # pixels than all views hold).
 DEFAULT_REFERENCES = 24
@@ -57,31 +59,12 @@ class StereoPoints:
 
 def stereo_problem(dataset) -> str | None:
     """Why ``dataset``'s views cannot be swept, or None."""
-    if len(dataset) < MIN_VIEWS:
-        return f"{len(dataset)} training views (stereo needs at least {MIN_VIEWS})"
-    odd = [c.model for c in dataset.cameras if c.model != "pinhole" or c.ray_table is not None]
-    if odd:
-        return f"{len(odd)} camera(s) are not pinhole (e.g. {odd[0]!r})"
-    return None
-
-
-def nearest_views(cameras, neighbours: int) -> np.ndarray:
-    """(V, K) indices: each view's ``neighbours`` nearest others, nearness being the
-    angle between optical axes plus the distance between centres (as
-    data/triangulate.py's neighbour_pairs)."""
-    axes = np.array([c.c2w[:3, 2] for c in cameras], dtype=np.float64)
-    centres = np.array([c.c2w[:3, 3] for c in cameras], dtype=np.float64)
-    angle = np.arccos(np.clip(axes @ axes.T, -1.0, 1.0))
-    distance = np.linalg.norm(centres[:, None] - centres[None], axis=2)
-    score = angle + distance
-    np.fill_diagonal(score, np.inf)
-    k = min(neighbours, len(cameras) - 1)
-    return np.argsort(score, axis=1, kind="stable")[:, :k]
+    return pinhole_views_problem(dataset, MIN_VIEWS, "stereo")
 
 
 @dataclass
 class _View:
-    """One view at working resolution: pinhole intrinsics, world-to-camera rotation
+    """One view at working resolution: pinhole intrinsics, camera-to-world rotation
     and centre, grey and colour images."""
 
     fx: float

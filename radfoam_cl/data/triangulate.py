@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .views import nearest_views, pinhole_views_problem
+
 # Each view is matched with this many others, those whose optical axes are closest in
 # direction (centre distance breaking near-ties): exhaustive matching of 80 views is
 # 3,160 pairs, of 300 views 44,850; views that look elsewhere share few features anyway.
@@ -45,12 +47,7 @@ class Triangulation:
 
 def triangulation_problem(dataset) -> str | None:
     """Why points cannot be triangulated for ``dataset``, or None."""
-    if len(dataset) < MIN_VIEWS:
-        return f"{len(dataset)} training views (triangulation needs at least {MIN_VIEWS})"
-    odd = [c.model for c in dataset.cameras if c.model != "pinhole" or c.ray_table is not None]
-    if odd:
-        return f"{len(odd)} camera(s) are not pinhole (e.g. {odd[0]!r})"
-    return None
+    return pinhole_views_problem(dataset, MIN_VIEWS, "triangulation")
 
 
 def neighbour_pairs(cameras, neighbours: int = DEFAULT_NEIGHBOURS) -> list[tuple[int, int]]:
@@ -58,14 +55,7 @@ def neighbour_pairs(cameras, neighbours: int = DEFAULT_NEIGHBOURS) -> list[tuple
     being the angle between optical axes plus the distance between centres (in the
     normalized frame the cameras' bounding radius is 1, so both are of order 1); the
     union of every view's list."""
-    axes = np.array([c.c2w[:3, 2] for c in cameras], dtype=np.float64)
-    centres = np.array([c.c2w[:3, 3] for c in cameras], dtype=np.float64)
-    angle = np.arccos(np.clip(axes @ axes.T, -1.0, 1.0))
-    distance = np.linalg.norm(centres[:, None] - centres[None], axis=2)
-    score = angle + distance
-    np.fill_diagonal(score, np.inf)
-    k = min(neighbours, len(cameras) - 1)
-    nearest = np.argsort(score, axis=1, kind="stable")[:, :k]
+    nearest = nearest_views(cameras, neighbours)
     pairs = {(min(i, int(j)), max(i, int(j))) for i, row in enumerate(nearest) for j in row}
     return sorted(pairs)
 
