@@ -37,8 +37,10 @@ class TrainConfig:
     # A dataset with poses but no SfM points, when init_triangulate is off: plane-sweep
     # stereo with those poses (data/stereo.py) gives init_points surface points and their
     # colours, used as SfM points (pinhole cameras only; too little texture: random
-    # init). On the suite's validation views at the default preset (benchmarks/README.md,
-    # session 23): checker360 23.87 -> 24.80 dB, ~20 s of NumPy at 80 views of 200^2.
+    # init). On the suite's validation views (benchmarks/README.md, session 23), default
+    # preset: checker360 23.87 -> 24.80 dB, glossy 26.06 -> 27.10, text 22.06 -> 22.05;
+    # quick preset: forward +0.15, unbounded +0.06, glassmirror -0.29 (within noise).
+    # About 20 s of NumPy for 80 views of 200^2. False: random initial points.
     init_stereo: bool = True
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it ...
