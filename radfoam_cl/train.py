@@ -126,9 +126,9 @@ def on_training_rays(
     return out
 
 
-# Fewer triangulated (or stereo) points than this are not worth their noise: random
+# Fewer triangulated or stereo points than this are not worth their noise: random
 # init instead.
-MIN_TRIANGULATED = 10
+MIN_SEED_POINTS = 10
 
 
 def initial_foam(
@@ -226,7 +226,7 @@ def _triangulated_points(dataset: Dataset, tell) -> tuple[np.ndarray, np.ndarray
         tell(f"note: random initial points: {problem}")
         return None
     found = triangulate(dataset, tell=tell)
-    if len(found.points) < MIN_TRIANGULATED:
+    if len(found.points) < MIN_SEED_POINTS:
         tell(
             f"note: random initial points: triangulation found {len(found.points)} "
             "(too few feature matches between the views)"
@@ -250,7 +250,7 @@ def _stereo_points(
     near = config.init_near * distance
     far = 0.9 * config.shell_radius * scene_extent(dataset)
     found = stereo_points(dataset, config.init_points, near, far, seed=config.seed, tell=tell)
-    if len(found.points) < MIN_TRIANGULATED:
+    if len(found.points) < MIN_SEED_POINTS:
         tell(
             f"note: random initial points: stereo found {len(found.points)} "
             "(too little texture the views agree on)"
