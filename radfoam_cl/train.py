@@ -246,9 +246,14 @@ def _stereo_points(
         tell(f"note: random initial points: {problem} for stereo")
         return None
     _, distance = focus_point(dataset.cameras)
-    # The depths random init spreads its ray points over: from init_near to the shell.
-    near = config.init_near * distance
+    # The depths random init spreads its ray points over: from init_near (at least a
+    # twentieth of the camera distance: the planes are uniform in inverse depth) to the
+    # shell.
+    near = max(config.init_near, 0.05) * distance
     far = 0.9 * config.shell_radius * scene_extent(dataset)
+    if far <= near:
+        tell(f"note: random initial points: the shell ({far:.3g}) is nearer than init_near")
+        return None
     found = stereo_points(dataset, config.init_points, near, far, seed=config.seed, tell=tell)
     if len(found.points) < MIN_SEED_POINTS:
         tell(

@@ -123,6 +123,15 @@ def test_training_starts_from_stereo_points_when_it_should(scene):
     assert initial_points(tiny_config(init_stereo=True), with_sfm) is None  # its own win
 
 
+def test_a_depth_range_it_cannot_sweep_is_refused(scene):
+    with pytest.raises(ValueError, match="0 < near < far"):
+        stereo.stereo_points(scene, 100, 2.0, 1.0)
+    messages = []
+    config = tiny_config(init_stereo=True, shell_radius=0.01)
+    assert initial_points(config, scene, messages.append) is None
+    assert any("random initial points" in message for message in messages)
+
+
 def test_a_dataset_without_texture_falls_back_to_random_init(scene):
     flat = dataclasses.replace(scene, images=[np.full_like(im, 0.5) for im in scene.images])
     messages = []

@@ -221,6 +221,8 @@ def stereo_points(
     problem = stereo_problem(dataset)
     if problem:
         raise ValueError(f"cannot sweep depths: {problem}")
+    if not 0.0 < near < far:
+        raise ValueError(f"cannot sweep depths from {near} to {far}: need 0 < near < far")
     tell = tell or (lambda message: None)
     start = time.perf_counter()
     cameras = dataset.cameras
