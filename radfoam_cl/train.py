@@ -22,6 +22,7 @@ from .camera import focus_point  # noqa: F401 (re-exported)
 from .clearance import CameraClearance
 from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (re-exported)
 from .data.dataset import Dataset
+from .data.images import block_means
 from .densify import PointStats, contribution_share, count_to_add, prune_mask
 from .device import Device, as_float4, get_device
 from .fields.delaunay import DelaunayMesh, build_mesh, has_duplicates
@@ -1150,11 +1151,6 @@ def spacing_scale(points: np.ndarray, n_inner: int, low: float, high: float) -> 
     return np.clip(nearest / max(np.median(nearest), 1e-12), low, high).astype(np.float32)
 
 
-def _block_means(values: np.ndarray, h: int, w: int) -> np.ndarray:
-    """(h // 2, w // 2, C) means of the 2x2 blocks of (h, w, C) values."""
-    return values[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean(axis=(1, 3))
-
-
 def half_resolution(camera, image: np.ndarray):
     """The camera and image at half resolution: 2x2 box averages (an odd last row or
     column dropped) and halved intrinsics, so that pixel centres stay on the same rays
@@ -1164,11 +1160,11 @@ def half_resolution(camera, image: np.ndarray):
     from .camera import Camera
 
     h, w = (image.shape[0] // 2) * 2, (image.shape[1] // 2) * 2
-    small = np.ascontiguousarray(_block_means(image, h, w), dtype=np.float32)
+    small = np.ascontiguousarray(block_means(image, 2), dtype=np.float32)
     intrinsics = (camera.fx / 2, camera.fy / 2, camera.cx / 2, camera.cy / 2)
     if camera.ray_table is None:
         return Camera.pinhole(w // 2, h // 2, *intrinsics, camera.c2w), small
-    table = _block_means(camera.ray_table.reshape(camera.height, camera.width, 3), h, w)
+    table = block_means(camera.ray_table.reshape(camera.height, camera.width, 3), 2)
     table = table.reshape(-1, 3)
     table /= np.linalg.norm(table, axis=1, keepdims=True)
     half = Camera.with_ray_table(w // 2, h // 2, *intrinsics, camera.c2w, camera.model, table)

@@ -74,3 +74,11 @@ def to_rgb(pixels: np.ndarray, background, path: Path) -> np.ndarray:
         alpha = pixels[:, :, 3:4]
         return pixels[:, :, :3] * alpha + (1 - alpha) * np.asarray(background)
     raise ValueError(f"{path}: unsupported channel count {channels}")
+
+
+def block_means(values: np.ndarray, factor: int) -> np.ndarray:
+    """(H // factor, W // factor, C) means of the factor x factor blocks of (H, W, C)
+    values (rows and columns past the last whole block dropped)."""
+    h, w = values.shape[0] // factor, values.shape[1] // factor
+    blocks = values[: h * factor, : w * factor].reshape(h, factor, w, factor, -1)
+    return blocks.mean(axis=(1, 3))

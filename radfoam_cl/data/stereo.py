@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import uniform_filter
 
+from .images import block_means
 from .views import nearest_views, pinhole_views_problem
 
 # Views swept for depth maps, spread over the dataset (initial points need far fewer
@@ -91,9 +92,7 @@ class _View:
 
 def _working_view(camera, image: np.ndarray, max_side: int) -> _View:
     factor = max(1, int(np.ceil(max(camera.width, camera.height) / max_side)))
-    h, w = camera.height // factor, camera.width // factor
-    colour = image[: h * factor, : w * factor].reshape(h, factor, w, factor, 3).mean(axis=(1, 3))
-    colour = colour.astype(np.float32)
+    colour = block_means(image, factor).astype(np.float32)
     grey = colour @ np.array([0.299, 0.587, 0.114], np.float32)
     return _View(
         camera.fx / factor, camera.fy / factor, camera.cx / factor, camera.cy / factor,
@@ -124,9 +123,19 @@ def _project(view: _View, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     return view.fx * local[..., 0] / safe + view.cx, view.fy * local[..., 1] / safe + view.cy, z
 
 
-def _cost_volume(ref: _View, other: _View, depths: np.ndarray, window: int) -> np.ndarray:
-    """(D, H, W) 1 - ZNCC between ``ref`` and ``other`` warped onto each depth plane
-    (2 where the warp leaves ``other`` or its window has no contrast)."""
+def _window_stats(grey: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) mean and variance of ``grey`` over each pixel's window."""
+    mean = uniform_filter(grey, window)
+    return mean, uniform_filter(grey * grey, window) - mean * mean
+
+
+def _cost_volume(
+    ref: _View, ref_stats: tuple[np.ndarray, np.ndarray], other: _View, depths: np.ndarray,
+    window: int,
+) -> np.ndarray:  # fmt: skip
+    """(D, H, W) 1 - ZNCC between ``ref`` (its window mean and variance: ``ref_stats``)
+    and ``other`` warped onto each depth plane (2 where the warp leaves ``other`` or its
+    window has no contrast)."""
     h, w = ref.shape
     # A pixel's point at depth z, in the other camera's frame: offset + z * ray (a
     # plane-induced homography, evaluated per plane in float32).
@@ -147,8 +156,7 @@ def _cost_volume(ref: _View, other: _View, depths: np.ndarray, window: int) -> n
         warped[k] = _bilinear(other.grey, x, y).reshape(h, w)
         valid[k] = inside.reshape(h, w)
     size = (1, window, window)
-    mean_r = uniform_filter(ref.grey, window)[None]
-    var_r = uniform_filter(ref.grey * ref.grey, window)[None] - mean_r * mean_r
+    mean_r, var_r = ref_stats[0][None], ref_stats[1][None]
     mean_w = uniform_filter(warped, size)
     var_w = uniform_filter(warped * warped, size) - mean_w * mean_w
     cov = uniform_filter(warped * ref.grey[None], size) - mean_w * mean_r
@@ -170,12 +178,12 @@ def _best_half_mean(costs: list[np.ndarray]) -> np.ndarray:
     return np.partition(np.stack(costs), best_half - 1, axis=0)[:best_half].mean(axis=0)
 
 
-def depth_map(
-    ref: _View, others: list[_View], depths: np.ndarray, window: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) camera depth of each pixel of ``ref`` (NaN where rejected) and the
-    aggregated cost at it."""
-    aggregated = _best_half_mean([_cost_volume(ref, other, depths, window) for other in others])
+def depth_map(ref: _View, others: list[_View], depths: np.ndarray, window: int) -> np.ndarray:
+    """(H, W) camera depth of each pixel of ``ref`` (NaN where rejected)."""
+    stats = _window_stats(ref.grey, window)
+    aggregated = _best_half_mean(
+        [_cost_volume(ref, stats, other, depths, window) for other in others]
+    )
     best = np.argmin(aggregated, axis=0)
     cost = np.take_along_axis(aggregated, best[None], axis=0)[0]
     # A parabola through the neighbouring planes' costs, in inverse depth.
@@ -188,16 +196,14 @@ def depth_map(
     shift = np.where(curvature > 1e-6, 0.5 * (before - after) / np.maximum(curvature, 1e-6), 0.0)
     step = inverse[1] - inverse[0]
     refined = 1.0 / (inverse[inner] + np.clip(shift, -0.5, 0.5) * step)
-    std_r = np.sqrt(
-        np.maximum(uniform_filter(ref.grey**2, window) - uniform_filter(ref.grey, window) ** 2, 0)
-    )
+    std_r = np.sqrt(np.maximum(stats[1], 0))
     keep = (
         (best > 0)
         & (best < len(depths) - 1)
         & (cost <= 1.0 - MIN_CORRELATION)
         & (std_r >= MIN_TEXTURE)
     )
-    return np.where(keep, refined, np.nan), cost
+    return np.where(keep, refined, np.nan)
 
 
 def stereo_points(
@@ -236,7 +242,7 @@ def stereo_points(
         f"stereo: depth maps of {len(chosen)} of {len(views)} views ({planes} planes, "
         f"{nearest.shape[1]} neighbours each)"
     )
-    maps = [depth_map(views[i], [views[j] for j in nearest[i]], depths, window)[0] for i in chosen]
+    maps = [depth_map(views[i], [views[j] for j in nearest[i]], depths, window) for i in chosen]
     checked_against = nearest_views([cameras[i] for i in chosen], CONSISTENCY_VIEWS)
     step = (1.0 / near - 1.0 / far) / (planes - 1)
     all_points, all_colours = [], []
