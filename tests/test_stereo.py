@@ -67,6 +67,15 @@ def test_the_same_dataset_gives_the_same_points(scene, swept):
     np.testing.assert_array_equal(again.colours, swept.colours)
 
 
+def test_threads_give_the_points_of_one(scene, swept):
+    # The default sweeps views on a thread per core; one thread must agree bit for bit.
+    alone = sweep(scene, workers=1)
+    threaded = sweep(scene, workers=3)
+    for other in (alone, threaded):
+        np.testing.assert_array_equal(other.points, swept.points)
+        np.testing.assert_array_equal(other.colours, swept.colours)
+
+
 def test_fewer_candidates_than_asked_are_all_returned(scene, swept):
     everything = sweep(scene, n_points=10**9)
     assert len(everything.points) == swept.candidates

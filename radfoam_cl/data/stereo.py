@@ -12,12 +12,17 @@ Why: on checker360 the foam initialized from 2,763 surface points (the COLMAP la
 scored 22.22 dB on the validation views at the quick preset against 20.93 from random
 points (benchmarks/README.md, session 13).
 
-NumPy only, deterministic (no random draws but the final subsample, seeded).
+NumPy only, deterministic (no random draws but the final subsample, seeded). The
+reference views' depth maps are independent, so they are swept on a thread per core:
+scipy.ndimage's filters and NumPy's elementwise loops release the GIL, and the maps are
+gathered in view order whatever thread finishes first.
 """
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,12 +223,14 @@ def stereo_points(
     max_side: int = DEFAULT_MAX_SIDE,
     seed: int = 0,
     tell=None,
+    workers: int | None = None,
 ) -> StereoPoints:
     """At most ``n_points`` surface points of ``dataset``'s training views (depths swept
     from ``near`` to ``far`` in the dataset's normalized units, camera z), drawn evenly
     from the consistent depth pixels of ``references`` views spread over the dataset
     (each matched against its ``neighbours`` nearest views, checked against the depth
-    maps of the nearest other references)."""
+    maps of the nearest other references). ``workers`` threads sweep the views (default:
+    one per core)."""
     problem = stereo_problem(dataset)
     if problem:
         raise ValueError(f"cannot sweep depths: {problem}")
@@ -242,7 +249,7 @@ def stereo_points(
         f"stereo: depth maps of {len(chosen)} of {len(views)} views ({planes} planes, "
         f"{nearest.shape[1]} neighbours each)"
     )
-    maps = [depth_map(views[i], [views[j] for j in nearest[i]], depths, window) for i in chosen]
+    maps = _depth_maps(views, chosen, nearest, depths, window, workers or os.cpu_count() or 1)
     checked_against = nearest_views([cameras[i] for i in chosen], CONSISTENCY_VIEWS)
     step = (1.0 / near - 1.0 / far) / (planes - 1)
     all_points, all_colours = [], []
@@ -264,6 +271,18 @@ def stereo_points(
         take = np.sort(np.random.default_rng(seed).choice(candidates, n_points, replace=False))
         points, colours = points[take], colours[take]
     return StereoPoints(points, colours, candidates, time.perf_counter() - start)
+
+
+def _depth_maps(views, chosen, nearest, depths, window: int, workers: int) -> list[np.ndarray]:
+    """The depth map of each chosen view, in the order of ``chosen``."""
+
+    def one(i: int) -> np.ndarray:
+        return depth_map(views[i], [views[j] for j in nearest[i]], depths, window)
+
+    if workers <= 1 or len(chosen) <= 1:
+        return [one(i) for i in chosen]
+    with ThreadPoolExecutor(max_workers=min(workers, len(chosen))) as pool:
+        return list(pool.map(one, chosen))
 
 
 def _agrees(view: _View, depths: np.ndarray, points: np.ndarray, tolerance: float) -> np.ndarray:
