@@ -52,9 +52,7 @@ class Preset:
 # cameras, not the ray budget, limit it there (benchmarks/README.md).
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=100),
-    "default": Preset(
-        epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=50
-    ),
+    "default": Preset(epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=50),
     "high": Preset(epochs=48.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
 }
 
