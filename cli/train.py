@@ -55,7 +55,7 @@ from .options import given_on_command_line, quiet_option
     show_default=True,
     help="Training budget derived from the data: iterations = epochs x training pixels "
     "/ crop pixels (quick 3, default 16, high 48 epochs), target points = training pixels "
-    "/ 100, 50 or 40. --config and the options above override it.",
+    "/ 100, 100 or 40. --config and the options above override it.",
 )
 @click.option(
     "--downsample",

@@ -41,18 +41,20 @@ class Preset:
 # views for 1.2-1.6x the time (glassmirror -0.3, noise), and 1.6x the iterations
 # instead gave checker360 only +0.6 dB; at the default preset's budget the same trade
 # lost 0.6-0.8 dB.
-# The default preset grew 100 -> 50 pixels per point in session 24 (stereo initial
-# points by then): validation views, checker360 24.87 -> 25.23 dB (7.1 -> 8.1 min),
-# glossy 27.10 -> 27.18, text 22.05 -> 22.54, SSIM and LPIPS better on all three; 25
-# pixels per point scored checker360 25.08 in 16.2 min (rebuilds 17% of it), and twice
-# the epochs instead 25.17 in 12.7 min.
+# 50 pixels per point at the default preset (session 24, stereo initial points) scored
+# checker360, glossy and text's validation views +0.36, +0.08 and +0.49 dB, but their
+# and glassmirror's test views -0.02, -0.21, +0.20 and -0.65 (LPIPS better on three)
+# for 1.3-1.6x the time: not adopted. Twice the epochs gave checker360's validation
+# views +0.30 dB for 1.8x the time, four times the points +0.21 for 2.3x.
 # The high preset, first measured in session 18 on checker360 (2-core Zen 3): 22.8 dB on
 # test views in 42.7 min, no better than the default's. Its foam fits the training
 # views 1.9 dB better and the validation views 2.25 dB worse: floaters in front of the
 # cameras, not the ray budget, limit it there (benchmarks/README.md).
 PRESETS = {
     "quick": Preset(epochs=3.0, min_iterations=1000, max_iterations=10_000, pixels_per_point=100),
-    "default": Preset(epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=50),
+    "default": Preset(
+        epochs=16.0, min_iterations=3000, max_iterations=30_000, pixels_per_point=100
+    ),
     "high": Preset(epochs=48.0, min_iterations=6000, max_iterations=100_000, pixels_per_point=40),
 }
 

@@ -47,8 +47,8 @@ def test_presets_scale_with_training_pixels():
     for name in PRESETS:
         a, b = preset_values(small, name, 64), preset_values(large, name, 64)
         assert b["target_points"] >= a["target_points"] and b["iterations"] >= a["iterations"]
-    # 40 views of 80x80 = 256,000 pixels: the default's 1 point per 50 pixels.
-    assert preset_values(large, "default", 64)["target_points"] == 256_000 // 50
+    # 40 views of 80x80 = 256,000 pixels: the default's 1 point per 100 pixels.
+    assert preset_values(large, "default", 64)["target_points"] == 256_000 // 100
     quick, default, high = (preset_values(large, n, 64)["iterations"] for n in PRESETS)
     assert quick < default < high
     with pytest.raises(ValueError, match="unknown preset"):
