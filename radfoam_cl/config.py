@@ -41,8 +41,8 @@ class TrainConfig:
     # preset: checker360 23.87 -> 24.80 dB, glossy 26.06 -> 27.10, text 22.06 -> 22.05;
     # quick preset: forward +0.15, unbounded +0.06, glassmirror -0.29 (within noise).
     # On the suite's test views: +0.88 dB mean at the default preset, +1.09 at the quick
-    # one (unbounded unchanged, the other five +0.66 to +2.58). About 20 s of NumPy for
-    # 80 views of 200^2. False: random initial points.
+    # one (unbounded unchanged, the other five +0.66 to +2.58). About 15 s of NumPy on
+    # 2 cores for 80 views of 200^2. False: random initial points.
     init_stereo: bool = True
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it ...
