@@ -53,6 +53,8 @@ CONSISTENCY_VIEWS = 2
 MIN_CONSISTENT = 1
 CONSISTENT_PLANES = 2.0
 MIN_VIEWS = 3
+# Threads that sweep reference views at once (one per usable core, at most this many).
+MAX_WORKERS = 8
 
 
 @dataclass
@@ -249,7 +251,7 @@ def stereo_points(
         f"stereo: depth maps of {len(chosen)} of {len(views)} views ({planes} planes, "
         f"{nearest.shape[1]} neighbours each)"
     )
-    maps = _depth_maps(views, chosen, nearest, depths, window, workers or os.cpu_count() or 1)
+    maps = _depth_maps(views, chosen, nearest, depths, window, workers or _usable_cores())
     checked_against = nearest_views([cameras[i] for i in chosen], CONSISTENCY_VIEWS)
     step = (1.0 / near - 1.0 / far) / (planes - 1)
     all_points, all_colours = [], []
@@ -271,6 +273,13 @@ def stereo_points(
         take = np.sort(np.random.default_rng(seed).choice(candidates, n_points, replace=False))
         points, colours = points[take], colours[take]
     return StereoPoints(points, colours, candidates, time.perf_counter() - start)
+
+
+def _usable_cores() -> int:
+    """The cores this process may run on (its affinity, not the machine's count, where
+    the OS tells), at most MAX_WORKERS: each thread holds up to ~200 MB of cost volumes at 200²."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(cores or 1, MAX_WORKERS))
 
 
 def _depth_maps(views, chosen, nearest, depths, window: int, workers: int) -> list[np.ndarray]:
