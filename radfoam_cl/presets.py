@@ -44,8 +44,9 @@ class Preset:
 # 50 pixels per point at the default preset (session 24, stereo initial points) scored
 # checker360, glossy and text's validation views +0.36, +0.08 and +0.49 dB, but their
 # and glassmirror's test views -0.02, -0.21, +0.20 and -0.65, forward's +0.45 (LPIPS
-# better on four of five, -0.022 on average) for 1.3-1.6x the time: not adopted. Twice the epochs gave checker360's validation
-# views +0.30 dB for 1.8x the time, four times the points +0.21 for 2.3x.
+# better on four of five, -0.022 on average) for 1.3-1.6x the time: not adopted.
+# Twice the epochs gave checker360's validation views +0.30 dB for 1.8x the time, four
+# times the points +0.21 for 2.3x.
 # The high preset, first measured in session 18 on checker360 (2-core Zen 3): 22.8 dB on
 # test views in 42.7 min, no better than the default's. Its foam fits the training
 # views 1.9 dB better and the validation views 2.25 dB worse: floaters in front of the
