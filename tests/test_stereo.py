@@ -68,7 +68,7 @@ def test_the_same_dataset_gives_the_same_points(scene, swept):
 
 
 def test_threads_give_the_points_of_one(scene, swept):
-    # The default sweeps views on a thread per core; one thread must agree bit for bit.
+    # The default sweeps views on a thread per usable core; one must agree bit for bit.
     alone = sweep(scene, workers=1)
     threaded = sweep(scene, workers=3)
     for other in (alone, threaded):

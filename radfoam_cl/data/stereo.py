@@ -232,7 +232,7 @@ def stereo_points(
     from the consistent depth pixels of ``references`` views spread over the dataset
     (each matched against its ``neighbours`` nearest views, checked against the depth
     maps of the nearest other references). ``workers`` threads sweep the views (default:
-    one per core)."""
+    one per usable core, at most MAX_WORKERS)."""
     problem = stereo_problem(dataset)
     if problem:
         raise ValueError(f"cannot sweep depths: {problem}")
