@@ -143,3 +143,62 @@ class CameraClearance:
             )  # fmt: skip
         in_cone = z >= np.linalg.norm(offset, axis=1) * self.cosines[camera]
         return np.where(np.isnan(box[:, 0]), in_cone, in_frame)
+
+
+# A point is in a swept view's free space when it is nearer than the surface that view
+# saw at its pixel by this many of the sweep's plane spacings, in inverse depth (the
+# depths' own resolution: 4 spacings put a far floor's free space out to ~70% of its
+# distance and a near surface's to ~93% on the suite's 360-degree scenes) ...
+FREE_SPACE_PLANES = 4.0
+# ... in at least this many views: one view's wrong depth does not carve a surface away.
+FREE_SPACE_VOTES = 2
+# The surface a pixel saw is the nearest consistent depth within this many pixels of it
+# (working resolution): a point beside an object's silhouette is not carved through the
+# background behind it.
+FREE_SPACE_RADIUS = 2
+
+
+class StereoFreeSpace:
+    """The space the plane-sweep stereo views (data/stereo.py) saw through: points
+    nearer than the consistent surface at their pixel, in at least FREE_SPACE_VOTES of
+    the views. Only where a view has a consistent depth: an untextured surface, or a
+    pixel the views disagree on, carves nothing. ``mask`` per mesh, as CameraClearance."""
+
+    def __init__(
+        self,
+        depth_views,
+        inverse_depth_step: float,
+        planes: float = FREE_SPACE_PLANES,
+        votes: int = FREE_SPACE_VOTES,
+        radius: int = FREE_SPACE_RADIUS,
+    ):
+        from scipy.ndimage import maximum_filter
+
+        self.margin = float(planes) * float(inverse_depth_step)
+        self.votes = int(votes)
+        self.views = []
+        for view in depth_views:
+            seen = np.isfinite(view.depth)
+            inverse = np.where(seen, 1.0 / np.where(seen, view.depth, 1.0), -np.inf)
+            nearest = maximum_filter(inverse, size=2 * radius + 1, mode="nearest")
+            self.views.append((view, np.where(seen, nearest, np.nan)))
+
+    def mask(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which of ``points`` lie in the swept views' free space."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        votes = np.zeros(len(points), dtype=np.int32)
+        for view, surface_inverse in self.views:
+            local = (points - view.centre) @ view.rotation
+            z = local[:, 2]
+            in_front = z > 1e-9
+            safe = np.where(in_front, z, 1.0)
+            col = np.floor(view.fx * local[:, 0] / safe + view.cx)
+            row = np.floor(view.fy * local[:, 1] / safe + view.cy)
+            h, w = surface_inverse.shape
+            inside = in_front & (col >= 0) & (row >= 0) & (col < w) & (row < h)
+            pixel = row[inside].astype(np.int64), col[inside].astype(np.int64)
+            surface = np.full(len(points), np.nan)
+            surface[inside] = surface_inverse[pixel]
+            with np.errstate(invalid="ignore"):
+                votes += inside & (1.0 / safe - surface > self.margin)
+        return votes >= self.votes

@@ -253,6 +253,13 @@ class TrainConfig:
     # suite's surfaces (the unbounded scene's ground under its lowest cameras enters at
     # 0.16). 0: off.
     camera_clearance: float = 0.1
+    # Free space the stereo sweep saw through (clearance.py StereoFreeSpace): inner
+    # points nearer than the consistent surface at their pixel in two or more of the
+    # swept views (data/stereo.py) are capped and frozen as camera_clearance's are.
+    # The far floor of a 360-degree scene is otherwise drawn on a wall of floaters at
+    # half its distance (benchmarks/README.md, sessions 13 and 25). Pinhole datasets
+    # only (others: nothing carved); runs the sweep (~15 s) where init_stereo does not.
+    stereo_free_space: bool = False
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
     # ray's pixel colour: surfaces the foam paints in front of where they are (a far

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .camera import focus_point  # noqa: F401 (re-exported)
-from .clearance import CameraClearance
+from .clearance import CameraClearance, StereoFreeSpace
 from .config import TrainConfig, load_config, load_config_values  # noqa: F401 (re-exported)
 from .data.dataset import Dataset
 from .data.images import block_means
@@ -201,21 +201,22 @@ def initial_foam(
 
 
 def initial_points(
-    config: TrainConfig, dataset: Dataset, tell=None
+    config: TrainConfig, dataset: Dataset, tell=None, sweep=None
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """(points, colours) that stand in for SfM points in a dataset without them:
     triangulated SIFT matches when ``config.init_triangulate`` asks for them
     (data/triangulate.py), else plane-sweep stereo points when ``config.init_stereo``
     does (data/stereo.py); None for the dataset's own points, or random init. None also
     where its cameras cannot be handled or too few points were found: the message says
-    so."""
+    so. ``sweep``: a stereo_sweep of this config and dataset already run (the
+    trainer's, for its free space), used rather than sweeping again."""
     tell = tell or (lambda message: None)
     if dataset.points is not None:
         return None
     if config.init_triangulate:
         return _triangulated_points(dataset, tell)
     if config.init_stereo:
-        return _stereo_points(config, dataset, tell)
+        return _stereo_points(config, dataset, tell, sweep)
     return None
 
 
@@ -237,14 +238,17 @@ def _triangulated_points(dataset: Dataset, tell) -> tuple[np.ndarray, np.ndarray
     return found.points, found.colours
 
 
-def _stereo_points(
-    config: TrainConfig, dataset: Dataset, tell
-) -> tuple[np.ndarray, np.ndarray] | None:
+def stereo_sweep(
+    config: TrainConfig, dataset: Dataset, tell, purpose: str = "random initial points"
+):
+    """The plane-sweep stereo of ``dataset``'s training views (data/stereo.py
+    StereoPoints, ``config.init_points`` points of them), or None where its cameras
+    cannot be swept (the message, led by ``purpose``, says why)."""
     from .data.stereo import stereo_points, stereo_problem
 
     problem = stereo_problem(dataset)
     if problem:
-        tell(f"note: random initial points: {problem} for stereo")
+        tell(f"note: {purpose}: {problem} for stereo")
         return None
     _, distance = focus_point(dataset.cameras)
     # The depths random init spreads its ray points over: from init_near (at least a
@@ -253,9 +257,17 @@ def _stereo_points(
     near = max(config.init_near, 0.05) * distance
     far = 0.9 * config.shell_radius * scene_extent(dataset)
     if far <= near:
-        tell(f"note: random initial points: the shell ({far:.3g}) is nearer than init_near")
+        tell(f"note: {purpose}: the shell ({far:.3g}) is nearer than init_near")
         return None
-    found = stereo_points(dataset, config.init_points, near, far, seed=config.seed, tell=tell)
+    return stereo_points(dataset, config.init_points, near, far, seed=config.seed, tell=tell)
+
+
+def _stereo_points(
+    config: TrainConfig, dataset: Dataset, tell, sweep=None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    found = sweep or stereo_sweep(config, dataset, tell)
+    if found is None:
+        return None
     if len(found.points) < MIN_SEED_POINTS:
         tell(
             f"note: random initial points: stereo found {len(found.points)} "
@@ -408,9 +420,17 @@ class Trainer:
         self.device = device or get_device()
         if len(dataset) == 0:
             raise ValueError("the training split has no images")
+        # The sweep for the stereo free space, run again when a run resumes (it is
+        # deterministic); a new run's stereo initial points come from the same sweep.
+        self.sweep = None
+        if config.stereo_free_space:
+            self.sweep = stereo_sweep(
+                config, dataset, tell or (lambda message: None), "no stereo free space"
+            )
         if state is None:
             rng = np.random.default_rng(config.seed)
-            foam = initial_foam(config, dataset, rng, initial_points(config, dataset, tell))
+            seed_points = initial_points(config, dataset, tell, self.sweep)
+            foam = initial_foam(config, dataset, rng, seed_points)
             state = TrainState(
                 foam,
                 config.shell_points,
@@ -481,7 +501,15 @@ class Trainer:
         self._position_scale = None  # device buffer (n_inner,) or None
         self._refresh_position_scale()
         depth = config.camera_clearance * camera_distance
-        self._clearance = CameraClearance(dataset.cameras, depth) if depth > 0 else None
+        # The space whose points are capped and frozen (TrainConfig.camera_clearance,
+        # stereo_free_space): masks of the inner points, each refreshed per mesh.
+        self._clearance = []
+        if depth > 0:
+            self._clearance.append(CameraClearance(dataset.cameras, depth))
+        if self.sweep is not None and self.sweep.depth_views:
+            self._clearance.append(
+                StereoFreeSpace(self.sweep.depth_views, self.sweep.inverse_depth_step)
+            )
         self._density_scale = None  # device buffer (n_points,) or None
         self.cleared_points = 0  # inner points in the camera clearance, at the last mesh
         self._refresh_clearance()
@@ -503,17 +531,21 @@ class Trainer:
 
     def _refresh_clearance(self) -> None:
         """Cap and freeze the density of the inner points in the cameras' free space
-        (TrainConfig.camera_clearance), on the device, for the current mesh."""
+        (TrainConfig.camera_clearance, stereo_free_space), on the device, for the
+        current mesh."""
         import pyopencl as cl
 
-        if self._clearance is None:
+        if not self._clearance:
             return
         foam, queue = self.state.foam, self.device.queue
         n_inner = foam.n_points - self.state.n_shell
         # The positions the mesh was built on (checkpointed): a resumed run clears what
         # the uninterrupted one did.
         inner = np.asarray(self.state.mesh_points[:n_inner], dtype=np.float64)
-        near = np.nonzero(self._clearance.mask(inner))[0]
+        cleared = np.zeros(n_inner, dtype=bool)
+        for space in self._clearance:
+            cleared |= space.mask(inner)
+        near = np.nonzero(cleared)[0]
         scale = np.ones(foam.n_points, dtype=np.float32)
         scale[near] = 0.0
         flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR

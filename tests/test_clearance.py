@@ -7,8 +7,15 @@ import pytest
 from conftest import tiny_config
 
 from radfoam_cl.camera import Camera, focus_point, look_at
-from radfoam_cl.clearance import LONGEST_SEGMENT, CameraClearance, camera_graph, view_frusta
+from radfoam_cl.clearance import (
+    LONGEST_SEGMENT,
+    CameraClearance,
+    StereoFreeSpace,
+    camera_graph,
+    view_frusta,
+)
 from radfoam_cl.data.dataset import load_dataset
+from radfoam_cl.data.stereo import DepthView
 from radfoam_cl.train import Trainer, density_cap
 
 
@@ -133,3 +140,82 @@ def test_cleared_points_stay_capped_and_frozen(device, dataset):
     inner, near, final = cleared_and_density()
     assert (final[near] <= density_cap(inner, near, 0.1) + 1e-5).all()
     assert np.isfinite(final).all()
+
+
+def wall_view(centre_x: float, depth_of_wall: float = 5.0, size: int = 16) -> DepthView:
+    """A 16x16 pinhole view at (centre_x, 0, 0) looking down +z (camera axes = world
+    axes) at a wall z = depth_of_wall, every pixel's depth consistent, but for the left
+    two columns (no consistent depth)."""
+    depth = np.full((size, size), depth_of_wall)
+    depth[:, :2] = np.nan
+    return DepthView(8.0, 8.0, size / 2, size / 2, np.eye(3), np.array([centre_x, 0.0, 0.0]), depth)
+
+
+def test_stereo_free_space_is_in_front_of_what_two_views_saw():
+    """Points nearer than the wall both views saw, by more than the margin, are free;
+    points at the wall, behind it, outside the views, where a view has no consistent
+    depth or in front of one view only are not."""
+    views = [wall_view(0.0), wall_view(-0.2)]
+    step = 0.01  # margin 4 x 0.01 in inverse depth: free nearer than 1 / (0.2 + 0.04) = 4.17
+    space = StereoFreeSpace(views, step)
+    points = np.array(
+        [
+            [0.1, 0.0, 2.0],  # in front of the wall in both: free
+            [0.1, 0.0, 4.0],  # nearer than 4.17: free
+            [0.1, 0.0, 4.5],  # within the margin of the wall
+            [0.1, 0.0, 5.0],  # on it
+            [0.1, 0.0, 7.0],  # behind it
+            [0.1, 0.0, -1.0],  # behind the cameras
+            [30.0, 0.0, 2.0],  # outside both views
+            [-1.0, 0.0, 1.2],  # in the first view's columns without depths, the second's with
+            [0.1, 1.9, 2.0],  # at the edge of the frame: in view of both
+        ]
+    )
+    np.testing.assert_array_equal(
+        space.mask(points), [True, True, False, False, False, False, False, False, True]
+    )
+    one_vote = StereoFreeSpace(views, step, votes=1).mask(points)
+    assert one_vote[7] and not one_vote[2]
+    # A margin of 0.4 in inverse depth: free only nearer than 1.67, where one view sees.
+    assert not StereoFreeSpace(views, step, planes=40.0).mask(points).any()
+    assert StereoFreeSpace(views, step).mask(np.zeros((0, 3))).shape == (0,)
+
+
+def test_stereo_free_space_keeps_the_silhouette_of_a_nearer_surface():
+    """Beside a nearer surface's edge, the nearest depth within FREE_SPACE_RADIUS pixels
+    is the one a point is compared with: a point just outside a near box's silhouette,
+    in front of the far wall, is not carved through the wall behind it."""
+    views = [wall_view(0.0), wall_view(0.0)]
+    for view in views:
+        view.depth[:, 10:] = 1.0  # a near box over the right six columns
+    space = StereoFreeSpace(views, 0.01)
+    # At depth 1.05 (behind the box's face by less than its pixel neighbourhood), one
+    # pixel left of its edge (column 9: x / z in [0.125, 0.25)): kept.
+    beside = np.array([[0.2 * 1.05, 0.0, 1.05]])
+    assert not space.mask(beside).any()
+    assert StereoFreeSpace(views, 0.01, radius=0).mask(beside).all()
+
+
+def test_the_trainer_caps_the_stereo_free_space(device, dataset):
+    """With stereo_free_space, the points the sweep saw through start capped (its one
+    sweep also gives the stereo initial points), and a run without it caps none of them."""
+    config = tiny_config(
+        iterations=10, densify=False, init_density=2.0, camera_clearance=0.0,
+        stereo_free_space=True, init_stereo=True, density_reset_alpha=0.1,
+    )  # fmt: skip
+    messages = []
+    trainer = Trainer(config, dataset, device, tell=messages.append)
+    assert sum(m.startswith("stereo: depth maps") for m in messages) == 1
+    state = trainer.state
+    n_inner = state.foam.n_points - state.n_shell
+    inner = state.mesh_points[:n_inner].astype(np.float64)
+    sweep = trainer.sweep
+    carved = np.nonzero(StereoFreeSpace(sweep.depth_views, sweep.inverse_depth_step).mask(inner))[0]
+    assert 0 < len(carved) == trainer.cleared_points < n_inner // 2
+    state.foam.download(device)
+    np.testing.assert_allclose(
+        state.foam.density_raw[carved], np.minimum(2.0, density_cap(inner, carved, 0.1)), rtol=1e-6
+    )
+    plain_config = tiny_config(iterations=10, densify=False, camera_clearance=0.0)
+    plain = Trainer(plain_config, dataset, device)
+    assert plain.sweep is None and plain.cleared_points == 0

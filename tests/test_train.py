@@ -117,15 +117,21 @@ def test_same_seed_same_run(device, dataset):
 
 @pytest.mark.parametrize(
     "options",
-    [{"camera_clearance": 0.0}, {"position_step_by_spacing": True}, {"camera_clearance": 0.3}],
-    ids=["plain", "by_spacing", "clearance"],
+    [
+        {"camera_clearance": 0.0},
+        {"position_step_by_spacing": True},
+        {"camera_clearance": 0.3},
+        {"stereo_free_space": True},
+    ],
+    ids=["plain", "by_spacing", "clearance", "stereo_free_space"],
 )
 def test_resume_equals_uninterrupted(device, dataset, tmp_path, options):
     """N + N iterations with a checkpoint and resume in between equal 2N without one,
     with densification before and after the resume (its statistics are checkpointed).
     Gradients are summed in fixed point, so the runs agree bit for bit. With position
-    steps by spacing the scales, and with a camera clearance the cleared points, are
-    found again from the checkpointed mesh points."""
+    steps by spacing the scales, and with a camera clearance or the stereo free space
+    the cleared points, are found again from the checkpointed mesh points (the sweep
+    is run again)."""
     config = tiny_config(
         iterations=40, densify_from=0.25, densify_every=0.5, densify_until=0.75,
         target_points=2000, **options,

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import uniform_filter
@@ -58,11 +58,29 @@ MAX_WORKERS = 8
 
 
 @dataclass
+class DepthView:
+    """One swept view's consistent depths: what it saw, and how far off (clearance.py
+    StereoFreeSpace carves the space in front of them)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    rotation: np.ndarray  # (3, 3) camera-to-world
+    centre: np.ndarray  # (3,)
+    depth: np.ndarray  # (H, W) camera z of the consistent pixels, NaN elsewhere
+
+
+@dataclass
 class StereoPoints:
     points: np.ndarray  # (P, 3) in the dataset's (normalized) frame
     colours: np.ndarray  # (P, 3) in [0, 1]
     candidates: int  # consistent depth pixels over all views, before the subsample
     seconds: float
+    # The reference views' consistent depth maps, and the sweep's plane spacing in
+    # inverse depth (the depths' resolution).
+    depth_views: list[DepthView] = field(default_factory=list)
+    inverse_depth_step: float = 0.0
 
 
 def stereo_problem(dataset) -> str | None:
@@ -254,7 +272,7 @@ def stereo_points(
     maps = _depth_maps(views, chosen, nearest, depths, window, workers or _usable_cores())
     checked_against = nearest_views([cameras[i] for i in chosen], CONSISTENCY_VIEWS)
     step = (1.0 / near - 1.0 / far) / (planes - 1)
-    all_points, all_colours = [], []
+    all_points, all_colours, depth_views = [], [], []
     for a, i in enumerate(chosen):
         view = views[i]
         z = maps[a].reshape(-1)
@@ -266,13 +284,23 @@ def stereo_points(
         ok = agree >= MIN_CONSISTENT
         all_points.append(points[ok])
         all_colours.append(view.colour.reshape(-1, 3)[has][ok])
+        consistent = np.full(z.shape, np.nan)
+        consistent[np.nonzero(has)[0][ok]] = z[has][ok]
+        depth_views.append(_depth_view(view, consistent.reshape(view.shape)))
     points = np.concatenate(all_points)
     colours = np.concatenate(all_colours).astype(np.float64)
     candidates = len(points)
     if candidates > n_points:
         take = np.sort(np.random.default_rng(seed).choice(candidates, n_points, replace=False))
         points, colours = points[take], colours[take]
-    return StereoPoints(points, colours, candidates, time.perf_counter() - start)
+    seconds = time.perf_counter() - start
+    return StereoPoints(points, colours, candidates, seconds, depth_views, step)
+
+
+def _depth_view(view: _View, depth: np.ndarray) -> DepthView:
+    return DepthView(
+        view.fx, view.fy, view.cx, view.cy, view.rotation, view.centre, depth
+    )  # fmt: skip
 
 
 def _usable_cores() -> int:
