@@ -44,6 +44,11 @@ class TrainConfig:
     # one (unbounded unchanged, the other five +0.66 to +2.58). About 15 s of NumPy on
     # 2 cores for 80 views of 200^2. False: random initial points.
     init_stereo: bool = True
+    # The sweep (init_stereo, stereo_free_space) also tries planes parallel to the
+    # ground (data/stereo.py ground_planes; twice its time): on checker360 it finds 2-2.5x
+    # the consistent depths 8-20 units out on the floor (11.7k and 4.6k against 6.0k and
+    # 1.9k), where fronto-parallel windows match a floor at grazing angles badly.
+    stereo_ground_planes: bool = False
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it ...
     # ... except this share of them, which lie on the rays of random training pixels
@@ -256,9 +261,12 @@ class TrainConfig:
     # Free space the stereo sweep saw through (clearance.py StereoFreeSpace): inner
     # points nearer than the consistent surface at their pixel in two or more of the
     # swept views (data/stereo.py) are capped and frozen as camera_clearance's are.
-    # The far floor of a 360-degree scene is otherwise drawn on a wall of floaters at
-    # half its distance (benchmarks/README.md, sessions 13 and 25). Pinhole datasets
-    # only (others: nothing carved); runs the sweep (~15 s) where init_stereo does not.
+    # Three quarters of the weight of checker360's far-floor rays falls on floaters
+    # over the scene's centre; capping all of its free space (an oracle) gave its
+    # validation views +0.46 dB, but this, which caps ~1,000 of the oracle's ~4,800
+    # points (the sweep finds few far-floor depths), 24.95 against 24.87, and with one
+    # view's vote 24.90 (benchmarks/README.md, session 25): off. Pinhole datasets only
+    # (others: nothing carved); runs the sweep (~15 s) where init_stereo does not.
     stereo_free_space: bool = False
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the

@@ -259,7 +259,10 @@ def stereo_sweep(
     if far <= near:
         tell(f"note: {purpose}: the shell ({far:.3g}) is nearer than init_near")
         return None
-    return stereo_points(dataset, config.init_points, near, far, seed=config.seed, tell=tell)
+    return stereo_points(
+        dataset, config.init_points, near, far, seed=config.seed, tell=tell,
+        ground_planes=config.stereo_ground_planes,
+    )  # fmt: skip
 
 
 def _stereo_points(

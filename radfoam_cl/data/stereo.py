@@ -53,6 +53,13 @@ CONSISTENCY_VIEWS = 2
 MIN_CONSISTENT = 1
 CONSISTENT_PLANES = 2.0
 MIN_VIEWS = 3
+# ground_planes: a second family of DEFAULT_PLANES planes parallel to the ground (the
+# cameras' mean up), at heights below each swept camera uniform in inverse height from
+# GROUND_HEIGHTS[0] to [1] times the sweep's near depth: a floor seen at grazing angles
+# crosses many fronto-parallel planes within one correlation window and matches none.
+GROUND_HEIGHTS = (0.15, 5.0)
+# The cameras' up vectors must agree this much (the length of their mean) for a ground.
+MIN_UP_AGREEMENT = 0.5
 # Threads that sweep reference views at once (one per usable core, at most this many).
 MAX_WORKERS = 8
 
@@ -159,8 +166,10 @@ def _cost_volume(
     window: int,
 ) -> np.ndarray:  # fmt: skip
     """(D, H, W) 1 - ZNCC between ``ref`` (its window mean and variance: ``ref_stats``)
-    and ``other`` warped onto each depth plane (2 where the warp leaves ``other`` or its
-    window has no contrast)."""
+    and ``other`` warped onto each plane (2 where the warp leaves ``other``, its window
+    has no contrast or the pixel's ray misses the plane). ``depths``: (D,) camera depths
+    of fronto-parallel planes, or (D, H*W) each pixel's depth on each plane (NaN: the
+    ray misses it)."""
     h, w = ref.shape
     # A pixel's point at depth z, in the other camera's frame: offset + z * ray (a
     # plane-induced homography, evaluated per plane in float32).
@@ -172,8 +181,10 @@ def _cost_volume(
     fx, fy = np.float32(other.fx), np.float32(other.fy)
     cx, cy = np.float32(other.cx - 0.5), np.float32(other.cy - 0.5)  # pixel-index units
     for k, z in enumerate(depths.astype(np.float32)):
+        hits = np.isfinite(z)
+        z = np.where(hits, z, np.float32(1.0))
         local_z = offset[2] + z * rays[:, 2]
-        in_front = local_z > 1e-6
+        in_front = hits & (local_z > 1e-6)
         inverse = np.float32(1.0) / np.where(in_front, local_z, np.float32(1.0))
         x = (offset[0] + z * rays[:, 0]) * inverse * fx + cx
         y = (offset[1] + z * rays[:, 1]) * inverse * fy + cy
@@ -203,32 +214,75 @@ def _best_half_mean(costs: list[np.ndarray]) -> np.ndarray:
     return np.partition(np.stack(costs), best_half - 1, axis=0)[:best_half].mean(axis=0)
 
 
-def depth_map(ref: _View, others: list[_View], depths: np.ndarray, window: int) -> np.ndarray:
-    """(H, W) camera depth of each pixel of ``ref`` (NaN where rejected)."""
+def depth_map(
+    ref: _View, others: list[_View], depths: np.ndarray, window: int, ground=None
+) -> np.ndarray:
+    """(H, W) camera depth of each pixel of ``ref`` (NaN where rejected). ``ground``:
+    None, or (up, heights) for a second family of planes, parallel to the ground
+    (ground_planes): each pixel takes the better of the two families' best planes."""
     stats = _window_stats(ref.grey, window)
+    h, w = ref.shape
+    families = [np.broadcast_to(depths[:, None], (len(depths), h * w))]
+    if ground is not None:
+        families.append(ground_plane_depths(ref, *ground, depths[0], depths[-1]))
+    best_depth, best_cost = None, None
+    for family in families:
+        depth, cost = _best_planes(ref, stats, others, family, window)
+        if best_depth is None:
+            best_depth, best_cost = depth, cost
+        else:
+            better = cost < best_cost
+            best_depth, best_cost = np.where(better, depth, best_depth), np.minimum(cost, best_cost)
+    std_r = np.sqrt(np.maximum(stats[1], 0))
+    keep = (best_cost <= 1.0 - MIN_CORRELATION) & (std_r >= MIN_TEXTURE)
+    return np.where(keep, best_depth, np.nan)
+
+
+def _best_planes(ref, stats, others, depths: np.ndarray, window: int):
+    """(H, W) depth of each pixel's best plane of ``depths`` ((D, H*W), NaN: the ray
+    misses it), refined by a parabola through its neighbours' costs in inverse depth,
+    and its cost (2 where the best is the first or last plane: no minimum inside)."""
+    h, w = ref.shape
     aggregated = _best_half_mean(
         [_cost_volume(ref, stats, other, depths, window) for other in others]
     )
     best = np.argmin(aggregated, axis=0)
     cost = np.take_along_axis(aggregated, best[None], axis=0)[0]
-    # A parabola through the neighbouring planes' costs, in inverse depth.
-    inverse = 1.0 / depths
+    inverse = (1.0 / depths).reshape(len(depths), h, w)
     inner = np.clip(best, 1, len(depths) - 2)
-    before = np.take_along_axis(aggregated, (inner - 1)[None], axis=0)[0]
-    at = np.take_along_axis(aggregated, inner[None], axis=0)[0]
-    after = np.take_along_axis(aggregated, (inner + 1)[None], axis=0)[0]
+
+    def at_plane(volume, offset):
+        return np.take_along_axis(volume, (inner + offset)[None], axis=0)[0]
+
+    before, at, after = (at_plane(aggregated, k) for k in (-1, 0, 1))
     curvature = before - 2 * at + after
     shift = np.where(curvature > 1e-6, 0.5 * (before - after) / np.maximum(curvature, 1e-6), 0.0)
-    step = inverse[1] - inverse[0]
-    refined = 1.0 / (inverse[inner] + np.clip(shift, -0.5, 0.5) * step)
-    std_r = np.sqrt(np.maximum(stats[1], 0))
-    keep = (
-        (best > 0)
-        & (best < len(depths) - 1)
-        & (cost <= 1.0 - MIN_CORRELATION)
-        & (std_r >= MIN_TEXTURE)
-    )
-    return np.where(keep, refined, np.nan)
+    step = 0.5 * (at_plane(inverse, 1) - at_plane(inverse, -1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        refined = 1.0 / (at_plane(inverse, 0) + np.clip(shift, -0.5, 0.5) * step)
+    interior = (best > 0) & (best < len(depths) - 1) & np.isfinite(refined) & (refined > 0)
+    return np.where(interior, refined, np.nan), np.where(interior, cost, 2.0)
+
+
+def scene_up(cameras) -> np.ndarray | None:
+    """The cameras' mean up direction (world; a camera's up is minus its y axis), or
+    None where they do not agree on one (rolled every way: no ground to sweep)."""
+    ups = -np.array([camera.c2w[:3, 1] for camera in cameras])
+    mean = ups.mean(axis=0)
+    length = float(np.linalg.norm(mean))
+    return mean / length if length >= MIN_UP_AGREEMENT else None
+
+
+def ground_plane_depths(
+    view: _View, up: np.ndarray, heights: np.ndarray, near: float, far: float
+) -> np.ndarray:
+    """(G, H*W) camera depth of each pixel of ``view`` on the planes ``heights`` below
+    its centre along ``up`` (NaN where the ray misses a plane or meets it outside
+    ``near``..``far``)."""
+    down = (view.camera_rays() @ view.rotation.T) @ up  # (H*W,) per unit of camera z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = -heights[:, None] / np.where(down < -1e-6, down, np.nan)[None]
+    return np.where((depth >= near) & (depth <= far), depth, np.nan)
 
 
 def stereo_points(
@@ -244,13 +298,16 @@ def stereo_points(
     seed: int = 0,
     tell=None,
     workers: int | None = None,
+    ground_planes: bool = False,
 ) -> StereoPoints:
     """At most ``n_points`` surface points of ``dataset``'s training views (depths swept
     from ``near`` to ``far`` in the dataset's normalized units, camera z), drawn evenly
     from the consistent depth pixels of ``references`` views spread over the dataset
     (each matched against its ``neighbours`` nearest views, checked against the depth
     maps of the nearest other references). ``workers`` threads sweep the views (default:
-    one per usable core, at most MAX_WORKERS)."""
+    one per usable core, at most MAX_WORKERS). ``ground_planes``: also sweep planes
+    parallel to the ground (GROUND_HEIGHTS; twice the time), where the cameras agree on
+    an up direction."""
     problem = stereo_problem(dataset)
     if problem:
         raise ValueError(f"cannot sweep depths: {problem}")
@@ -265,11 +322,17 @@ def stereo_points(
     )
     nearest = nearest_views(cameras, neighbours)
     depths = 1.0 / np.linspace(1.0 / near, 1.0 / far, planes)
+    ground = None
+    up = scene_up(cameras) if ground_planes else None
+    if up is not None:
+        low, high = GROUND_HEIGHTS[0] * near, GROUND_HEIGHTS[1] * near
+        ground = (up, 1.0 / np.linspace(1.0 / low, 1.0 / high, planes))
+    families = f"{planes} planes" + (f" and {planes} parallel to the ground" if ground else "")
     tell(
-        f"stereo: depth maps of {len(chosen)} of {len(views)} views ({planes} planes, "
+        f"stereo: depth maps of {len(chosen)} of {len(views)} views ({families}, "
         f"{nearest.shape[1]} neighbours each)"
     )
-    maps = _depth_maps(views, chosen, nearest, depths, window, workers or _usable_cores())
+    maps = _depth_maps(views, chosen, nearest, depths, window, workers or _usable_cores(), ground)
     checked_against = nearest_views([cameras[i] for i in chosen], CONSISTENCY_VIEWS)
     step = (1.0 / near - 1.0 / far) / (planes - 1)
     all_points, all_colours, depth_views = [], [], []
@@ -310,11 +373,13 @@ def _usable_cores() -> int:
     return max(1, min(cores or 1, MAX_WORKERS))
 
 
-def _depth_maps(views, chosen, nearest, depths, window: int, workers: int) -> list[np.ndarray]:
+def _depth_maps(
+    views, chosen, nearest, depths, window: int, workers: int, ground=None
+) -> list[np.ndarray]:
     """The depth map of each chosen view, in the order of ``chosen``."""
 
     def one(i: int) -> np.ndarray:
-        return depth_map(views[i], [views[j] for j in nearest[i]], depths, window)
+        return depth_map(views[i], [views[j] for j in nearest[i]], depths, window, ground)
 
     if workers <= 1 or len(chosen) <= 1:
         return [one(i) for i in chosen]
