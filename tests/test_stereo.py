@@ -158,3 +158,55 @@ def test_train_no_stereo_stores_the_choice(scene_root, tmp_path):
     assert result.exit_code == 0, result.output
     assert "stereo:" not in result.output
     assert json.loads((run / "config.json").read_text())["init_stereo"] is False
+
+
+def test_the_scene_up_is_the_cameras_mean_up():
+    from radfoam_cl.camera import look_at
+
+    level = [look_at([np.cos(a), np.sin(a), 0.5], [0, 0, 0]) for a in np.arange(6)]
+    cameras = [Camera.pinhole(8, 8, 8, 8, 4, 4, c2w) for c2w in level]
+    up = stereo.scene_up(cameras)
+    assert up is not None and up[2] > 0.9
+    np.testing.assert_allclose(np.linalg.norm(up), 1.0)
+    # One view rolled every way round its optical axis: no up they agree on.
+    rolled = []
+    for k in range(6):
+        c2w, roll = level[0], k * np.pi / 3
+        c, s = np.cos(roll), np.sin(roll)
+        turned = c2w.copy()
+        turned[:3, 0] = c * c2w[:3, 0] + s * c2w[:3, 1]
+        turned[:3, 1] = -s * c2w[:3, 0] + c * c2w[:3, 1]
+        rolled.append(Camera.pinhole(8, 8, 8, 8, 4, 4, turned))
+    assert stereo.scene_up(rolled) is None
+
+
+def test_ground_planes_meet_the_rays_below_the_horizon():
+    """A camera looking horizontally 1 unit above the ground: a pixel row below the
+    centre at slope y / f meets the plane 1 unit down at depth f / y; rows at or above
+    the horizon, and depths outside near..far, do not."""
+    from radfoam_cl.camera import look_at
+
+    c2w = look_at([0.0, 0.0, 1.0], [5.0, 0.0, 1.0])
+    view = stereo._working_view(
+        Camera.pinhole(8, 8, 4.0, 4.0, 4.0, 4.0, c2w), np.zeros((8, 8, 3)), 200
+    )
+    depth = stereo.ground_plane_depths(view, np.array([0.0, 0.0, 1.0]), np.array([1.0]), 0.5, 6.0)
+    depth = depth.reshape(8, 8)
+    slope = (np.arange(8) + 0.5 - 4.0) / 4.0  # y / z of each row (down positive)
+    for row in range(8):
+        want = 1.0 / slope[row] if slope[row] > 0 else np.nan
+        if not 0.5 <= want <= 6.0:
+            want = np.nan
+        np.testing.assert_allclose(depth[row], want, rtol=1e-9)
+    # Rows 0-3 look up or level; row 4 meets the plane at 8, beyond far.
+    assert np.isnan(depth[:5]).all() and np.isfinite(depth[5:]).all()
+
+
+def test_ground_planes_find_surfaces_too(scene, swept):
+    """With the second family of planes the points still lie on the scene's surfaces,
+    and at least as many pixels are consistent."""
+    grounded = sweep(scene, ground_planes=True)
+    assert grounded.candidates >= 0.9 * swept.candidates
+    distance = surface_distance(scene.normalization.undo_points(grounded.points))
+    assert np.median(distance) < 0.06
+    assert np.mean(distance < 0.1) > 0.75
