@@ -188,17 +188,13 @@ class StereoFreeSpace:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         votes = np.zeros(len(points), dtype=np.int32)
         for view, surface_inverse in self.views:
-            local = (points - view.centre) @ view.rotation
-            z = local[:, 2]
-            in_front = z > 1e-9
-            safe = np.where(in_front, z, 1.0)
-            col = np.floor(view.fx * local[:, 0] / safe + view.cx)
-            row = np.floor(view.fy * local[:, 1] / safe + view.cy)
+            u, v, z = view.project(points)
+            col, row = np.floor(u), np.floor(v)
             h, w = surface_inverse.shape
-            inside = in_front & (col >= 0) & (row >= 0) & (col < w) & (row < h)
+            inside = (z > 1e-9) & (col >= 0) & (row >= 0) & (col < w) & (row < h)
             pixel = row[inside].astype(np.int64), col[inside].astype(np.int64)
             surface = np.full(len(points), np.nan)
             surface[inside] = surface_inverse[pixel]
-            with np.errstate(invalid="ignore"):
-                votes += inside & (1.0 / safe - surface > self.margin)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                votes += inside & (1.0 / z - surface > self.margin)
         return votes >= self.votes

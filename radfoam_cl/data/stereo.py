@@ -65,9 +65,8 @@ MAX_WORKERS = 8
 
 
 @dataclass
-class DepthView:
-    """One swept view's consistent depths: what it saw, and how far off (clearance.py
-    StereoFreeSpace carves the space in front of them)."""
+class PinholeView:
+    """A view's pinhole intrinsics (at working resolution) and camera-to-world pose."""
 
     fx: float
     fy: float
@@ -75,7 +74,22 @@ class DepthView:
     cy: float
     rotation: np.ndarray  # (3, 3) camera-to-world
     centre: np.ndarray  # (3,)
-    depth: np.ndarray  # (H, W) camera z of the consistent pixels, NaN elsewhere
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel coordinates (u, v; pixel centres at +0.5) and camera depth z of world
+        points (..., 3)."""
+        local = (points - self.centre) @ self.rotation
+        z = local[..., 2]
+        safe = np.where(z > 1e-9, z, 1e-9)
+        return self.fx * local[..., 0] / safe + self.cx, self.fy * local[..., 1] / safe + self.cy, z
+
+
+@dataclass
+class DepthView(PinholeView):
+    """One swept view's consistent depths: what it saw, and how far off (clearance.py
+    StereoFreeSpace carves the space in front of them)."""
+
+    depth: np.ndarray = None  # (H, W) camera z of the consistent pixels, NaN elsewhere
 
 
 @dataclass
@@ -96,18 +110,11 @@ def stereo_problem(dataset) -> str | None:
 
 
 @dataclass
-class _View:
-    """One view at working resolution: pinhole intrinsics, camera-to-world rotation
-    and centre, grey and colour images."""
+class _View(PinholeView):
+    """One view at working resolution: its grey and colour images."""
 
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    rotation: np.ndarray  # (3, 3) camera-to-world
-    centre: np.ndarray  # (3,)
-    grey: np.ndarray  # (H, W) float32
-    colour: np.ndarray  # (H, W, 3) float32
+    grey: np.ndarray = None  # (H, W) float32
+    colour: np.ndarray = None  # (H, W, 3) float32
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -145,14 +152,6 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     top = flat[i] + (flat[i + 1] - flat[i]) * fx
     bottom = flat[i + w] + (flat[i + w + 1] - flat[i + w]) * fx
     return top + (bottom - top) * fy
-
-
-def _project(view: _View, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel coordinates (u, v) and camera depth z of world points (..., 3)."""
-    local = (points - view.centre) @ view.rotation
-    z = local[..., 2]
-    safe = np.where(z > 1e-9, z, 1e-9)
-    return view.fx * local[..., 0] / safe + view.cx, view.fy * local[..., 1] / safe + view.cy, z
 
 
 def _window_stats(grey: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -390,7 +389,7 @@ def _depth_maps(
 def _agrees(view: _View, depths: np.ndarray, points: np.ndarray, tolerance: float) -> np.ndarray:
     """(P,) bool: ``view``'s depth map (NaN: none) puts a surface within ``tolerance``
     in inverse depth of each world point it sees."""
-    u, v, z = _project(view, points)
+    u, v, z = view.project(points)
     h, w = view.shape
     col, row = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     inside = (col >= 0) & (row >= 0) & (col < w) & (row < h) & (z > 0)
