@@ -47,7 +47,9 @@ class TrainConfig:
     # The sweep (init_stereo, stereo_free_space) also tries planes parallel to the
     # ground (data/stereo.py ground_planes; twice its time): on checker360 it finds 2-2.5x
     # the consistent depths 8-20 units out on the floor (11.7k and 4.6k against 6.0k and
-    # 1.9k), where fronto-parallel windows match a floor at grazing angles badly.
+    # 1.9k), where fronto-parallel windows match a floor at grazing angles badly; with
+    # stereo_free_space at 128k points 25.20 dB on its validation views against 25.08
+    # without either (benchmarks/README.md, session 25): off.
     stereo_ground_planes: bool = False
     init_radius: float = 0.6  # random points in a ball around the cameras' focus point,
     # of this fraction of the median camera distance to it ...
@@ -265,8 +267,10 @@ class TrainConfig:
     # over the scene's centre; capping all of its free space (an oracle) gave its
     # validation views +0.46 dB, but this, which caps ~1,000 of the oracle's ~4,800
     # points (the sweep finds few far-floor depths), 24.95 against 24.87, and with one
-    # view's vote 24.90 (benchmarks/README.md, session 25): off. Pinhole datasets only
-    # (others: nothing carved); runs the sweep (~15 s) where init_stereo does not.
+    # view's vote 24.90; glossy 27.25 against 27.10; with stereo_ground_planes at 128k
+    # points checker360 25.20 against 25.08 (the oracle: 27.20; benchmarks/README.md,
+    # session 25): off. Pinhole datasets only (others: nothing carved); runs the sweep
+    # (~15 s) where init_stereo does not.
     stereo_free_space: bool = False
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
