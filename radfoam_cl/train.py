@@ -268,7 +268,7 @@ def stereo_sweep(
 def _stereo_points(
     config: TrainConfig, dataset: Dataset, tell, sweep=None
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    found = sweep or stereo_sweep(config, dataset, tell)
+    found = sweep if sweep is not None else stereo_sweep(config, dataset, tell)
     if found is None:
         return None
     if len(found.points) < MIN_SEED_POINTS:
@@ -514,7 +514,7 @@ class Trainer:
                 StereoFreeSpace(self.sweep.depth_views, self.sweep.inverse_depth_step)
             )
         self._density_scale = None  # device buffer (n_points,) or None
-        self.cleared_points = 0  # inner points in the camera clearance, at the last mesh
+        self.cleared_points = 0  # inner points capped by self._clearance, at the last mesh
         self._refresh_clearance()
 
     def _refresh_position_scale(self) -> None:
@@ -1085,7 +1085,7 @@ class Trainer:
             "inverted": inverted,
             "restored": restored,
             "rebuilt": rebuilt,
-            "cleared": self.cleared_points,  # TrainConfig.camera_clearance
+            "cleared": self.cleared_points,  # camera_clearance, stereo_free_space
             "distortion": (
                 self.distortion.mean_value() if self.config.distortion_weight > 0 else 0.0
             ),
