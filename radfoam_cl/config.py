@@ -265,12 +265,13 @@ class TrainConfig:
     # swept views (data/stereo.py) are capped and frozen as camera_clearance's are.
     # Three quarters of the weight of checker360's far-floor rays falls on floaters
     # over the scene's centre; capping all of its free space (an oracle) gave its
-    # validation views +0.46 dB, but this, which caps ~1,000 of the oracle's ~4,800
-    # points (the sweep finds few far-floor depths), 24.95 against 24.87, and with one
-    # view's vote 24.90; glossy 27.25 against 27.10; with stereo_ground_planes at 128k
-    # points checker360 25.20 against 25.08 (the oracle: 27.20; benchmarks/README.md,
-    # session 25): off. Pinhole datasets only (others: nothing carved); runs the sweep
-    # (~15 s) where init_stereo does not.
+    # validation views +0.46 dB (+1.2 at 128k points), but this, which caps ~1,000 of
+    # the oracle's ~4,800 points (the sweep finds few far-floor depths), 24.95 against
+    # 24.87, and with one view's vote 24.90; glossy 27.25 against 27.10; with
+    # stereo_ground_planes at 128k points checker360 25.20 against 25.08 (the oracle
+    # with true floor points: 27.20; benchmarks/README.md, session 25): off. Pinhole
+    # datasets only (others: nothing carved); runs the sweep (~15 s) where init_stereo
+    # does not.
     stereo_free_space: bool = False
     # This share of each densification's new points goes onto random training rays, at
     # 1 to ray_insert_reach times the depth where the foam now stops each ray, with the
