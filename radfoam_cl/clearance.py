@@ -188,13 +188,7 @@ class StereoFreeSpace:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         votes = np.zeros(len(points), dtype=np.int32)
         for view, surface_inverse in self.views:
-            u, v, z = view.project(points)
-            col, row = np.floor(u), np.floor(v)
-            h, w = surface_inverse.shape
-            inside = (z > 1e-9) & (col >= 0) & (row >= 0) & (col < w) & (row < h)
-            pixel = row[inside].astype(np.int64), col[inside].astype(np.int64)
-            surface = np.full(len(points), np.nan)
-            surface[inside] = surface_inverse[pixel]
+            surface, z = view.sample(surface_inverse, points)
             with np.errstate(invalid="ignore", divide="ignore"):
-                votes += inside & (1.0 / z - surface > self.margin)
+                votes += 1.0 / z - surface > self.margin  # NaN (not seen): no vote
         return votes >= self.votes

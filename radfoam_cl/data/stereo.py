@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.ndimage import uniform_filter
@@ -82,6 +82,18 @@ class PinholeView:
         z = local[..., 2]
         safe = np.where(z > 1e-9, z, 1e-9)
         return self.fx * local[..., 0] / safe + self.cx, self.fy * local[..., 1] / safe + self.cy, z
+
+    def sample(self, image: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P,) the value of ``image`` ((H, W) at this view's resolution) at the pixel
+        each world point projects into (NaN outside the image or behind the camera),
+        and the points' camera depths."""
+        u, v, z = self.project(points)
+        col, row = np.floor(u), np.floor(v)
+        h, w = image.shape
+        inside = (col >= 0) & (row >= 0) & (col < w) & (row < h) & (z > 0)
+        values = np.full(len(points), np.nan)
+        values[inside] = image[row[inside].astype(np.int64), col[inside].astype(np.int64)]
+        return values, z
 
 
 @dataclass
@@ -179,11 +191,15 @@ def _cost_volume(
     height, width = other.shape
     fx, fy = np.float32(other.fx), np.float32(other.fy)
     cx, cy = np.float32(other.cx - 0.5), np.float32(other.cy - 0.5)  # pixel-index units
+    per_pixel = depths.ndim == 2
     for k, z in enumerate(depths.astype(np.float32)):
-        hits = np.isfinite(z)
-        z = np.where(hits, z, np.float32(1.0))
+        if per_pixel:  # rays that miss the plane (NaN): no warp
+            hits = np.isfinite(z)
+            z = np.where(hits, z, np.float32(1.0))
         local_z = offset[2] + z * rays[:, 2]
-        in_front = hits & (local_z > 1e-6)
+        in_front = local_z > 1e-6
+        if per_pixel:
+            in_front &= hits
         inverse = np.float32(1.0) / np.where(in_front, local_z, np.float32(1.0))
         x = (offset[0] + z * rays[:, 0]) * inverse * fx + cx
         y = (offset[1] + z * rays[:, 1]) * inverse * fy + cy
@@ -220,45 +236,51 @@ def depth_map(
     None, or (up, heights) for a second family of planes, parallel to the ground
     (ground_planes): each pixel takes the better of the two families' best planes."""
     stats = _window_stats(ref.grey, window)
-    h, w = ref.shape
-    families = [np.broadcast_to(depths[:, None], (len(depths), h * w))]
+    families = [depths]
     if ground is not None:
         families.append(ground_plane_depths(ref, *ground, depths[0], depths[-1]))
-    best_depth, best_cost = None, None
-    for family in families:
+    best_depth, best_cost = _best_planes(ref, stats, others, families[0], window)
+    for family in families[1:]:
         depth, cost = _best_planes(ref, stats, others, family, window)
-        if best_depth is None:
-            best_depth, best_cost = depth, cost
-        else:
-            better = cost < best_cost
-            best_depth, best_cost = np.where(better, depth, best_depth), np.minimum(cost, best_cost)
+        better = cost < best_cost
+        best_depth, best_cost = np.where(better, depth, best_depth), np.minimum(cost, best_cost)
     std_r = np.sqrt(np.maximum(stats[1], 0))
     keep = (best_cost <= 1.0 - MIN_CORRELATION) & (std_r >= MIN_TEXTURE)
     return np.where(keep, best_depth, np.nan)
 
 
 def _best_planes(ref, stats, others, depths: np.ndarray, window: int):
-    """(H, W) depth of each pixel's best plane of ``depths`` ((D, H*W), NaN: the ray
-    misses it), refined by a parabola through its neighbours' costs in inverse depth,
-    and its cost (2 where the best is the first or last plane: no minimum inside)."""
+    """(H, W) depth of each pixel's best plane of ``depths`` ((D,) fronto-parallel, or
+    (D, H*W) per pixel, NaN: the ray misses it), refined by a parabola through its
+    neighbours' costs in inverse depth, and its cost (2 where the best is the first or
+    last plane: no minimum inside)."""
     h, w = ref.shape
     aggregated = _best_half_mean(
         [_cost_volume(ref, stats, other, depths, window) for other in others]
     )
     best = np.argmin(aggregated, axis=0)
     cost = np.take_along_axis(aggregated, best[None], axis=0)[0]
-    inverse = (1.0 / depths).reshape(len(depths), h, w)
     inner = np.clip(best, 1, len(depths) - 2)
 
     def at_plane(volume, offset):
         return np.take_along_axis(volume, (inner + offset)[None], axis=0)[0]
 
+    inverse = 1.0 / depths
+    if depths.ndim == 2:
+        inverse = inverse.reshape(len(depths), h, w)
+
+    def inverse_at(offset):
+        """Each pixel's inverse depth on its best plane + offset."""
+        if inverse.ndim == 1:  # fronto-parallel: one depth per plane
+            return inverse[inner + offset]
+        return at_plane(inverse, offset)
+
     before, at, after = (at_plane(aggregated, k) for k in (-1, 0, 1))
     curvature = before - 2 * at + after
     shift = np.where(curvature > 1e-6, 0.5 * (before - after) / np.maximum(curvature, 1e-6), 0.0)
-    step = 0.5 * (at_plane(inverse, 1) - at_plane(inverse, -1))
+    step = 0.5 * (inverse_at(1) - inverse_at(-1))
     with np.errstate(invalid="ignore", divide="ignore"):
-        refined = 1.0 / (at_plane(inverse, 0) + np.clip(shift, -0.5, 0.5) * step)
+        refined = 1.0 / (inverse_at(0) + np.clip(shift, -0.5, 0.5) * step)
     interior = (best > 0) & (best < len(depths) - 1) & np.isfinite(refined) & (refined > 0)
     return np.where(interior, refined, np.nan), np.where(interior, cost, 2.0)
 
@@ -360,9 +382,8 @@ def stereo_points(
 
 
 def _depth_view(view: _View, depth: np.ndarray) -> DepthView:
-    return DepthView(
-        view.fx, view.fy, view.cx, view.cy, view.rotation, view.centre, depth
-    )  # fmt: skip
+    pose = {spec.name: getattr(view, spec.name) for spec in fields(PinholeView)}
+    return DepthView(**pose, depth=depth)
 
 
 def _usable_cores() -> int:
@@ -389,11 +410,6 @@ def _depth_maps(
 def _agrees(view: _View, depths: np.ndarray, points: np.ndarray, tolerance: float) -> np.ndarray:
     """(P,) bool: ``view``'s depth map (NaN: none) puts a surface within ``tolerance``
     in inverse depth of each world point it sees."""
-    u, v, z = view.project(points)
-    h, w = view.shape
-    col, row = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-    inside = (col >= 0) & (row >= 0) & (col < w) & (row < h) & (z > 0)
-    theirs = np.full(len(points), np.nan)
-    theirs[inside] = depths[row[inside], col[inside]]
+    theirs, z = view.sample(depths, points)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.isfinite(theirs) & (np.abs(1.0 / z - 1.0 / theirs) <= tolerance)
