@@ -38,7 +38,7 @@ def pieces_function(foam, near):
 
 def reference_depths(foam, origins, directions, levels, near):
     pieces_of = pieces_function(foam, near)
-    params = [foam.mesh.delaunay.points, foam.density_raw.astype(np.float64)]
+    params = [foam.mesh.points, foam.density_raw.astype(np.float64)]
     return np.array(
         [
             ref.quantile_depths(pieces_of(params, o, d), q)
@@ -109,7 +109,7 @@ def test_quantile_gradients_match_finite_differences(device, rng, field, near):
     )  # fmt: skip
     grads = traced.backward(np.zeros((10, 3)), grad_quantile_depth=weights)
     assert np.isfinite(traced.output().quantile_depth).mean() > 0.5
-    params = [foam.mesh.delaunay.points.copy(), foam.density_raw.astype(np.float64)]
+    params = [foam.mesh.points.copy(), foam.density_raw.astype(np.float64)]
     want = ref.quantile_gradients(
         pieces_function(foam, near), params, list(zip(origins, directions, strict=True)),
         levels, weights,

@@ -29,7 +29,7 @@ def reference_gradients(foam, origins, directions, cotangents, near=0.0):
     (grad_rgb, grad_alpha, grad_depth, grad_depth_sq), rays traced to the end."""
     grad_rgb, grad_alpha, grad_depth, grad_depth_sq = cotangents
     return tet_gradients.render_gradients(
-        foam.mesh.delaunay.points,
+        foam.mesh.points,
         foam.density_raw,
         foam.sh,
         foam.mesh.tets,
@@ -90,7 +90,7 @@ def mixed_rays(rng, n_inside, n_outside):
 
 def test_reference_gradients_match_finite_differences(rng):
     foam = random_foam(rng, n_points=60, sh_degree=2, density_mean=0.5)
-    points = foam.mesh.delaunay.points.copy()
+    points = foam.mesh.points.copy()
     density = foam.density_raw.astype(np.float64)
     sh = foam.sh.astype(np.float64)
     tets = foam.mesh.tets
@@ -167,7 +167,7 @@ def test_contribution_matches_reference(device, density_mean):
     alpha = traced.output().alpha
     grads = traced.backward(*cotangent(rng, len(origins)))
     want = tet_render.point_contributions(
-        foam.mesh.delaunay.points, foam.density_raw, foam.mesh.tets, origins, directions
+        foam.mesh.points, foam.density_raw, foam.mesh.tets, origins, directions
     )
     assert np.isfinite(grads.contribution).all() and (grads.contribution >= 0).all()
     # Barycentrics sum to one, so the weights the points receive add up to the alphas.
@@ -226,7 +226,7 @@ def test_near_cut_gradients(device, rng, lanes):
     """Rays cut at ``near`` inside a tet: the reference against finite differences, and
     the kernel (whose cut point interpolates the tet's entry and exit) against it."""
     foam = random_foam(rng, n_points=60, sh_degree=1, density_mean=0.5)
-    points = foam.mesh.delaunay.points.copy()
+    points = foam.mesh.points.copy()
     density, sh, tets = (
         foam.density_raw.astype(np.float64),
         foam.sh.astype(np.float64),
@@ -269,14 +269,14 @@ def test_near_gradient_scale(device, rng, lanes, near):
     rho = 1.5
     grads = traced.backward(*cotangents, near_gradient_distance=rho)
     expected = tet_gradients.render_gradients(
-        foam.mesh.delaunay.points, foam.density_raw, foam.sh, foam.mesh.tets, origins,
+        foam.mesh.points, foam.density_raw, foam.sh, foam.mesh.tets, origins,
         directions, *cotangents[:3], BACKGROUND, cotangents[3], near, rho,
     )  # fmt: skip
     assert_gradients_match((grads.points, grads.density_raw, grads.sh), expected, 1e-2)
 
     exact = reference_gradients(foam, origins, directions, cotangents, near)
     tiny = tet_gradients.render_gradients(
-        foam.mesh.delaunay.points, foam.density_raw, foam.sh, foam.mesh.tets, origins,
+        foam.mesh.points, foam.density_raw, foam.sh, foam.mesh.tets, origins,
         directions, *cotangents[:3], BACKGROUND, cotangents[3], near, 1e-9,
     )  # fmt: skip
     for a, b in zip(tiny, exact, strict=True):
@@ -285,7 +285,7 @@ def test_near_gradient_scale(device, rng, lanes, near):
     # The outside rays start 3 units from the centre, at least 3 - sqrt(3) from any point.
     outside = slice(12, None)
     far = tet_gradients.render_gradients(
-        foam.mesh.delaunay.points, foam.density_raw, foam.sh, foam.mesh.tets,
+        foam.mesh.points, foam.density_raw, foam.sh, foam.mesh.tets,
         origins[outside], directions[outside], *(c[outside] for c in cotangents[:3]),
         BACKGROUND, cotangents[3][outside], near, 3.0 - np.sqrt(3.0),
     )  # fmt: skip

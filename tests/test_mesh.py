@@ -88,7 +88,7 @@ def test_the_walk_finds_what_the_box_search_finds_in_a_mesh_whose_points_moved(r
                     break
                 jitter[mesh.tets[inverted].ravel()] = 0.0
             assert not inverted.any() and (jitter != 0).any(axis=1).mean() > 0.3
-            mesh.delaunay.points[:] = points + jitter
+            mesh.points[:] = points + jitter
             mesh._boxes = mesh._tree = None  # caches of the old positions
             mesh._located.clear()
         walked = mesh._walk(queries)
@@ -110,7 +110,7 @@ def test_locations_are_remembered_per_mesh(rng):
     queries = rng.normal(scale=0.5, size=(16, 3))
     first = mesh.locate(queries)
     assert len(mesh._located) == 16
-    mesh.delaunay.points[:] += 10.0  # were the memo not used, nothing would be found
+    mesh.points[:] += 10.0  # were the memo not used, nothing would be found
     assert mesh.locate(queries[::-1]).tolist() == first[::-1].tolist()
     assert build_mesh(points + 0.01)._located == {}
 

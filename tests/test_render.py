@@ -27,7 +27,7 @@ def compare(foam, origins, directions, device, threshold=0.0, depth_sq=True, nea
     )
     assert_finite(out.rgb, out.alpha, out.depth, out.depth_sq)
     rgb, alpha, depth, want_depth_sq = ref.render_rays(
-        foam.mesh.delaunay.points,
+        foam.mesh.points,
         foam.density_raw,
         foam.sh,
         foam.mesh.tets,
@@ -106,7 +106,7 @@ def test_rays_through_vertices_and_edges(device, rng, lanes):
     Along-edge rays use interior edges only: a ray along a hull edge grazes the
     boundary of the domain, where "miss" and "inside" are both valid limits."""
     foam = random_foam(rng, n_points=200, sh_degree=2, density_mean=1.0)
-    points = foam.mesh.delaunay.points
+    points = foam.mesh.points
     tets = foam.mesh.tets
     interior = np.nonzero(np.abs(points).max(axis=1) < 0.6)[0]
     on_hull = np.zeros(len(points), dtype=bool)

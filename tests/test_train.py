@@ -348,7 +348,7 @@ def test_a_background_rebuild_is_the_immediate_one_of_the_snapshot(device, datas
     order = {tuple(p): i for i, p in enumerate(snapshot)}
     source = np.array([order[tuple(p)] for p in after.mesh_points.astype(np.float32)])
     np.testing.assert_array_equal(after.foam.points, moved[source])
-    assert np.array_equal(after.foam.mesh.delaunay.points, after.mesh_points)
+    assert np.array_equal(after.foam.mesh.points, after.mesh_points)
     # A rebuild in between makes the pending one's order stale: it is dropped. Its
     # thread runs to its end all the same, and its CPU time counts.
     counted = trainer.mesh_thread_seconds

@@ -35,7 +35,7 @@ def compare(foam, origins, directions, device, threshold=0.0, near=0.0):
     )
     assert_finite(out.rgb, out.alpha, out.depth, out.depth_sq)
     want = ref.render_rays(
-        foam.mesh.delaunay.points,
+        foam.mesh.points,
         foam.density_raw,
         foam.sh,
         origins,
@@ -96,7 +96,7 @@ def test_gradients_match_finite_differences_of_the_reference(device, rng, near):
     grads = traced.backward(*weights)
     assert_finite(grads.points, grads.density_raw, grads.sh)
     want = ref.render_gradients(
-        foam.mesh.delaunay.points,
+        foam.mesh.points,
         foam.density_raw.astype(np.float64),
         foam.sh.astype(np.float64),
         origins,
@@ -125,7 +125,7 @@ def test_near_gradient_scale(device, rng):
     exact = traced.backward(*weights).sh
     rho = 1.2
     scaled = traced.backward(*weights, near_gradient_distance=rho).sh
-    segments = ref.cell_segments(foam.mesh.delaunay.points, origin[0], direction[0])
+    segments = ref.cell_segments(foam.mesh.points, origin[0], direction[0])
     assert len(segments) >= 4 and len({c for c, _, _ in segments}) == len(segments)
     for cell, t_in, t_out in segments:
         factor = min(1.0, (0.5 * (t_in + t_out) / rho) ** 2)

@@ -2,18 +2,22 @@
 
 ``tets[T, 4]`` are positively oriented (det[v1-v0, v2-v0, v3-v0] > 0) and
 ``neighbors[T, 4]`` holds the tet across the face opposite vertex k, -1 on the hull.
-Zero-volume tets that Qhull leaves on the hull (coplanar hull points, e.g. the corners
-of a box face) are dropped, exposing their neighbours' faces as hull faces; interior
-zero-volume tets are kept, since the walk only ever crosses them as zero-length
-segments and never inverts their matrices.
+The tets come from our own incremental insertion with exact predicates
+(tetrahedralize.py: no flat tets, 4-5x faster than qhull). scipy's qhull remains the
+fallback should that ever fail; its zero-volume tets on the hull (coplanar hull points,
+e.g. the corners of a box face) are dropped, exposing their neighbours' faces as hull
+faces; interior zero-volume tets are kept, since the walk only ever crosses them as
+zero-length segments and never inverts their matrices.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import Delaunay, QhullError
+
+from .tetrahedralize import TetrahedralizeError, tetrahedralize, vertex_neighbours
 
 # Outward faces of a positively oriented tet, face k opposite vertex k; kernels use the
 # same table (FACE_VERTS in cl/tet_trace.cl).
@@ -23,14 +27,13 @@ FACE_VERTS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int
 FLAT_TOLERANCE = 1e-9
 
 # Up to this many distinct positions are located one by one (a walk from the nearest
-# point, the bounding-box search over our own tets where the walk cannot tell); more
-# go through scipy's walk. scipy's first find_simplex after a rebuild computes a
-# barycentric transform for every simplex, seconds at 100k points (it was most of a
-# training step's time: each step locates one camera centre in a mesh that is rebuilt
-# every few steps); the box search is linear in the tets (~40 ms of host time per
-# training step at 32k points on a 2-core Xeon), the walk a few steps from the nearest
-# point (~1 ms).
+# point, the bounding-box search over our own tets where the walk cannot tell) and
+# remembered; more walk in chunks of WALK_CHUNK, and a walk that leaves the hull means
+# outside (the hull of a Delaunay mesh is convex). The box search is linear in the tets
+# (~40 ms of host time at 32k points on a 2-core Xeon), the walk a few steps from the
+# nearest point (~1 ms).
 BOX_SEARCH_MAX = 64
+WALK_CHUNK = 65536
 WALK_MAX_STEPS = 200
 WALK_UNDECIDED = -2  # _walk: the box search decides
 # Remembered locations per mesh (DelaunayMesh._located) before the memo starts over.
@@ -42,8 +45,7 @@ class DelaunayMesh:
     tets: np.ndarray  # [T, 4] int32, positively oriented (flat interior tets excepted)
     neighbors: np.ndarray  # [T, 4] int32, -1 on the hull
     hull_faces: np.ndarray  # [H, 4] int32: outward-ordered vertex ids, tet*4 + face
-    delaunay: Delaunay  # for point location on the host
-    scipy_to_tet: np.ndarray  # [S] int32, scipy simplex -> tet index, -1 if dropped
+    points: np.ndarray  # [N, 3] float64, the positions the mesh was built on
     _boxes: tuple | None = field(default=None, repr=False, compare=False)
     _tree: object = field(default=None, repr=False, compare=False)
     _incident: np.ndarray | None = field(default=None, repr=False, compare=False)
@@ -64,18 +66,14 @@ class DelaunayMesh:
         """Delaunay neighbours of every point as CSR (start [N + 1], neighbours [E]),
         int32: the faces of the Voronoi cells (a cell's faces are the bisector planes
         with exactly these points)."""
-        start, neighbours = self.delaunay.vertex_neighbor_vertices
-        return (
-            np.ascontiguousarray(start, dtype=np.int32),
-            np.ascontiguousarray(neighbours, dtype=np.int32),
-        )
+        return vertex_neighbours(self.tets, len(self.points))
 
     def nearest(self, positions: np.ndarray) -> np.ndarray:
         """Index of the point nearest each position (whose Voronoi cell holds it)."""
         from scipy.spatial import cKDTree
 
         if self._tree is None:
-            self._tree = cKDTree(self.delaunay.points)
+            self._tree = cKDTree(self.points)
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         return self._tree.query(positions)[1].astype(np.int32)
 
@@ -92,8 +90,14 @@ class DelaunayMesh:
         if len(unique) <= BOX_SEARCH_MAX:
             found = self._locate_few(unique)
         else:
-            simplex = self.delaunay.find_simplex(unique)
-            found = np.where(simplex >= 0, self.scipy_to_tet[np.maximum(simplex, 0)], -1)
+            found = np.concatenate(
+                [
+                    self._walk(unique[i : i + WALK_CHUNK], hull_is_outside=True)
+                    for i in range(0, len(unique), WALK_CHUNK)
+                ]
+            )
+            for i in np.nonzero(found == WALK_UNDECIDED)[0]:
+                found[i] = self._box_search(unique[i])
         return found[inverse.reshape(-1)].astype(np.int32)
 
     def _locate_few(self, positions: np.ndarray) -> np.ndarray:
@@ -113,15 +117,16 @@ class DelaunayMesh:
                 self._located[keys[i]] = int(tet)
         return np.array([self._located[key] for key in keys], dtype=np.int64)
 
-    def _walk(self, positions: np.ndarray) -> np.ndarray:
+    def _walk(self, positions: np.ndarray, hull_is_outside: bool = False) -> np.ndarray:
         """The tet holding each position (barycentric coordinates >= 0 within
         rounding), found by walking from a tet of the nearest point across, at each
         step, the face behind which the position lies farthest; WALK_UNDECIDED where
-        the walk cannot tell (a flat tet, the hull, or no end within WALK_MAX_STEPS).
+        the walk cannot tell (a flat tet, no end within WALK_MAX_STEPS, or the hull
+        unless ``hull_is_outside``, when leaving it gives -1).
         In a Delaunay mesh of its points, which this is, such a walk always ends; the
         bound guards rounding. All positions walk together, one step each per round
         (each takes the steps it would take alone)."""
-        points = self.delaunay.points
+        points = self.points
         if self._incident is None:
             self._incident = np.full(len(points), -1, dtype=np.int64)
             self._incident[self.tets.ravel()] = np.repeat(np.arange(len(self.tets)), 4)
@@ -144,6 +149,8 @@ class DelaunayMesh:
             onward = ~flat & ~inside
             step_to = self.neighbors[here[onward], face[onward]]
             tet[walking[onward]] = step_to
+            if hull_is_outside:
+                result[walking[onward][step_to < 0]] = -1
             walking = walking[onward][step_to >= 0]
         return result
 
@@ -151,7 +158,7 @@ class DelaunayMesh:
         """The tet whose bounding box holds ``position`` and whose smallest barycentric
         coordinate there is largest (>= 0 within rounding), else -1. Flat tets never
         contain a point in their interior and are skipped."""
-        points = self.delaunay.points
+        points = self.points
         if self._boxes is None:
             corners = points[self.tets]
             self._boxes = (corners.min(axis=1), corners.max(axis=1))
@@ -232,7 +239,13 @@ def has_duplicates(points: np.ndarray) -> bool:
     # + 0.0 turns -0.0 into 0.0, the one pair of equal floats with different bits.
     rows = np.ascontiguousarray(np.asarray(points, dtype=np.float64) + 0.0)
     keys = rows.view(np.uint64).reshape(-1, 3)
-    hashes = np.sort(np.bitwise_xor.reduce(keys * _HASH_MULTIPLIERS, axis=1))
+    # Folding the high half in first: float32 positions (what a trainer has) leave the
+    # low 29 bits of each float64 zero, and a product's low bits depend only on its
+    # factors' low bits, so the hash was 35 bits wide and 1M points found ~15 equal
+    # hashes, sending every rebuild to np.unique (1.3 s at 1M points).
+    keys = keys ^ (keys >> np.uint64(32))
+    mixed = keys * _HASH_MULTIPLIERS
+    hashes = np.sort(mixed[:, 0] ^ mixed[:, 1] ^ mixed[:, 2])
     if not (hashes[1:] == hashes[:-1]).any():
         return False
     return len(np.unique(rows, axis=0)) < len(rows)
@@ -267,6 +280,26 @@ def _volumes_and_flat(points: np.ndarray, simplices: np.ndarray):
 def build_mesh(points: np.ndarray) -> DelaunayMesh:
     points = validate_points(points)
     try:
+        tets, neighbors = tetrahedralize(points)
+    except TetrahedralizeError as exc:
+        warnings.warn(f"{exc}; using scipy's qhull instead", RuntimeWarning, stacklevel=2)
+        tets, neighbors = _qhull_tables(points)
+    hull_tet, hull_face = np.nonzero(neighbors < 0)
+    hull_verts = np.take_along_axis(tets[hull_tet], FACE_VERTS[hull_face], axis=1)
+    hull_faces = np.column_stack([hull_verts, hull_tet * 4 + hull_face]).astype(np.int32)
+    return DelaunayMesh(
+        tets=np.ascontiguousarray(tets, dtype=np.int32),
+        neighbors=np.ascontiguousarray(neighbors, dtype=np.int32),
+        hull_faces=np.ascontiguousarray(hull_faces),
+        points=points,
+    )
+
+
+def _qhull_tables(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """tets and neighbours from scipy's qhull: oriented, flat hull tets dropped."""
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
         delaunay = Delaunay(points)
     except QhullError as exc:
         raise ValueError(f"Delaunay tetrahedralization failed: {str(exc).splitlines()[0]}") from exc
@@ -285,22 +318,11 @@ def build_mesh(points: np.ndarray) -> DelaunayMesh:
     )
 
     keep = _drop_flat_hull_tets(neighbors, flat)
-    scipy_to_tet = np.full(len(simplices), -1, dtype=np.int64)
-    scipy_to_tet[keep] = np.arange(int(keep.sum()))
-    tets = simplices[keep]
+    qhull_to_tet = np.full(len(simplices), -1, dtype=np.int64)
+    qhull_to_tet[keep] = np.arange(int(keep.sum()))
     nb = neighbors[keep]
-    nb = np.where(nb >= 0, scipy_to_tet[np.maximum(nb, 0)], -1)
-
-    hull_tet, hull_face = np.nonzero(nb < 0)
-    hull_verts = np.take_along_axis(tets[hull_tet], FACE_VERTS[hull_face], axis=1)
-    hull_faces = np.column_stack([hull_verts, hull_tet * 4 + hull_face]).astype(np.int32)
-    return DelaunayMesh(
-        tets=np.ascontiguousarray(tets, dtype=np.int32),
-        neighbors=np.ascontiguousarray(nb, dtype=np.int32),
-        hull_faces=np.ascontiguousarray(hull_faces),
-        delaunay=delaunay,
-        scipy_to_tet=scipy_to_tet.astype(np.int32),
-    )
+    nb = np.where(nb >= 0, qhull_to_tet[np.maximum(nb, 0)], -1)
+    return simplices[keep], nb
 
 
 def _drop_flat_hull_tets(neighbors: np.ndarray, flat: np.ndarray) -> np.ndarray:

@@ -46,7 +46,7 @@ class TetField(Field):
         the eye. (A cube shows a camera at most three of its six sides, and the entry
         search's cost is per face.)"""
         faces = mesh.hull_faces
-        points = mesh.delaunay.points
+        points = mesh.points
         a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
         normal = np.cross(b - a, c - a)  # outward
         side = np.einsum("ij,ij->i", normal, eye - a)

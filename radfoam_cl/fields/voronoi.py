@@ -16,7 +16,7 @@ class VoronoiField(Field):
     supports_objects = True
 
     def describe(self, mesh) -> str:
-        return f"{len(mesh.delaunay.points)} cells"
+        return f"{len(mesh.points)} cells"
 
     def upload_topology(self, mesh, upload) -> dict:
         start, neighbours = mesh.adjacency()
