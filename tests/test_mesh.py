@@ -1,5 +1,7 @@
 """Delaunay tables: orientation, neighbour symmetry, hull faces, and named input errors."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -38,11 +40,21 @@ def test_random_points_give_valid_tables(rng):
     assert (4 * mesh.n_tets - len(mesh.hull_faces)) % 2 == 0
 
 
-def test_box_corners_drop_flat_hull_tets():
-    """Corners of a box face are coplanar: Qhull leaves zero-volume tets there."""
+def failing_tetrahedralize(points):
+    raise delaunay.TetrahedralizeError("tetrahedralization failed: a test")
+
+
+@pytest.mark.parametrize("builder", ["ours", "qhull"])
+def test_box_corners_drop_flat_hull_tets(builder, monkeypatch):
+    """Corners of a box face are coplanar: qhull (the fallback) leaves zero-volume tets
+    there, which must be dropped; our tetrahedralization makes none."""
+    if builder == "qhull":
+        monkeypatch.setattr(delaunay, "tetrahedralize", failing_tetrahedralize)
     axis = np.linspace(0.0, 1.0, 4)
     points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    mesh = build_mesh(points)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the fallback's notice
+        mesh = build_mesh(points)
     v = points[mesh.tets]
     volumes = np.abs(np.linalg.det(v[:, 1:] - v[:, :1]))
     assert np.isclose(volumes.sum() / 6.0, 1.0), "the tets must tile the unit cube"
@@ -54,7 +66,7 @@ def test_box_corners_drop_flat_hull_tets():
     assert on_box.all(axis=1).any(axis=1).all()
 
 
-@pytest.mark.parametrize("n_queries", [5, 200])  # the box search and scipy's walk
+@pytest.mark.parametrize("n_queries", [5, 200])  # one by one, and walks in chunks
 def test_locate_finds_the_containing_tet(rng, n_queries):
     points = rng.uniform(-1, 1, (200, 3))
     mesh = build_mesh(points)

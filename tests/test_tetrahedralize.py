@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 from scipy.spatial import ConvexHull, Delaunay
-from test_mesh import check_tables
+from test_mesh import check_tables, failing_tetrahedralize
 
 from radfoam_cl.fields import delaunay
 from radfoam_cl.fields import tetrahedralize as tz
@@ -166,12 +166,9 @@ def test_duplicates_and_flat_sets_are_refused():
 
 
 def test_build_mesh_falls_back_to_qhull(rng, monkeypatch):
-    def failing(points):
-        raise tz.TetrahedralizeError("tetrahedralization failed: a test")
-
     points = rng.uniform(-1, 1, (300, 3))
     ours = build_mesh(points)
-    monkeypatch.setattr(delaunay, "tetrahedralize", failing)
+    monkeypatch.setattr(delaunay, "tetrahedralize", failing_tetrahedralize)
     with pytest.warns(RuntimeWarning, match="qhull"):
         fallback = build_mesh(points)
     check_tables(points, fallback)
