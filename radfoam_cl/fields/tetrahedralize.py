@@ -4,7 +4,9 @@ Why our own: scipy's qhull took ~84 s for 1M points here (issue 10 asks for <= 1
 the fast triangulators on PyPI are GPL/AGPL (CGAL, TetGen) or do not expose the tets.
 
 How it works (the textbook algorithm; no code from elsewhere):
-- Points are inserted in Morton order, so each insertion's walk starts next to it.
+- Points are inserted in rounds (a random half of them last, a quarter before, ...),
+  each round in Morton order: each walk starts near its point, and each stage is a
+  uniform sample of the whole, so the cavities stay small (insertion_order).
 - The triangulation is closed by one *infinite vertex* (index N): every hull face has a
   "ghost" tet made of the face and the infinite vertex, so a point outside the hull is
   inserted exactly like one inside, and there is no bounding super-tetrahedron whose
@@ -100,9 +102,8 @@ def _lifted_det(rows):
 
 
 # No numba runtime (_nrt=False): these functions allocate nothing, and without it
-# numba cannot wrap each array access in atomic reference counting, which took 40%
-# of the time even with the arrays never reassigned. Calls are left to LLVM to
-# inline (numba's own IR inlining brought the reference counting back).
+# numba cannot wrap array accesses in atomic reference counting, which took 41% of the
+# time while arrays were reassigned in the insertion loop and 23% once they were not.
 _JIT = dict(cache=True, nogil=True, _nrt=False)
 
 
@@ -211,16 +212,18 @@ def _insphere_exactly(points, a, b, c, d, e):
     return sign
 
 
+# FACE_VERTS (fields/delaunay.py), here as a constant numba compiles in.
+_FACE_SLOTS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
+
+
 @njit(**_JIT)
 def _face(tet_vertices, t, k):
     """Vertices of face k of tet t in outward order (FACE_VERTS)."""
-    if k == 0:
-        return tet_vertices[t, 1], tet_vertices[t, 2], tet_vertices[t, 3]
-    if k == 1:
-        return tet_vertices[t, 0], tet_vertices[t, 3], tet_vertices[t, 2]
-    if k == 2:
-        return tet_vertices[t, 0], tet_vertices[t, 1], tet_vertices[t, 3]
-    return tet_vertices[t, 0], tet_vertices[t, 2], tet_vertices[t, 1]
+    return (
+        tet_vertices[t, _FACE_SLOTS[k, 0]],
+        tet_vertices[t, _FACE_SLOTS[k, 1]],
+        tet_vertices[t, _FACE_SLOTS[k, 2]],
+    )
 
 
 @njit(**_JIT)
@@ -231,8 +234,6 @@ def _infinite_slot(tet_vertices, t, infinite):
     return -1
 
 
-# Inlined like the predicates: a call that passes arrays costs atomic reference
-# count updates (numba's runtime), which took most of the time when it was a call.
 @njit(**_JIT)
 def _in_conflict(points, tet_vertices, tet_neighbors, t, p, infinite):
     """Whether p is strictly inside tet t's circumsphere; for a ghost, strictly beyond
@@ -269,11 +270,6 @@ def _in_conflict(points, tet_vertices, tet_neighbors, t, p, infinite):
     )
 
 
-# FACE_VERTS (fields/delaunay.py), here as a constant numba compiles in; a row of
-# ``_FACE_SLOTS_NEXT`` is the face's vertices rotated once.
-_FACE_SLOTS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
-
-
 @njit(**_JIT)
 def _face_slot(k, e):
     """Slot of the e-th vertex (0..2) of face k in FACE_VERTS order."""
@@ -299,8 +295,8 @@ def _link_new(
     The boundary's vertices get small local numbers, so an edge is a cell of
     ``edge_owner`` [L, L] int64 (tet * 4 + slot), written before it is read: no hash,
     nothing to clear. ``local_id``, ``local_stamp`` [N + 1] int64 (the infinite vertex
-    too). Returns False if the boundary has more than L vertices (the caller grows the
-    scratch) or is not closed (a bug)."""
+    too; _insert checks beforehand that the boundary's vertices fit, by Euler's formula).
+    Returns False if they do not or the surface is not closed (a bug)."""
     size = len(edge_owner)
     n_local = 0
     for i in range(n_new):
@@ -418,9 +414,8 @@ def _insert(
     local_stamp,
     edge_owner,
 ):
-    """Insert points state[NEXT].. in index order, skipping ``inserted`` ones. The
-    arrays are never reassigned here: numba then drops the reference counting that
-    otherwise wrapped every access (an atomic add and subtract, 41% of the time).
+    """Insert points state[NEXT].. in index order, skipping ``inserted`` ones. No
+    array is reassigned here (see _JIT).
     When the tets or the scratch arrays run out, returns NEED_TETS or NEED_SCRATCH
     before touching the mesh for that point; the caller grows them and calls again.
 
@@ -588,7 +583,7 @@ def _finite_tets(tet_vertices, tet_neighbors, n_used, infinite):
 
 @njit(cache=True, nogil=True)
 def _spread(x):
-    """_spread_bits of one value."""
+    """x's low 21 bits with two zero bits inserted between each (uint64)."""
     x &= np.uint64(0x1FFFFF)
     x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
     x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
@@ -598,21 +593,33 @@ def _spread(x):
 
 
 @njit(cache=True, nogil=True)
+def _cell_code(x, y, z, low, scale):
+    code = np.uint64(0)
+    for axis, value in enumerate((x, y, z)):
+        cell = np.uint64(max(0.0, (value - low[axis]) * scale[axis]))
+        code |= _spread(cell) << np.uint64(axis)
+    return code
+
+
+@njit(cache=True, nogil=True)
+def _morton_codes(points, low, scale):
+    """Morton code of each point (``low``, ``scale``: the grid, MORTON_BITS per axis)."""
+    codes = np.empty(len(points), np.uint64)
+    for i in range(len(points)):
+        codes[i] = _cell_code(points[i, 0], points[i, 1], points[i, 2], low, scale)
+    return codes
+
+
+@njit(cache=True, nogil=True)
 def _centroid_codes(points, tets, low, scale):
-    """Morton code of each tet's centroid (points' bounding box, MORTON_BITS per axis)."""
+    """Morton code of each tet's centroid."""
     codes = np.empty(len(tets), np.uint64)
     for t in range(len(tets)):
-        code = np.uint64(0)
-        for axis in range(3):
-            centre = 0.25 * (
-                points[tets[t, 0], axis]
-                + points[tets[t, 1], axis]
-                + points[tets[t, 2], axis]
-                + points[tets[t, 3], axis]
-            )
-            cell = np.uint64(max(0.0, (centre - low[axis]) * scale[axis]))
-            code |= _spread(cell) << np.uint64(axis)
-        codes[t] = code
+        a, b, c, d = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
+        x = 0.25 * (points[a, 0] + points[b, 0] + points[c, 0] + points[d, 0])
+        y = 0.25 * (points[a, 1] + points[b, 1] + points[c, 1] + points[d, 1])
+        z = 0.25 * (points[a, 2] + points[b, 2] + points[c, 2] + points[d, 2])
+        codes[t] = _cell_code(x, y, z, low, scale)
     return codes
 
 
@@ -640,7 +647,7 @@ def _spatially_sorted(points, tets, neighbors):
     left them and 49-51 ordered by their last-inserted vertex; outside the foam 38-44
     against 33-39 and 36-37."""
     low = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - low, np.finfo(np.float64).tiny)
+    span = np.maximum(points.max(axis=0) - low, 1e-300)  # a flat axis: no overflow
     codes = _centroid_codes(points, tets, low, (2**MORTON_BITS - 1) / span)
     return _permuted(tets, neighbors, np.argsort(codes))
 
@@ -649,30 +656,11 @@ def _spatially_sorted(points, tets, neighbors):
 MORTON_BITS = 21
 
 
-def _spread_bits(values: np.ndarray) -> np.ndarray:
-    """Insert two zero bits between each of the low 21 bits of ``values`` (uint64)."""
-    x = values & np.uint64(0x1FFFFF)
-    for shift, mask in (
-        (32, 0x1F00000000FFFF),
-        (16, 0x1F0000FF0000FF),
-        (8, 0x100F00F00F00F00F),
-        (4, 0x10C30C30C30C30C3),
-        (2, 0x1249249249249249),
-    ):
-        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-    return x
-
-
 def morton_codes(points: np.ndarray) -> np.ndarray:
-    """63-bit Morton codes of the points over their bounding box."""
+    """63-bit Morton codes of the (N, 3) points over their bounding box."""
     low = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - low, np.finfo(np.float64).tiny)
-    cells = np.floor((points - low) / span * (2**MORTON_BITS - 1)).astype(np.uint64)
-    return (
-        _spread_bits(cells[:, 0])
-        | (_spread_bits(cells[:, 1]) << np.uint64(1))
-        | (_spread_bits(cells[:, 2]) << np.uint64(2))
-    )
+    span = np.maximum(points.max(axis=0) - low, 1e-300)  # a flat axis: no overflow
+    return _morton_codes(np.ascontiguousarray(points, np.float64), low, (2**MORTON_BITS - 1) / span)
 
 
 # Seed of the insertion order's rounds: fixed, so that a point set always gives the same
