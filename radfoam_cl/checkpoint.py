@@ -206,6 +206,8 @@ def load_foam(path) -> tuple[Foam, dict]:
         }
     mesh = build_mesh(mesh_points)
     if not mesh.matches(stored_mesh):
-        raise CheckpointError(f"{path}: stored mesh does not match its points")
+        if not mesh.same_tets(stored_mesh):
+            raise CheckpointError(f"{path}: stored mesh does not match its points")
+        mesh = mesh.with_tables(stored_mesh)
     meta["mesh_points"] = mesh_points
     return Foam(points, density, sh, field=str(meta["field"]), mesh=mesh), meta

@@ -430,6 +430,39 @@ def test_checkpoint_round_trip_and_errors(device, dataset, tmp_path):
         load_foam(tmp_path / "text.h5")
 
 
+def test_checkpoints_with_the_tets_in_another_order_load_in_their_order(device, dataset, tmp_path):
+    """A checkpoint written before session 26 holds qhull's tet order: the same tets,
+    which load in the stored order (a resumed run sums as the saved one did); other
+    tets are still refused."""
+    config = tiny_config(iterations=10)
+    trainer = Trainer(config, dataset, device)
+    trainer.train(progress=False)
+    path = save_checkpoint(tmp_path / "c.h5", trainer.state, config, dataset.normalization)
+    tets, neighbors = trainer.state.foam.mesh.tets, trainer.state.foam.mesh.neighbors
+    order = np.random.default_rng(0).permutation(len(tets))
+    position = np.empty_like(order)
+    position[order] = np.arange(len(order))
+    moved = neighbors[order]
+    # Each tet's vertices swapped in pairs (an even permutation: still positive), the
+    # neighbours likewise, then the tets shuffled.
+    swap = [1, 0, 3, 2]
+    stored_tets = tets[order][:, swap]
+    stored_neighbors = np.where(moved >= 0, position[np.maximum(moved, 0)], -1)[:, swap]
+    reordered = tmp_path / "reordered.h5"
+    reordered.write_bytes(path.read_bytes())
+    with h5py.File(reordered, "a") as f:
+        f["tets"][...] = stored_tets
+        f["neighbors"][...] = stored_neighbors
+    foam, _ = load_foam(reordered)
+    np.testing.assert_array_equal(foam.mesh.tets, stored_tets)
+    np.testing.assert_array_equal(foam.mesh.neighbors, stored_neighbors)
+    outside = np.setdiff1d(np.arange(foam.n_points), stored_tets[0])[0]
+    with h5py.File(reordered, "a") as f:
+        f["tets"][0, 0] = outside  # a tet this mesh does not have
+    with pytest.raises(CheckpointError, match="does not match its points"):
+        load_foam(reordered)
+
+
 def test_interrupted_checkpoint_write_leaves_nothing(device, dataset, tmp_path, monkeypatch):
     config = tiny_config(iterations=5)
     trainer = Trainer(config, dataset, device)

@@ -62,6 +62,18 @@ class DelaunayMesh:
         tetrahedralization)."""
         return np.array_equal(self.tets, stored["tets"])
 
+    def same_tets(self, stored: dict[str, np.ndarray]) -> bool:
+        """Whether stored tables hold this mesh's tets, in any order (a checkpoint
+        written before session 26 has qhull's order)."""
+        return len(self.tets) == len(stored["tets"]) and np.array_equal(
+            _sorted_rows(self.tets), _sorted_rows(stored["tets"])
+        )
+
+    def with_tables(self, stored: dict[str, np.ndarray]) -> DelaunayMesh:
+        """This mesh's tets in the stored order (same_tets): a resumed run then sums in
+        the order the checkpointed one did, bit for bit."""
+        return _mesh_from_tables(self.points, stored["tets"], stored["neighbors"])
+
     def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
         """Delaunay neighbours of every point as CSR (start [N + 1], neighbours [E]),
         int32: the faces of the Voronoi cells (a cell's faces are the bisector planes
@@ -284,6 +296,10 @@ def build_mesh(points: np.ndarray) -> DelaunayMesh:
     except TetrahedralizeError as exc:
         warnings.warn(f"{exc}; using scipy's qhull instead", RuntimeWarning, stacklevel=2)
         tets, neighbors = _qhull_tables(points)
+    return _mesh_from_tables(points, tets, neighbors)
+
+
+def _mesh_from_tables(points, tets, neighbors) -> DelaunayMesh:
     hull_tet, hull_face = np.nonzero(neighbors < 0)
     hull_verts = np.take_along_axis(tets[hull_tet], FACE_VERTS[hull_face], axis=1)
     hull_faces = np.column_stack([hull_verts, hull_tet * 4 + hull_face]).astype(np.int32)
@@ -293,6 +309,12 @@ def build_mesh(points: np.ndarray) -> DelaunayMesh:
         hull_faces=np.ascontiguousarray(hull_faces),
         points=points,
     )
+
+
+def _sorted_rows(tets: np.ndarray) -> np.ndarray:
+    """Each tet's vertex ids sorted, the rows in lexicographic order."""
+    rows = np.sort(np.asarray(tets, dtype=np.int64), axis=1)
+    return rows[np.lexsort(rows.T[::-1])]
 
 
 def _qhull_tables(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
