@@ -96,11 +96,14 @@ def test_degenerate_points_give_valid_delaunay_tables(rng, make):
 def test_the_predicates_agree_with_exact_arithmetic_near_degeneracy(rng):
     """Near-cospherical and near-coplanar cases, where the float64 determinant is
     mostly rounding: the filtered predicates must give the exact sign."""
-    base = sphere_points(rng, 400)
-    base[:, 2] += rng.choice([-1, 0, 1], size=400) * np.spacing(base[:, 2])
+    on_sphere = sphere_points(rng, 400)
+    on_sphere[:, 2] += rng.choice([-1, 0, 1], size=400) * np.spacing(on_sphere[:, 2])
+    # Radii off by ~1e-13: determinants a few times their rounding bound, so the float
+    # filter decides some and must decide them right.
+    near_sphere = sphere_points(rng, 400) * (1.0 + 1e-13 * rng.normal(size=(400, 1)))
     quintuples = rng.integers(0, 400, size=(3000, 5))
     quintuples = quintuples[[len(set(q)) == 5 for q in quintuples.tolist()]]
-    for a, b, c, d, e in quintuples.tolist():
+    for base, (a, b, c, d, e) in itertools.product((on_sphere, near_sphere), quintuples.tolist()):
         orient = tz._orient(base, a, b, c, d)
         expected = tz.exact_orient([x for i in (a, b, c, d) for x in base[i]])
         assert orient == expected
