@@ -48,13 +48,9 @@ def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
 
 def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     """Permutation sorting points along a Z-order curve (neighbours close in memory)."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    cells = ((points - lo) / np.maximum(hi - lo, 1e-12) * (2**bits - 1)).astype(np.uint64)
-    code = np.zeros(len(points), dtype=np.uint64)
-    for bit in range(bits):
-        for axis in range(3):
-            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return np.argsort(code, kind="stable")
+    from .fields.tetrahedralize import morton_codes
+
+    return np.argsort(morton_codes(points, bits), kind="stable")
 
 
 def reset_density_cap(points: np.ndarray, alpha: float) -> np.ndarray:

@@ -593,25 +593,25 @@ def _spread(x):
 
 
 @njit(cache=True, nogil=True)
-def _cell_code(x, y, z, low, scale):
+def _cell_code(x, y, z, low, span, cells):
+    """Morton code of (x, y, z) on a grid of ``cells`` per axis over [low, low + span]."""
     code = np.uint64(0)
     for axis, value in enumerate((x, y, z)):
-        cell = np.uint64(max(0.0, (value - low[axis]) * scale[axis]))
+        cell = np.uint64(max(0.0, (value - low[axis]) / span[axis] * cells))
         code |= _spread(cell) << np.uint64(axis)
     return code
 
 
 @njit(cache=True, nogil=True)
-def _morton_codes(points, low, scale):
-    """Morton code of each point (``low``, ``scale``: the grid, MORTON_BITS per axis)."""
+def _morton_codes(points, low, span, cells):
     codes = np.empty(len(points), np.uint64)
     for i in range(len(points)):
-        codes[i] = _cell_code(points[i, 0], points[i, 1], points[i, 2], low, scale)
+        codes[i] = _cell_code(points[i, 0], points[i, 1], points[i, 2], low, span, cells)
     return codes
 
 
 @njit(cache=True, nogil=True)
-def _centroid_codes(points, tets, low, scale):
+def _centroid_codes(points, tets, low, span, cells):
     """Morton code of each tet's centroid."""
     codes = np.empty(len(tets), np.uint64)
     for t in range(len(tets)):
@@ -619,7 +619,7 @@ def _centroid_codes(points, tets, low, scale):
         x = 0.25 * (points[a, 0] + points[b, 0] + points[c, 0] + points[d, 0])
         y = 0.25 * (points[a, 1] + points[b, 1] + points[c, 1] + points[d, 1])
         z = 0.25 * (points[a, 2] + points[b, 2] + points[c, 2] + points[d, 2])
-        codes[t] = _cell_code(x, y, z, low, scale)
+        codes[t] = _cell_code(x, y, z, low, span, cells)
     return codes
 
 
@@ -646,9 +646,8 @@ def _spatially_sorted(points, tets, neighbors):
     alternated twice): 50-55 M tet-steps/s against 47-51 in the order the insertions
     left them and 49-51 ordered by their last-inserted vertex; outside the foam 38-44
     against 33-39 and 36-37."""
-    low = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - low, 1e-300)  # a flat axis: no overflow
-    codes = _centroid_codes(points, tets, low, (2**MORTON_BITS - 1) / span)
+    low, span = _grid(points)
+    codes = _centroid_codes(points, tets, low, span, float(2**MORTON_BITS - 1))
     return _permuted(tets, neighbors, np.argsort(codes))
 
 
@@ -656,11 +655,19 @@ def _spatially_sorted(points, tets, neighbors):
 MORTON_BITS = 21
 
 
-def morton_codes(points: np.ndarray) -> np.ndarray:
-    """63-bit Morton codes of the (N, 3) points over their bounding box."""
+def _grid(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Morton grid's corner and extent: the points' bounding box (a flat axis gets
+    a tiny extent, as its cells then are all 0)."""
     low = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - low, 1e-300)  # a flat axis: no overflow
-    return _morton_codes(np.ascontiguousarray(points, np.float64), low, (2**MORTON_BITS - 1) / span)
+    return low, np.maximum(points.max(axis=0) - low, 1e-12)
+
+
+def morton_codes(points: np.ndarray, bits: int = MORTON_BITS) -> np.ndarray:
+    """Morton codes (3 ``bits`` each, at most 21) of the (N, 3) points over their
+    bounding box; train.morton_order sorts the inner points by them (10 bits)."""
+    points = np.ascontiguousarray(points, np.float64)
+    low, span = _grid(points)
+    return _morton_codes(points, low, span, float(2**bits - 1))
 
 
 # Seed of the insertion order's rounds: fixed, so that a point set always gives the same
