@@ -64,6 +64,24 @@ def test_split_goes_where_the_error_is(rng):
     assert len(split_points(points, density, sh, mesh.tets, np.zeros(80), 80, 5, rng)[0]) == 0
 
 
+def test_split_depends_on_the_tets_not_on_their_order(rng):
+    """Our triangulator and the qhull fallback write the same tets in different orders
+    (rows and the vertices within them): the same seed must draw the same points."""
+    points = rng.uniform(-1, 1, (80, 3))
+    mesh = build_mesh(points)
+    density = rng.normal(size=80)
+    sh = rng.normal(size=(80, 4, 3))
+    error = rng.uniform(0, 1, 80)
+    shuffled = rng.permuted(mesh.tets[rng.permutation(len(mesh.tets))], axis=1)
+    first, second = (
+        split_points(points, density, sh, tets, error, 80, 12, np.random.default_rng(5))
+        for tets in (mesh.tets, shuffled)
+    )
+    for a, b in zip(first, second, strict=True):
+        assert a.shape[0] == 12
+        np.testing.assert_array_equal(a, b)
+
+
 def test_cell_radii_are_the_farthest_delaunay_neighbours(rng):
     points = rng.uniform(-1, 1, (50, 3))
     start, neighbours = build_mesh(points).adjacency()

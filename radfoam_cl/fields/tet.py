@@ -126,6 +126,15 @@ class TetField(Field):
         )  # fmt: skip
 
 
+def canonical_tets(tets: np.ndarray) -> np.ndarray:
+    """The same tets named the same way whatever order a triangulator wrote them in:
+    each row's vertex ids ascending, rows in lexicographic order. Random draws made over
+    these rows (split_points) then depend on the mesh, not on how it was built: our
+    triangulator and the qhull fallback give the same tets in different orders."""
+    rows = np.sort(tets, axis=1)
+    return rows[np.lexsort(rows.T[::-1])]
+
+
 def split_points(
     points: np.ndarray,
     density_raw: np.ndarray,
@@ -142,11 +151,13 @@ def split_points(
     random position in the tet; density and SH interpolated there. Tets touching the
     shell (the background) are split only with ``shell_tets``, their size counted as at
     most the largest inner tet's (they span the space out to the shell and would
-    otherwise take every draw)."""
+    otherwise take every draw). The draw depends on the tets as a set (canonical_tets),
+    not on their order."""
     k = sh.shape[1]
     empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, k, 3)))
     if count <= 0 or len(tets) == 0:
         return empty
+    tets = canonical_tets(tets)
     corners = points[tets].astype(np.float64)
     volume = np.abs(np.linalg.det(corners[:, 1:] - corners[:, :1])) / 6.0
     size = np.cbrt(volume)
