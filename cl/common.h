@@ -17,7 +17,11 @@
  * the segment integral) as calls that pass their struct results through the stack,
  * and cannot drop what a caller does not use (the forward has no use for the
  * integral's moments). */
+#ifdef PLAIN_INLINE /* Oclgrind (device.py): its interpreter lacks an intrinsic inlining emits */
+#define INLINE static inline
+#else
 #define INLINE inline __attribute__((always_inline))
+#endif
 
 #ifndef SH_DEGREE
 #define SH_DEGREE 0

@@ -74,6 +74,11 @@ def _cl():
 
 def _type_name(device_type: int) -> str:
     cl = _cl()
+    kinds = [cl.device_type.GPU, cl.device_type.CPU, cl.device_type.ACCELERATOR]
+    if sum(bool(device_type & kind) for kind in kinds) > 1:
+        # A simulator: Oclgrind claims to be every kind at once. Never the automatic
+        # choice's "first GPU"; it runs the one-ray-per-work-item kernels, as a GPU does.
+        return "other"
     if device_type & cl.device_type.GPU:
         return "gpu"
     if device_type & cl.device_type.CPU:
@@ -241,6 +246,13 @@ class Device:
         # a call too, which keeps elementwise kernels from vectorizing (cl/common.h SQRT).
         pocl = _is_pocl(platform)
         self.build_defines = {"CLANG_ATOMICS": 1, "CLANG_BUILTINS": 1} if pocl else {}
+        self.build_options: list[str] = []
+        if _is_oclgrind(platform):
+            # Oclgrind (tests/test_kernel_checks.py) interprets LLVM IR and knows no
+            # llvm.experimental.noalias.scope.decl, which inlining emits: no forced
+            # inlining, no optimization.
+            self.build_defines = {"PLAIN_INLINE": 1}
+            self.build_options = ["-cl-opt-disable"]
         self.packet_lanes = _packet_lanes(
             choice.info.device_type, int(self.cl_device.native_vector_width_float)
         )
@@ -289,7 +301,9 @@ class Device:
         key = (stage, tuple(sorted(defines.items())))
         program = self._programs.get(key)
         if program is None:
-            program = _build(self.context, stage, {**self.build_defines, **defines})
+            program = _build(
+                self.context, stage, {**self.build_defines, **defines}, self.build_options
+            )
             self._programs[key] = program
         return program
 
@@ -356,6 +370,10 @@ def _is_pocl(platform) -> bool:
     return "portable computing language" in platform.name.lower()
 
 
+def _is_oclgrind(platform) -> bool:
+    return "oclgrind" in platform.name.lower()
+
+
 def kernel_source(stage: str) -> str:
     """``common.h`` followed by ``cl/<stage>.cl``, with ``#line`` markers so compiler
     messages name the right file and line."""
@@ -379,7 +397,7 @@ def kernel_source(stage: str) -> str:
     return f'#line 1 "common.h"\n{common}\n#line 1 "{stage}.cl"\n{body}'
 
 
-def _build(context, stage: str, defines: dict[str, int]):
+def _build(context, stage: str, defines: dict[str, int], extra_options=()):
     cl = _cl()
     # Denormals flushed to zero: Adam's first moments of points unseen for many steps
     # decay into them (2-7% of the floats in a trained foam), and on a CPU every vector
@@ -387,6 +405,7 @@ def _build(context, stage: str, defines: dict[str, int]):
     # slower on such values; benchmarks/README.md). Nothing here needs values < 1e-38.
     options = ["-cl-denorms-are-zero"]
     options += [f"-D{name}={int(value)}" for name, value in sorted(defines.items())]
+    options += list(extra_options)
     source = kernel_source(stage)
     try:
         return cl.Program(context, source).build(options=options)
