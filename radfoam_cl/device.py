@@ -246,13 +246,13 @@ class Device:
         # a call too, which keeps elementwise kernels from vectorizing (cl/common.h SQRT).
         pocl = _is_pocl(platform)
         self.build_defines = {"CLANG_ATOMICS": 1, "CLANG_BUILTINS": 1} if pocl else {}
-        self.build_options: list[str] = []
-        if _is_oclgrind(platform):
-            # Oclgrind (tests/test_kernel_checks.py) interprets LLVM IR and knows no
-            # llvm.experimental.noalias.scope.decl, which inlining emits: no forced
-            # inlining, no optimization.
+        # Oclgrind (tests/test_kernel_checks.py) interprets LLVM IR and knows no
+        # llvm.experimental.noalias.scope.decl, which inlining emits: no forced inlining,
+        # and the packet kernels (whose large struct results inlining would give such
+        # scopes) unoptimized.
+        self.oclgrind = _is_oclgrind(platform)
+        if self.oclgrind:
             self.build_defines = {"PLAIN_INLINE": 1}
-            self.build_options = ["-cl-opt-disable"]
         self.packet_lanes = _packet_lanes(
             choice.info.device_type, int(self.cl_device.native_vector_width_float)
         )
@@ -301,8 +301,12 @@ class Device:
         key = (stage, tuple(sorted(defines.items())))
         program = self._programs.get(key)
         if program is None:
+            unoptimized = self.oclgrind and defines.get("LANES", 1) > 1
             program = _build(
-                self.context, stage, {**self.build_defines, **defines}, self.build_options
+                self.context,
+                stage,
+                {**self.build_defines, **defines},
+                ["-cl-opt-disable"] if unoptimized else [],
             )
             self._programs[key] = program
         return program

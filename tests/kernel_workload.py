@@ -80,20 +80,31 @@ def camera_and_objects(device) -> dict:
     rng = np.random.default_rng(8)
     foam = random_foam(rng, n_points=120)
     c2w = rf.look_at(eye=[0.0, -3.0, 0.5], target=[0.0, 0.0, 0.0])
+    inside = rf.look_at(eye=[0.1, -0.2, 0.1], target=[0.0, 1.0, 0.0])
     camera = rf.Camera.pinhole(8, 6, 8.0, 8.0, 4.0, 3.0, c2w)
     objects = [Sphere((0.3, 0.0, 0.0), 0.3, Mirror()), Sphere((-0.4, 0.2, 0.1), 0.25, Glass(1.5))]
+    voronoi = rf.Foam(foam.points, foam.density_raw, foam.sh, field="voronoi")
+    renders = {
+        "plain": (foam, camera, {}),
+        "objects": (foam, camera, {"objects": objects}),
+        "voronoi_objects": (voronoi, camera, {"objects": objects}),
+        "equirect_inside": (foam, rf.Camera.equirect(8, 4, inside), {}),
+        "fisheye_inside": (foam, rf.Camera.fisheye(6, 6, 200.0, inside), {}),
+        "samples": (foam, camera, {"samples": 2}),
+    }
     results = {}
-    for name, options in {"plain": {}, "objects": {"objects": objects}}.items():
-        image = rf.render(foam, camera, device=device, **options)
+    for name, (model, view, options) in renders.items():
+        image = rf.render(model, view, device=device, **options)
         results[name] = float(np.asarray(image.rgb, np.float64).sum())
-    panorama = rf.render(foam, rf.Camera.equirect(8, 4, c2w), device=device)
-    results["equirect"] = float(np.asarray(panorama.rgb, np.float64).sum())
+    thickness = rng.uniform(0.0, 30.0, (2, 40))
+    integral = rf.rendering.segment_integral(thickness[0], thickness[1], device=device)
+    results["segment_integral"] = float(np.abs(integral).sum())
     return results
 
 
 def training(device) -> dict:
     """A few iterations of the trainer on a tiny scene: ray generation, the loss and
-    SSIM kernels, Adam, activations, statistics, inversion checks, a densification."""
+    SSIM kernels, Adam, activations, statistics, inversion checks, densification."""
     from conftest import tiny_config
 
     from radfoam_cl.data.dataset import load_dataset
@@ -104,18 +115,28 @@ def training(device) -> dict:
         spec = SceneSpec(n_train=3, n_test=1, width=12, height=12)
         scene = write_scene(Path(folder) / "scene", spec)
         dataset = load_dataset(scene, "train")
-        config = tiny_config(
-            iterations=6, init_points=150, shell_points=40, crop_size=8, check_every=3,
+        base = dict(
+            iterations=4, init_points=150, shell_points=40, crop_size=8, check_every=3,
             rebuild_every=3, target_points=200, coarse_until=0.0,
         )  # fmt: skip
-        state = Trainer(config, dataset, device).train(progress=False)
-    foam = state.foam
-    return {
-        "points": int(foam.n_points),
-        "density_raw": float(np.abs(foam.density_raw).sum()),
-        "sh": float(np.abs(foam.sh).sum()),
-        "loss": [float(record["loss"]) for record in state.log],
-    }
+        # The second run: the regularizers' kernels, patches of several views, and
+        # (the third) several rays per pixel.
+        runs = {
+            "plain": {},
+            "regularized": dict(distortion_weight=0.01, quantile_weight=0.01, patch_size=4),
+            "samples": dict(pixel_samples=2, iterations=2),
+        }
+        results = {}
+        for name, overrides in runs.items():
+            config = tiny_config(**{**base, **overrides})
+            state = Trainer(config, dataset, device).train(progress=False)
+            results[name] = {
+                "points": int(state.foam.n_points),
+                "density_raw": float(np.abs(state.foam.density_raw).sum()),
+                "sh": float(np.abs(state.foam.sh).sum()),
+                "loss": [float(record["loss"]) for record in state.log],
+            }
+    return results
 
 
 def main():
