@@ -122,10 +122,15 @@ _TYPE_RANK = {"gpu": 0, "accelerator": 1, "cpu": 2, "other": 3}
 
 
 def _rank(info: DeviceInfo):
-    # GPUs first; then a fixed, content-based order so the choice never depends on
-    # the ICD loader's platform order.
+    # GPUs first; of CPU runtimes PoCL, the one the kernels are tuned and tested on
+    # (Intel's CPU runtime, which sorts before it by name, ran the training backward
+    # 6-14x slower and miscompiles it where rays stop at max_steps: benchmarks/README.md);
+    # then a fixed, content-based order so the choice never depends on the ICD loader's
+    # platform order.
+    pocl = "portable computing language" in info.platform_name.lower()
     return (
         _TYPE_RANK[info.device_type],
+        not (info.device_type == "cpu" and pocl),
         info.platform_name,
         info.platform_version,
         info.device_name,

@@ -37,6 +37,20 @@ def test_gpu_preferred_and_choice_independent_of_platform_order(monkeypatch, com
     assert "no GPU" in rf.choose_device().reason
 
 
+def test_pocl_is_the_cpu_runtime_of_choice(monkeypatch, compilers_work):
+    """Intel's CPU runtime sorts before PoCL by name, but PoCL is the runtime the
+    kernels are tested and tuned on (Intel's ran the backward 6-14x slower)."""
+    monkeypatch.delenv(device_module.ENV_VAR, raising=False)
+    cpus = [d for d in fake_devices() if d.device_type == "cpu"]
+    intel = DeviceInfo(3, 0, "Intel(R) OpenCL", "OpenCL 3.0 LINUX", "AMD EPYC", "cpu")
+    for devices in ([intel, *cpus], [*cpus, intel]):
+        monkeypatch.setattr(device_module, "list_devices", lambda devices=devices: devices)
+        assert rf.choose_device().info.platform_name == "Portable Computing Language"
+    monkeypatch.setattr(device_module, "list_devices", lambda: [intel])
+    assert rf.choose_device().info.platform_name == "Intel(R) OpenCL"
+    assert rf.choose_device("intel").info == intel
+
+
 def test_spec_forms(monkeypatch, compilers_work):
     monkeypatch.setattr(device_module, "list_devices", fake_devices)
     assert rf.choose_device("1:0").info.platform_version.endswith("3.0-rc2")
