@@ -119,6 +119,7 @@ def list_devices() -> list[DeviceInfo]:
 
 
 _TYPE_RANK = {"gpu": 0, "accelerator": 1, "cpu": 2, "other": 3}
+POCL_PLATFORM = "portable computing language"  # PoCL's platform name, lower case
 
 
 def _rank(info: DeviceInfo):
@@ -127,7 +128,7 @@ def _rank(info: DeviceInfo):
     # 6-14x slower and miscompiles it where rays stop at max_steps: benchmarks/README.md);
     # then a fixed, content-based order so the choice never depends on the ICD loader's
     # platform order.
-    pocl = "portable computing language" in info.platform_name.lower()
+    pocl = POCL_PLATFORM in info.platform_name.lower()
     return (
         _TYPE_RANK[info.device_type],
         not (info.device_type == "cpu" and pocl),
@@ -376,7 +377,7 @@ def _packet_lanes(device_type: str, native_float_width: int) -> int:
 
 
 def _is_pocl(platform) -> bool:
-    return "portable computing language" in platform.name.lower()
+    return POCL_PLATFORM in platform.name.lower()
 
 
 def _is_oclgrind(platform) -> bool:
