@@ -62,12 +62,18 @@ def test_every_kernel_is_clean_under_oclgrind_and_agrees_with_pocl(tmp_path):
             run_workload("oclgrind", tmp_path / f"oclgrind_{name}.json", lanes, train),
             run_workload(TEST_DEVICE, tmp_path / f"reference_{name}.json", lanes, train),
         )
-    for name, processes in started.items():
-        for process in processes:
-            _, stderr = process.communicate(timeout=1200)
-            faults = [line for line in stderr.splitlines() if any(f in line for f in FAULTS)]
-            assert not faults, f"{name}: " + "\n".join(stderr.splitlines()[:40])
-            assert process.returncode == 0, f"{name}: {stderr[-3000:]}"
+    try:
+        for name, processes in started.items():
+            for process in processes:
+                _, stderr = process.communicate(timeout=1200)
+                faults = [line for line in stderr.splitlines() if any(f in line for f in FAULTS)]
+                assert not faults, f"{name}: " + "\n".join(stderr.splitlines()[:40])
+                assert process.returncode == 0, f"{name}: {stderr[-3000:]}"
+    finally:  # a failure leaves no workload running
+        for processes in started.values():
+            for process in processes:
+                process.kill()
+    for name in runs:
         simulated = json.loads((tmp_path / f"oclgrind_{name}.json").read_text())
         reference = json.loads((tmp_path / f"reference_{name}.json").read_text())
         assert "Oclgrind" in simulated["device"], simulated["device"]
