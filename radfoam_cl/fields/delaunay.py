@@ -66,7 +66,7 @@ class DelaunayMesh:
         """Whether stored tables hold this mesh's tets, in any order (a checkpoint
         written before session 26 has qhull's order)."""
         return len(self.tets) == len(stored["tets"]) and np.array_equal(
-            _sorted_rows(self.tets), _sorted_rows(stored["tets"])
+            canonical_tets(self.tets), canonical_tets(stored["tets"])
         )
 
     def with_tables(self, stored: dict[str, np.ndarray]) -> DelaunayMesh:
@@ -311,8 +311,12 @@ def _mesh_from_tables(points, tets, neighbors) -> DelaunayMesh:
     )
 
 
-def _sorted_rows(tets: np.ndarray) -> np.ndarray:
-    """Each tet's vertex ids sorted, the rows in lexicographic order."""
+def canonical_tets(tets: np.ndarray) -> np.ndarray:
+    """The same tets named the same way whatever order a triangulator wrote them in:
+    each row's vertex ids ascending, rows in lexicographic order (int64). Comparing
+    meshes (same_tets) and random draws over tets (fields/tet.py split_points) then
+    depend on the mesh, not on how it was built: our triangulator and the qhull
+    fallback give the same tets in different orders."""
     rows = np.sort(np.asarray(tets, dtype=np.int64), axis=1)
     return rows[np.lexsort(rows.T[::-1])]
 

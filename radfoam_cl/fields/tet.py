@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import Field
+from .delaunay import canonical_tets
 
 # locate_position's walk: steps before it gives up and tries every tet. A walk from the
 # middle of a Delaunay mesh takes about the cube root of its tets times a few; one that
@@ -124,15 +125,6 @@ class TetField(Field):
             foam.points, foam.density_raw, foam.sh, foam.mesh.tets, error, n_inner, count, rng,
             shell_tets=shell,
         )  # fmt: skip
-
-
-def canonical_tets(tets: np.ndarray) -> np.ndarray:
-    """The same tets named the same way whatever order a triangulator wrote them in:
-    each row's vertex ids ascending, rows in lexicographic order. Random draws made over
-    these rows (split_points) then depend on the mesh, not on how it was built: our
-    triangulator and the qhull fallback give the same tets in different orders."""
-    rows = np.sort(tets, axis=1)
-    return rows[np.lexsort(rows.T[::-1])]
 
 
 def split_points(
