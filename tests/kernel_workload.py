@@ -76,6 +76,7 @@ def traces(device) -> dict:
 
 def camera_and_objects(device) -> dict:
     from radfoam_cl.objects import Glass, Mirror, Sphere
+    from radfoam_cl.rendering import segment_integral
 
     rng = np.random.default_rng(8)
     foam = random_foam(rng, n_points=120)
@@ -97,7 +98,7 @@ def camera_and_objects(device) -> dict:
         image = rf.render(model, view, device=device, **options)
         results[name] = float(np.asarray(image.rgb, np.float64).sum())
     thickness = rng.uniform(0.0, 30.0, (2, 40))
-    integral = rf.rendering.segment_integral(thickness[0], thickness[1], device=device)
+    integral = segment_integral(thickness[0], thickness[1], device=device)
     results["segment_integral"] = float(np.abs(integral).sum())
     return results
 
