@@ -23,6 +23,18 @@
 #define INLINE inline __attribute__((always_inline))
 #endif
 
+/* Intel's OpenCL CPU runtime vectorizes a kernel across work-items itself, and its
+ * vectorizer miscompiles the scalar backward: rays stopped by max_steps got wrong
+ * gradients where one vector of work-items mixed rays starting inside a cell with rays
+ * entering through the hull (benchmarks/README.md, session 27; CL_CONFIG_CPU_
+ * VECTORIZER_MODE=1 gave the right sums). Its cl_intel_vec_len_hint extension takes
+ * that vectorizer off per kernel (a length of 1); other compilers never see it. */
+#ifdef cl_intel_vec_len_hint
+#define NO_WORK_ITEM_VECTORIZER __attribute__((intel_vec_len_hint(1)))
+#else
+#define NO_WORK_ITEM_VECTORIZER
+#endif
+
 #ifndef SH_DEGREE
 #define SH_DEGREE 0
 #endif

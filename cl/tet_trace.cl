@@ -1745,7 +1745,7 @@ INLINE int start_backward(WalkState *st, BackPixel *px, VertexGrad *face_grad,
     return 0;
 }
 
-__kernel void tet_trace_backward(const int n_rays,
+__kernel NO_WORK_ITEM_VECTORIZER void tet_trace_backward(const int n_rays,
                                  __global const float4 *points,       // [N]
                                  __global const float *sigma,         // [N]
                                  __global const float *sh,            // [N, SH_K, 3]
