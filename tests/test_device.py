@@ -116,6 +116,17 @@ def test_build_error_names_the_file_and_shows_the_log(device, monkeypatch):
     assert "error" in str(info.value).lower()
 
 
+def test_the_one_ray_backward_opts_out_of_intels_vectorizer():
+    """Intel's CPU runtime vectorizes kernels across work-items and miscompiled the
+    one-ray backward for rays stopped by max_steps (benchmarks/README.md, sessions
+    27-28); the kernel opts out through cl_intel_vec_len_hint, which only that runtime
+    defines, so no test here can run it: RADFOAM_TEST_DEVICE=intel pytest
+    tests/test_gradients.py is the check. This keeps the opt-out from being dropped."""
+    source = device_module.kernel_source("tet_trace")
+    assert "#ifdef cl_intel_vec_len_hint" in source
+    assert "__kernel NO_WORK_ITEM_VECTORIZER void tet_trace_backward(" in source
+
+
 def test_programs_are_memoized_per_context(device):
     first = device.program("tet_trace", SH_DEGREE=1)
     assert device.program("tet_trace", SH_DEGREE=1) is first
