@@ -1,21 +1,28 @@
 /* Mesh maintenance on the device: has any tet inverted since the last rebuild, and
  * putting the points of inverted tets back where the mesh was built. */
 
-/* Flat interior tets (det ~ 0) are legitimate; only a clearly negative volume counts. */
+INLINE float length_sq3(float4 a) { return a.x * a.x + a.y * a.y + a.z * a.z; }
+
+/* Flat interior tets (det ~ 0) are legitimate; only a clearly negative volume counts:
+ * below -tolerance x the cube of the tet's root-mean-square edge. The mean of all six
+ * edges, not one of them, so that which tets count does not depend on the order a
+ * triangulator lists their vertices in (until session 28 the first edge set the
+ * scale; qhull's first edges are shorter than ours, benchmarks/README.md). */
 INLINE bool is_inverted(int4 t, __global const float4 *points, float tolerance) {
-    float4 p0 = points[t.x];
-    float4 u = points[t.y] - p0, v = points[t.z] - p0, w = points[t.w] - p0;
+    float4 p0 = points[t.x], p1 = points[t.y], p2 = points[t.z], p3 = points[t.w];
+    float4 u = p1 - p0, v = p2 - p0, w = p3 - p0;
     float det = u.x * (v.y * w.z - v.z * w.y) - u.y * (v.x * w.z - v.z * w.x) +
                 u.z * (v.x * w.y - v.y * w.x);
-    float scale = u.x * u.x + u.y * u.y + u.z * u.z;
-    scale = scale * SQRT(scale);
-    return det < -tolerance * scale;
+    float mean_sq = (length_sq3(u) + length_sq3(v) + length_sq3(w) + length_sq3(p2 - p1) +
+                     length_sq3(p3 - p1) + length_sq3(p3 - p2)) *
+                    (1.0f / 6.0f);
+    return det < -tolerance * mean_sq * SQRT(mean_sq);
 }
 
 __kernel void count_inverted_tets(const int n_tets,
                                   __global const float4 *points,  // [N]
                                   __global const int4 *tets,      // [T]
-                                  const float tolerance,          /* relative to edge^3 */
+                                  const float tolerance,          /* relative to rms edge^3 */
                                   __global int *count) {          // [1]
     int gid = get_global_id(0);
     if (gid >= n_tets) return;

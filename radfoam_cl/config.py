@@ -200,7 +200,7 @@ class TrainConfig:
     max_steps: int = 20_000  # per ray; bounds the cost of a ray caught by an inverted cell
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for RGBA datasets
     downsample: int = 1  # COLMAP datasets: train on images at 1/K resolution (1, 2, 4, 8)
-    inverted_tolerance: float = 1e-3  # a mesh cell counts as inverted below -tol * edge^3
+    inverted_tolerance: float = 1e-3  # a mesh cell counts as inverted below -tol * rms edge^3
     # Opaque datasets (no alpha in any image) are trained on a random background colour
     # per iteration: any transparency left in the foam then costs loss, so it cannot
     # stand in for a darker colour (with a fixed black background it can: fog).

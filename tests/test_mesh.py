@@ -4,6 +4,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import random_foam
 
 from radfoam_cl.fields import delaunay
 from radfoam_cl.fields.delaunay import FACE_VERTS, WALK_UNDECIDED, build_mesh, has_duplicates
@@ -162,3 +163,36 @@ def test_duplicates_are_found_by_value(rng, monkeypatch):
     monkeypatch.setattr(delaunay, "_HASH_MULTIPLIERS", np.zeros(3, dtype=np.uint64))
     assert not has_duplicates(points)
     assert has_duplicates(repeated)
+
+
+def test_device_inversion_test_is_the_reference_in_any_vertex_order(device, rng):
+    """cl/mesh.cl counts and marks the tets that the float64 reference calls inverted
+    (below -tolerance x the rms edge cubed), on points moved until some tets invert;
+    the same tets with their vertices listed in other even orders (the same
+    orientation, as another triangulator may list them) give the same answers."""
+    import pyopencl as cl
+
+    from radfoam_cl.device import as_float4
+    from radfoam_cl.reference.mesh import inverted_tets
+
+    foam = random_foam(rng, n_points=400)
+    moved = foam.mesh.points[: foam.n_points] + rng.normal(scale=0.04, size=(foam.n_points, 3))
+    tolerance = 1e-3
+    expected = inverted_tets(moved, foam.mesh.tets, tolerance)
+    loose = inverted_tets(moved, foam.mesh.tets, 0.0) & ~expected
+    assert 10 < expected.sum() < len(expected) // 4 and loose.any()  # the tolerance matters
+    marked_expected = np.zeros(foam.n_points, bool)
+    marked_expected[foam.mesh.tets[expected].ravel()] = True
+    buffers = foam.device_buffers(device)
+    cl.enqueue_copy(device.queue, buffers["points"], as_float4(moved.astype(np.float32)))
+    counter = cl.Buffer(device.context, cl.mem_flags.READ_WRITE, 4)
+    marked = cl.Buffer(device.context, cl.mem_flags.READ_WRITE, 4 * foam.n_points)
+    for order in ((0, 1, 2, 3), (1, 2, 0, 3), (1, 0, 3, 2), (3, 2, 1, 0)):
+        tets = np.ascontiguousarray(foam.mesh.tets[:, order], dtype=np.int32)
+        cl.enqueue_copy(device.queue, buffers["tets"], tets)
+        assert foam.field_model.count_inverted(foam, device, tolerance, counter) == expected.sum()
+        cl.enqueue_fill_buffer(device.queue, marked, np.int32(0), 0, 4 * foam.n_points)
+        foam.field_model.mark_inverted(foam, device, tolerance, marked)
+        got = np.empty(foam.n_points, np.int32)
+        cl.enqueue_copy(device.queue, got, marked)
+        assert got.astype(bool).tolist() == marked_expected.tolist()

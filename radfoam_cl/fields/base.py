@@ -33,7 +33,7 @@ class Field(ABC):
 
     def count_inverted(self, foam, device, tolerance: float, counter) -> int:
         """How many of the mesh's tets the points' moves have inverted (below
-        -tolerance x edge^3); ``counter``: an int32 device buffer to count in."""
+        -tolerance x its rms edge^3); ``counter``: an int32 device buffer to count in."""
         import pyopencl as cl
 
         cl.enqueue_fill_buffer(device.queue, counter, np.int32(0), 0, 4)
