@@ -16,13 +16,18 @@ from .foam import FIXED_POINT_SCALE, Foam, Gradients
 
 DEFAULT_MAX_STEPS = 100_000
 # Work-items (packets of Device.packet_lanes rays) per work-group of the packet kernels.
-PACKET_LOCAL_SIZE = 8
+# One: PoCL's pthread device hands each core a work-group at a time, and a training
+# crop's few hundred packets in groups of 8 left a core idle at the end of each launch
+# (rays differ in cost); session 28 (benchmarks/README.md, backward history item 14)
+# measured one against 8 on a Zen 5: forward -7 to -10% (16 and 8 lanes), backward -8%
+# at 16 lanes, -4% at 8.
+PACKET_LOCAL_SIZE = 1
 # Rays per work-item of the packet backward, as LANES-wide packets walked one after
 # another: neighbouring packets share one gradient table, so the vertices their rays
-# have in common are written out (64-bit atomic adds) once. With 8 lanes four packets
-# took 7% off the backward against one; with 16 lanes two were within noise of one
-# (backward history items 7 and 11 in benchmarks/README.md).
-BACKWARD_RAYS_PER_ITEM = 32
+# have in common are written out (64-bit atomic adds) once. 32 until session 28, when
+# groups of 8 made longer items idle a core; in groups of one, 128 took another 7%
+# off the backward at 16 lanes (15% with the group size) and 4% at 8 lanes (7%).
+BACKWARD_RAYS_PER_ITEM = 128
 
 
 def pass_seconds(kernel_seconds: dict, direction: str) -> float:
@@ -261,9 +266,9 @@ class TracedRays:
         """The kernel for ``direction``, its work-item count and work-group size: on a
         device that walks packets (Device.packet_lanes > 1) and a field that has them,
         LANES rays per work-item (<stage>_<direction>_packet; the backward's work-items
-        walk BACKWARD_RAYS_PER_ITEM rays, a packet at a time) in small work-groups (a
-        training step's few thousand rays make only a few hundred packets: groups of 64
-        would leave one of two cores idle for a third of the time); the depth quantiles
+        walk BACKWARD_RAYS_PER_ITEM rays, a packet at a time) in work-groups of
+        PACKET_LOCAL_SIZE (a training step's few thousand rays make only a few hundred
+        packets, and larger groups leave a core idle at the end); the depth quantiles
         are traced by the scalar kernels only. The last item: the packet kernels' extra
         arguments (the vertex rows, _vertex_rows, the field's packet_arguments and the
         tile width, ``tile_width``)."""
