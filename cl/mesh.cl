@@ -1,8 +1,6 @@
 /* Mesh maintenance on the device: has any tet inverted since the last rebuild, and
  * putting the points of inverted tets back where the mesh was built. */
 
-INLINE float length_sq3(float4 a) { return a.x * a.x + a.y * a.y + a.z * a.z; }
-
 /* Flat interior tets (det ~ 0) are legitimate; only a clearly negative volume counts:
  * below -tolerance x the cube of the tet's root-mean-square edge. The mean of all six
  * edges, not one of them, so that which tets count does not depend on the order a
@@ -13,9 +11,10 @@ INLINE bool is_inverted(int4 t, __global const float4 *points, float tolerance) 
     float4 u = p1 - p0, v = p2 - p0, w = p3 - p0;
     float det = u.x * (v.y * w.z - v.z * w.y) - u.y * (v.x * w.z - v.z * w.x) +
                 u.z * (v.x * w.y - v.y * w.x);
-    float mean_sq = (length_sq3(u) + length_sq3(v) + length_sq3(w) + length_sq3(p2 - p1) +
-                     length_sq3(p3 - p1) + length_sq3(p3 - p2)) *
-                    (1.0f / 6.0f);
+    float4 x = p2 - p1, y = p3 - p1, z = p3 - p2;
+    float mean_sq =
+        (dot3(u, u) + dot3(v, v) + dot3(w, w) + dot3(x, x) + dot3(y, y) + dot3(z, z)) *
+        (1.0f / 6.0f);
     return det < -tolerance * mean_sq * SQRT(mean_sq);
 }
 
